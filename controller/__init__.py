@@ -1,0 +1,1 @@
+"""controller — control design, the closed loop, sensorless calibration and offline replay."""

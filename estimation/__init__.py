@@ -1,0 +1,1 @@
+"""estimation — joint state from noisy, late and missing sensor readings. Imports numpy and filterpy only."""

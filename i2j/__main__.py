@@ -1,0 +1,3 @@
+from i2j.cli import entry
+
+entry()

@@ -1,0 +1,239 @@
+"""The rig file (TOML): the contract between docs, tests and users about what a rig is.
+
+Example (see DESIGN.md)::
+
+    [camera]
+    source = 0                 # device index, video file path, or "sim"
+    width = 1080
+    height = 720
+    fps = 30
+
+    [[joint]]
+    name = "b"
+    servo = "dynamixel"        # or "sim"
+    port = "/dev/ttyUSB0"
+    id = 1
+    model = "ax-12a"           # ax-12a (Protocol 1.0) | xl430 | xm430 (Protocol 2.0)
+    baudrate = 1000000
+    rad_per_tick = 0.005113    # joint radians per servo tick (gear and spool included)
+    zero_tick = 512            # servo tick at q = 0
+    min = -5.2                 # joint limits, rad
+    max = 5.2
+
+    [gripper]                  # optional
+    port = "/dev/ttyACM0"
+
+A simulated joint (``servo = "sim"``) takes its hidden imperfections in the same table
+(``SIM_KEYS``). Unknown keys are errors, not ignored. ``load_rig("sim")`` gives the built-in
+simulated rig with its documented defaults (``rig.sim.default_rig``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from rig.errors import RigFileError
+
+SERVO_KINDS = ("dynamixel", "sim")
+SERVO_MODELS = ("ax-12a", "xl430", "xm430")
+
+# Hidden imperfections of a simulated joint, with their defaults (an ideal servo) and units.
+SIM_KEYS: dict[str, tuple[float, str]] = {
+    "offset": (0.0, "rad: joint value at command 0"),
+    "gain": (1.0, "joint rad per commanded rad"),
+    "backlash": (0.0, "rad: width of the backlash band (tendon slack)"),
+    "deadband": (0.0, "rad: commands closer than this to the position do not move the servo"),
+    "tau": (0.05, "s: first-order time constant"),
+    "max_speed": (6.2, "rad/s: speed limit (AX-12A about 6.2 rad/s unloaded)"),
+    "dead_time": (0.0, "s: transport delay from command to motion"),
+}
+
+
+@dataclass
+class CameraConfig:
+    """Where frames come from: a device index, a video file, or ``"sim"``; size in px, rate in Hz."""
+
+    source: int | str = "sim"
+    width: int = 1080
+    height: int = 720
+    fps: float = 30.0
+
+
+@dataclass
+class JointConfig:
+    """One named joint and the servo that drives it.
+
+    ``rad_per_tick`` (joint rad per servo tick) and ``zero_tick`` (tick at q = 0) map servo
+    ticks to joint radians; ``min``/``max`` are the joint limits in rad. ``sim`` holds the
+    hidden imperfections of a simulated joint (keys of ``SIM_KEYS``).
+    """
+
+    name: str
+    servo: str = "sim"
+    port: str = ""
+    id: int = 1
+    model: str = "ax-12a"
+    baudrate: int = 1_000_000
+    rad_per_tick: float = 0.005113
+    zero_tick: int = 512
+    min: float = -5.2
+    max: float = 5.2
+    sim: dict[str, float] = field(default_factory=dict)
+
+    def sim_value(self, key: str) -> float:
+        return float(self.sim.get(key, SIM_KEYS[key][0]))
+
+
+@dataclass
+class GripperConfig:
+    """The supportive arm's pneumatic gripper behind a serial line."""
+
+    port: str
+    baudrate: int = 115200
+
+
+@dataclass
+class RigConfig:
+    camera: CameraConfig
+    joints: list[JointConfig]
+    gripper: GripperConfig | None = None
+    path: str = "sim"
+
+    @property
+    def joint_names(self) -> list[str]:
+        return [j.name for j in self.joints]
+
+    def joint(self, name: str) -> JointConfig:
+        for j in self.joints:
+            if j.name == name:
+                return j
+        raise RigFileError(f"rig {self.path} has no joint {name!r}; its joints are {self.joint_names}")
+
+    @property
+    def is_sim(self) -> bool:
+        return self.camera.source == "sim" and all(j.servo == "sim" for j in self.joints)
+
+
+def _check_keys(where: str, table: dict, allowed: set[str]) -> None:
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise RigFileError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+
+
+def _typed(where: str, key: str, value: Any, kind: type | tuple) -> Any:
+    if kind is float and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if isinstance(value, bool) or not isinstance(value, kind):
+        names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise RigFileError(f"{where}: {key} = {value!r} must be {names}")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise RigFileError(f"{where}: {key} = {value!r} must be finite")
+    return value
+
+
+def _camera(where: str, t: dict) -> CameraConfig:
+    spec = {f.name: f for f in fields(CameraConfig)}
+    _check_keys(where, t, set(spec))
+    cam = CameraConfig()
+    if "source" in t:
+        cam.source = _typed(where, "source", t["source"], (int, str))
+    for k, kind in (("width", int), ("height", int), ("fps", float)):
+        if k in t:
+            setattr(cam, k, _typed(where, k, t[k], kind))
+            if getattr(cam, k) <= 0:
+                raise RigFileError(f"{where}: {k} = {t[k]} must be positive")
+    return cam
+
+
+def _joint(where: str, t: dict, base: Path | None) -> JointConfig:
+    common = {f.name for f in fields(JointConfig)} - {"sim"}
+    _check_keys(where, t, common | set(SIM_KEYS))
+    if "name" not in t:
+        raise RigFileError(f"{where}: every [[joint]] needs a name")
+    j = JointConfig(name=_typed(where, "name", t["name"], str))
+    where = f"{where} (joint {j.name!r})"
+    j.servo = _typed(where, "servo", t.get("servo", "sim"), str)
+    if j.servo not in SERVO_KINDS:
+        raise RigFileError(f"{where}: servo = {j.servo!r}; choose one of {SERVO_KINDS}")
+    for k, kind in (("port", str), ("model", str), ("id", int), ("baudrate", int), ("zero_tick", int),
+                    ("rad_per_tick", float), ("min", float), ("max", float)):
+        if k in t:
+            setattr(j, k, _typed(where, k, t[k], kind))
+    if j.model not in SERVO_MODELS:
+        raise RigFileError(f"{where}: model = {j.model!r}; choose one of {SERVO_MODELS}")
+    if not 0 <= j.id <= 252:
+        raise RigFileError(f"{where}: id = {j.id} is outside the Dynamixel range 0..252")
+    if j.rad_per_tick == 0:
+        raise RigFileError(f"{where}: rad_per_tick must not be 0")
+    if j.baudrate <= 0:
+        raise RigFileError(f"{where}: baudrate = {j.baudrate} must be positive")
+    if not j.min < j.max:
+        raise RigFileError(f"{where}: min = {j.min} must be below max = {j.max}")
+    if j.servo == "dynamixel" and not j.port:
+        raise RigFileError(f"{where}: a Dynamixel joint needs port = \"/dev/ttyUSB0\" (or where the adapter is)")
+    sim_given = {k: t[k] for k in SIM_KEYS if k in t}
+    if sim_given and j.servo != "sim":
+        raise RigFileError(f"{where}: {sorted(sim_given)} describe a simulated servo; they need servo = \"sim\"")
+    for k, v in sim_given.items():
+        v = _typed(where, k, v, float)
+        if k in ("backlash", "deadband", "dead_time") and v < 0:
+            raise RigFileError(f"{where}: {k} = {v} must be ≥ 0 ({SIM_KEYS[k][1]})")
+        if k in ("tau", "max_speed") and v <= 0:
+            raise RigFileError(f"{where}: {k} = {v} must be > 0 ({SIM_KEYS[k][1]})")
+        if k == "gain" and v == 0:
+            raise RigFileError(f"{where}: gain must not be 0")
+        j.sim[k] = v
+    return j
+
+
+def parse_rig(data: dict, path: str = "<rig>") -> RigConfig:
+    """Validate a rig file already parsed from TOML."""
+    base = Path(path).parent if path not in ("<rig>", "sim") else None
+    _check_keys(path, data, {"camera", "joint", "gripper"})
+    cam = _camera(f"{path} [camera]", data.get("camera", {}))
+    if isinstance(cam.source, str) and cam.source not in ("sim",) and base is not None and not cam.source.isdigit():
+        p = Path(cam.source)
+        cam.source = str(p if p.is_absolute() else (base / p))
+    joints_t = data.get("joint", [])
+    if not isinstance(joints_t, list) or not joints_t:
+        raise RigFileError(f"{path}: needs at least one [[joint]] table")
+    joints = [_joint(f"{path} [[joint]] #{i + 1}", t, base) for i, t in enumerate(joints_t)]
+    names = [j.name for j in joints]
+    if len(set(names)) != len(names):
+        raise RigFileError(f"{path}: joint names repeat: {names}")
+    grip = None
+    if "gripper" in data:
+        g = data["gripper"]
+        _check_keys(f"{path} [gripper]", g, {"port", "baudrate"})
+        if "port" not in g:
+            raise RigFileError(f"{path} [gripper]: needs port = \"/dev/ttyACM0\" (or where the Arduino is)")
+        grip = GripperConfig(port=_typed(path, "port", g["port"], str),
+                             baudrate=_typed(path, "baudrate", g.get("baudrate", 115200), int))
+    return RigConfig(camera=cam, joints=joints, gripper=grip, path=path)
+
+
+def load_rig(source: str | os.PathLike) -> RigConfig:
+    """Load a rig file, or the built-in simulated rig for ``"sim"``."""
+    if str(source) == "sim":
+        from rig.sim import default_rig
+
+        return default_rig()
+    p = Path(source)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise RigFileError(f"rig file {p} does not exist; pass --rig sim for the simulated rig, or write one "
+                           "(see the rig-file section of the README)") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise RigFileError(f"rig file {p} is not valid TOML: {e}") from None
+    return parse_rig(data, str(p))

@@ -1,0 +1,39 @@
+"""Shared fixtures. Tests that read the real photographs skip, saying why, where they are absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def real_data_path() -> Path:
+    """The publisher's photographs: $I2J_CCR_REAL, else ../shared/data/ccr-real beside the checkout."""
+    env = os.environ.get("I2J_CCR_REAL")
+    return Path(env) if env else ROOT.parent / "shared" / "data" / "ccr-real"
+
+
+@pytest.fixture(scope="session")
+def ccr_real_src() -> Path:
+    p = real_data_path()
+    if not (p / "labels.csv").is_file() or not (p / "imgs").is_dir():
+        pytest.skip(f"the real photographs are not at {p} (set I2J_CCR_REAL to the publisher's folder)")
+    return p
+
+
+@pytest.fixture(scope="session")
+def ccr_real(ccr_real_src, tmp_path_factory) -> Path:
+    """The real photographs imported once per test session into a temporary i2j data set."""
+    from rig.ccr import import_ccr
+
+    out = tmp_path_factory.mktemp("ccr") / "ccr-real"
+    import_ccr(ccr_real_src, out)
+    return out
+
+
+def make_image(seed: int, w: int = 64, h: int = 48) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)

@@ -1,0 +1,78 @@
+import pytest
+
+from rig.errors import RigFileError
+from rig.rigfile import load_rig, parse_rig
+
+GOOD = """
+[camera]
+source = 0
+width = 1080
+height = 720
+fps = 30
+
+[[joint]]
+name = "b"
+servo = "dynamixel"
+port = "/dev/ttyUSB0"
+id = 1
+model = "ax-12a"
+baudrate = 1000000
+rad_per_tick = 0.005113
+zero_tick = 512
+min = -5.2
+max = 5.2
+
+[gripper]
+port = "/dev/ttyACM0"
+"""
+
+
+def test_good_file(tmp_path):
+    p = tmp_path / "rig.toml"
+    p.write_text(GOOD)
+    rig = load_rig(p)
+    assert rig.joint_names == ["b"] and rig.camera.source == 0 and rig.camera.fps == 30.0
+    j = rig.joint("b")
+    assert j.model == "ax-12a" and j.zero_tick == 512 and j.max == 5.2
+    assert rig.gripper.port == "/dev/ttyACM0"
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (("fps = 30", "fps = 30\nexposure = 3"), r"\[camera\]: unknown key\(s\) \['exposure'\]"),
+        (("id = 1", "id = 1\ncolour = 1"), r"unknown key\(s\) \['colour'\]"),
+        (('model = "ax-12a"', 'model = "mx-64"'), r"model = 'mx-64'; choose one of"),
+        (("min = -5.2", "min = 6.0"), r"min = 6.0 must be below max = 5.2"),
+        (("id = 1", "id = 300"), r"id = 300 is outside"),
+        (('servo = "dynamixel"', 'servo = "magic"'), r"servo = 'magic'"),
+        (("id = 1", 'id = "one"'), r"id = 'one' must be int"),
+        (("id = 1", "id = 1\noffset = 0.1"), r"describe a simulated servo"),
+        (('port = "/dev/ttyACM0"', 'baud = 9600'), r"\[gripper\]: unknown key"),
+    ],
+)
+def test_bad_files_are_refused(tmp_path, change, message):
+    p = tmp_path / "rig.toml"
+    p.write_text(GOOD.replace(*change))
+    with pytest.raises(RigFileError, match=message):
+        load_rig(p)
+
+
+def test_sim_joint_keys():
+    rig = parse_rig({"camera": {"source": "sim"}, "joint": [{"name": "b", "servo": "sim", "offset": 0.1, "tau": 0.2}]})
+    assert rig.joint("b").sim_value("offset") == 0.1 and rig.joint("b").sim_value("gain") == 1.0
+    with pytest.raises(RigFileError, match="tau = -1.0 must be > 0"):
+        parse_rig({"joint": [{"name": "b", "servo": "sim", "tau": -1}]})
+    with pytest.raises(RigFileError, match="backlash = -0.1 must be ≥ 0"):
+        parse_rig({"joint": [{"name": "b", "servo": "sim", "backlash": -0.1}]})
+
+
+def test_missing_and_broken_files(tmp_path):
+    with pytest.raises(RigFileError, match="does not exist; pass --rig sim"):
+        load_rig(tmp_path / "nope.toml")
+    (tmp_path / "bad.toml").write_text("[camera\n")
+    with pytest.raises(RigFileError, match="not valid TOML"):
+        load_rig(tmp_path / "bad.toml")
+    (tmp_path / "nojoint.toml").write_text("[camera]\nsource = 0\n")
+    with pytest.raises(RigFileError, match="at least one"):
+        load_rig(tmp_path / "nojoint.toml")
