@@ -74,8 +74,8 @@ def _bench_all(args: argparse.Namespace) -> dict:
 BENCH = {
     "sim": "rig.sim.bench:cli",
     "sensor": "i2j.bench:cli",
-    "filter": "controller.bench:cli_filter",
-    "loop": "controller.bench:cli_loop",
+    "filter": "controller.bench_filter:cli",
+    "loop": "controller.bench_loop:cli",
 }
 
 
