@@ -39,6 +39,8 @@ from typing import Callable
 
 import numpy as np
 
+from rig.errors import I2JError
+
 PAPER_SIZE = (1080, 720)  # (w, h) of the paper's camera, to which the occlusion side refers
 PAPER_OCCLUSION_PX = 200
 
@@ -55,7 +57,7 @@ PARAMS: dict[str, dict[str, float]] = {
 PERTURBATIONS: tuple[str, ...] = tuple(PARAMS)
 
 
-class PerturbationError(ValueError):
+class PerturbationError(I2JError, ValueError):
     """An unknown perturbation name, a bad parameter, or an image that is not BGR uint8 [H, W, 3]."""
 
     exit_code = 2
