@@ -1,0 +1,707 @@
+"""Sensorless servo calibration: identify each joint's servo through the camera alone.
+
+No encoder is trusted: the only measurement of a joint is the trained sensor (``i2j.JointSensor``)
+looking at the arm. Per joint, ``calibrate`` finds the model of ``controller.servo_response``::
+
+    q = offset + gain · slack_b(servo_{τ, v, d}(u(t − dead_time)))
+
+and the vision latency, in four steps:
+
+1. **Probe.** A coarse staircase over the joint's range; at each level the sensor's σ and the local
+   slope dq/du say where the sensor sees the joint. The tendon slack of the arm (as in the real
+   photographs) makes whole stretches of a range invisible; the excitation keeps to the longest
+   visible stretch (``--span`` narrows it further).
+2. **Designed excitation** inside that window: a slow staircase sweep up, down and up again (the
+   static map and its hysteresis, each level held until settled) and steps of two sizes around the
+   window's centre, half continuing the last motion and half reversing it (the time constant and
+   dead time from the former, backlash from the late start of the latter). Step times are
+   dithered inside a frame period, so thirty frames a second sample the response at many phases.
+3. **Fit.** Weighted nonlinear least squares of the whole record against the exact response of the
+   model (``scipy.optimize.least_squares``, soft-L1 loss so a few glitched frames do not pull it,
+   weights 1/σ of each frame; frames the sensor disowns (σ above ``sigma_max``) are left out),
+   started from a linear fit of the settled levels; several starts split the hysteresis between
+   dead band and backlash. Uncertainty: a moving-block bootstrap of the residuals (blocks keep the
+   sensor's correlated errors together), refitted ``n_boot`` times: the standard deviation of each
+   parameter is its stated σ.
+4. **Trust.** The calibration is trusted only if the window is wide enough, enough frames were
+   usable, the residuals are small and every parameter's σ is inside its tolerance
+   (:data:`TOLERANCE`). Otherwise it says why and writes nothing.
+
+Output: ``CALIB.toml`` (format in ``controller.calibration``), a summary
+``{"trusted", "joints": {joint: {"offset", "gain", "backlash", "deadband", "tau", "dead_time",
+"sigma": {...}, ...}}, "vision_latency", ...}`` and, with ``--report DIR``, plots and the raw record.
+
+Everything runs on the rig's clock: simulated time on the simulated rig (a 20 s excitation takes a
+few seconds of CPU), real time on a real one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from controller.calibration import (CalibrationError, Compensator, JOINT_KEYS, load_calibration, new_calibration,
+                                    save_calibration)
+from controller.servo_response import PARAMS, ServoResponse, simulate
+
+__all__ = ["ExcitationPlan", "ExcitationRecord", "JointFit", "TOLERANCE", "calibrate", "cli", "design_excitation",
+           "fit_joint", "load_calibration", "Compensator", "CalibrationRefused", "record_excitation", "choose_window"]
+
+#: Largest standard error (bootstrap σ) a trusted calibration may carry, per parameter (rad, s);
+#: ``tau`` also relative (the larger of the two applies).
+TOLERANCE = {"offset": 0.01, "gain": 0.03, "backlash": 0.02, "deadband": 0.02, "tau": 0.005, "dead_time": 0.01}
+TAU_REL_TOLERANCE = 0.07
+#: Largest RMS of the residuals (rad) of a trusted fit.
+MAX_RESIDUAL_RMS = 0.08
+#: Narrowest window (command rad) the static map may be fitted over.
+MIN_SPAN = 0.5
+#: Fewest usable frames per joint.
+MIN_FRAMES = 150
+
+
+class CalibrationRefused(CalibrationError):
+    """The calibration could not be trusted; ``reasons`` lists why. Exit status 1."""
+
+    exit_code = 1
+
+    def __init__(self, reasons: list[str], summary: dict | None = None) -> None:
+        super().__init__("calibration not trusted: " + "; ".join(reasons))
+        self.reasons = reasons
+        self.summary = summary
+
+
+# --------------------------------------------------------------------------------------------
+# Excitation design
+
+
+@dataclass
+class ExcitationPlan:
+    """What to command (rad, s). Levels and steps are relative to the chosen window."""
+
+    sweep_step: float = 0.1       # rad between staircase levels
+    sweep_dwell: float = 0.3      # s per level
+    step_small: float = 0.2       # rad, inside the servo's linear band
+    step_large: float = 0.8       # rad, speed-limited
+    steps_per_size: int = 8       # half of them reversals
+    step_dwell: float = 0.45      # s after each step
+    probe_step: float = 0.25      # rad between probe levels
+    probe_dwell: float = 0.2      # s per probe level
+    settle: float = 0.5           # s at the start before recording counts
+    dither: bool = True           # step times at random phases of the frame period
+    seed: int = 0
+
+
+def design_excitation(lo: float, hi: float, plan: ExcitationPlan, fps: float = 30.0) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The command schedule inside the window ``[lo, hi]`` (rad).
+
+    Returns ``(t, u, phase)``: ``[K]`` command times (s from the start), ``[K]`` commands (rad) and
+    a phase label per command (``"settle"``, ``"sweep"`` or ``"step"``).
+    """
+    if not hi > lo:
+        raise ValueError(f"excitation window [{lo}, {hi}] is empty")
+    rng = np.random.default_rng(plan.seed)
+    ts: list[float] = []
+    us: list[float] = []
+    ph: list[str] = []
+    t = 0.0
+
+    def add(u: float, dwell: float, phase: str) -> None:
+        nonlocal t
+        jitter = float(rng.uniform(0, 1.0 / fps)) if plan.dither else 0.0
+        ts.append(t + jitter)
+        us.append(float(np.clip(u, lo, hi)))
+        ph.append(phase)
+        t += dwell
+
+    add(lo, plan.settle, "settle")
+    n = max(2, int(round((hi - lo) / plan.sweep_step)))
+    levels = np.linspace(lo, hi, n + 1)
+    for u in levels[1:]:
+        add(u, plan.sweep_dwell, "sweep")
+    for u in levels[-2::-1]:
+        add(u, plan.sweep_dwell, "sweep")
+    c = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo)
+    for amp in (plan.step_small, plan.step_large):
+        a = min(amp, 0.95 * half)
+        # from lo upward to c - a, then 0, +a, 0, -a, 0, +a ...: half the steps continue the last
+        # motion, half reverse it
+        add(c - a, plan.step_dwell, "step")
+        seq = [0.0, a, 0.0, -a]
+        for i in range(plan.steps_per_size):
+            add(c + seq[i % 4], plan.step_dwell, "step")
+    return np.array(ts), np.array(us), ph
+
+
+# --------------------------------------------------------------------------------------------
+# Running the excitation on a rig
+
+
+@dataclass
+class ExcitationRecord:
+    """One joint's excitation as commanded and as the sensor saw it (rad, s).
+
+    ``t_cmd``/``u_cmd`` ``[K]``: when the command changed and to what; ``t``, ``y``, ``sigma``
+    ``[N]``: image time, sensor value and σ of each frame; ``delivery`` ``[N]`` s from image time
+    to the frame in hand, ``compute`` ``[N]`` s of sensor computation (wall clock); ``truth`` ``[N]``
+    the true joint where the rig knows it (simulation), else None.
+    """
+
+    joint: str
+    t_cmd: np.ndarray
+    u_cmd: np.ndarray
+    phase_cmd: list[str]
+    t: np.ndarray
+    y: np.ndarray
+    sigma: np.ndarray
+    delivery: np.ndarray
+    compute: np.ndarray
+    truth: np.ndarray | None = None
+    window: tuple[float, float] = (math.nan, math.nan)
+
+    def phase_of_samples(self) -> np.ndarray:
+        """The phase label of the command in force at each frame, ``[N]``."""
+        idx = np.searchsorted(self.t_cmd, self.t, side="right") - 1
+        labels = np.array(["before"] + list(self.phase_cmd), dtype=object)
+        return labels[idx + 1]
+
+    def save(self, path: str | Path) -> None:
+        np.savez_compressed(path, t_cmd=self.t_cmd, u_cmd=self.u_cmd, phase_cmd=np.array(self.phase_cmd),
+                            t=self.t, y=self.y, sigma=self.sigma, delivery=self.delivery, compute=self.compute,
+                            truth=self.truth if self.truth is not None else np.array([]),
+                            window=np.array(self.window), joint=np.array(self.joint))
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ExcitationRecord":
+        z = np.load(path, allow_pickle=False)
+        truth = z["truth"] if z["truth"].size else None
+        return cls(joint=str(z["joint"]), t_cmd=z["t_cmd"], u_cmd=z["u_cmd"], phase_cmd=[str(x) for x in z["phase_cmd"]],
+                   t=z["t"], y=z["y"], sigma=z["sigma"], delivery=z["delivery"], compute=z["compute"],
+                   truth=truth, window=tuple(float(x) for x in z["window"]))
+
+
+def _run_schedule(rig, sensor, joint: str, t_rel: np.ndarray, u: np.ndarray, hold: dict[str, float],
+                  tail: float) -> dict[str, list]:
+    """Command ``joint`` along the schedule (others held), reading every frame until ``tail`` s
+    after the last command. Returns lists of times, values, σ, delivery, compute, truth."""
+    clock, cam = rig.clock, rig.camera
+    for name, q in hold.items():
+        rig.servos[name].command(q)
+    servo = rig.servos[joint]
+    t0 = clock.now()
+    t_abs = t0 + np.asarray(t_rel, float)
+    t_end = t_abs[-1] + tail
+    out: dict[str, list] = {k: [] for k in ("t_cmd", "t", "y", "sigma", "delivery", "compute", "truth")}
+    k = 0
+    while True:
+        # issue every command due before the next frame (~one period ahead) at its own time
+        period = 1.0 / max(1.0, float(getattr(cam, "fps", 30.0) or 30.0))
+        while k < len(t_abs) and t_abs[k] <= clock.now() + period:
+            if t_abs[k] > clock.now():
+                clock.sleep_until(float(t_abs[k]))
+            out["t_cmd"].append(clock.now())
+            servo.command(float(u[k]))
+            k += 1
+        frame = cam.read()
+        delivered = clock.now()
+        c0 = time.perf_counter()
+        m = sensor.measure(frame)
+        compute = time.perf_counter() - c0
+        truth = rig.truth() if hasattr(rig, "truth") else None
+        out["t"].append(float(m.t))
+        out["y"].append(float(m.q[joint]))
+        out["sigma"].append(float(m.sigma[joint]))
+        out["delivery"].append(delivered - float(frame.t))
+        out["compute"].append(compute)
+        out["truth"].append(float(truth[joint]) if truth and joint in truth else math.nan)
+        if frame.t >= t_end and k >= len(t_abs):
+            break
+    return out
+
+
+def _sensor_joint_check(sensor, rig, joint: str) -> None:
+    if joint not in getattr(sensor, "joints", [joint]):
+        raise CalibrationError(f"the sensor model measures joints {list(sensor.joints)}, not {joint!r}; "
+                               "calibrate with a model trained on this rig's joints")
+    if joint not in rig.servos:
+        raise CalibrationError(f"the rig has no servo for joint {joint!r}; its joints are {sorted(rig.servos)}")
+
+
+def record_probe(rig, sensor, joint: str, lo: float, hi: float, plan: ExcitationPlan,
+                 hold: dict[str, float]) -> dict[str, np.ndarray]:
+    """A coarse staircase over ``[lo, hi]`` (rad): per level the command, the median sensor value
+    and the median σ over the level's settled second half. Returns arrays ``u``, ``y``, ``sigma``."""
+    n = max(2, int(math.ceil((hi - lo) / plan.probe_step)))
+    levels = np.linspace(lo, hi, n + 1)
+    t_rel = np.arange(len(levels)) * plan.probe_dwell
+    raw = _run_schedule(rig, sensor, joint, t_rel, levels, hold, tail=plan.probe_dwell)
+    t_cmd = np.array(raw["t_cmd"])
+    t, y, s = (np.array(raw[k]) for k in ("t", "y", "sigma"))
+    ys, ss = [], []
+    for i in range(len(levels)):
+        a = t_cmd[i] + 0.5 * plan.probe_dwell
+        b = t_cmd[i + 1] if i + 1 < len(t_cmd) else t_cmd[i] + plan.probe_dwell
+        sel = (t >= a) & (t < b + 1e-9)
+        ys.append(float(np.median(y[sel])) if sel.any() else math.nan)
+        ss.append(float(np.median(s[sel])) if sel.any() else math.nan)
+    return {"u": levels, "y": np.array(ys), "sigma": np.array(ss)}
+
+
+def choose_window(probe: dict[str, np.ndarray], sigma_max: float, min_slope: float = 0.4) -> tuple[float, float] | None:
+    """The longest command interval (rad) where the sensor sees the joint: σ below ``sigma_max``
+    and the probe's local slope dq/du at least ``min_slope`` × the median slope (slack makes it flat).
+    None when no two neighbouring levels qualify."""
+    u, y, s = probe["u"], probe["y"], probe["sigma"]
+    if len(u) < 2:
+        return None
+    slope = np.diff(y) / np.diff(u)
+    med = np.nanmedian(np.abs(slope)) if np.isfinite(slope).any() else math.nan
+    sign = np.sign(np.nanmedian(slope)) if np.isfinite(slope).any() else 1.0
+    ok_seg = (np.isfinite(slope) & (sign * slope >= min_slope * med) & (s[:-1] <= sigma_max) & (s[1:] <= sigma_max))
+    best, cur, best_span = None, None, 0.0
+    for i, ok in enumerate(ok_seg):
+        if ok:
+            cur = (cur[0], i + 1) if cur else (i, i + 1)
+            span = u[cur[1]] - u[cur[0]]
+            if span > best_span:
+                best, best_span = cur, span
+        else:
+            cur = None
+    if best is None:
+        return None
+    return float(u[best[0]]), float(u[best[1]])
+
+
+def record_excitation(rig, sensor, joint: str, window: tuple[float, float], plan: ExcitationPlan,
+                      hold: dict[str, float]) -> ExcitationRecord:
+    """Run the designed excitation of ``joint`` inside ``window`` (rad) and record what the sensor saw."""
+    fps = float(getattr(rig.camera, "fps", 30.0) or 30.0)
+    t_rel, u, phase = design_excitation(window[0], window[1], plan, fps=fps)
+    raw = _run_schedule(rig, sensor, joint, t_rel, u, hold, tail=plan.step_dwell)
+    truth = np.array(raw["truth"])
+    return ExcitationRecord(joint=joint, t_cmd=np.array(raw["t_cmd"]), u_cmd=u, phase_cmd=phase,
+                            t=np.array(raw["t"]), y=np.array(raw["y"]), sigma=np.array(raw["sigma"]),
+                            delivery=np.array(raw["delivery"]), compute=np.array(raw["compute"]),
+                            truth=truth if np.isfinite(truth).any() else None, window=tuple(window))
+
+
+# --------------------------------------------------------------------------------------------
+# Fitting
+
+
+@dataclass
+class JointFit:
+    """The fitted response of one joint with its bootstrap σ (rad, s) and diagnostics."""
+
+    joint: str
+    params: ServoResponse
+    sigma: dict[str, float]
+    residual_rms: float           # rad, over the frames used
+    chi2_dof: float               # of the σ-weighted residuals
+    frames: int                   # used
+    frames_total: int
+    span: tuple[float, float]     # command window, rad
+    static: dict[str, float]      # the settled-level linear fit (start of the nonlinear one)
+    reasons: list[str] = field(default_factory=list)
+    residuals: np.ndarray | None = None
+    used: np.ndarray | None = None
+    boot: np.ndarray | None = None
+
+    @property
+    def trusted(self) -> bool:
+        return not self.reasons
+
+    def values(self) -> dict[str, float]:
+        return {k: getattr(self.params, k) for k in JOINT_KEYS}
+
+
+def fit_static(rec: ExcitationRecord, settle: float = 0.15, sigma_max: float = math.inf) -> dict[str, float]:
+    """Linear fit of the settled sweep levels: ``y = gain · u + c_dir`` with one intercept per
+    approach direction. Returns offset (the mean intercept, rad), gain, hysteresis (command rad:
+    ``2·deadband + backlash``), their residual RMS (rad) and the level count."""
+    t_cmd, u_cmd = rec.t_cmd, rec.u_cmd
+    rows, ys = [], []
+    for i in range(1, len(t_cmd)):
+        if rec.phase_cmd[i] != "sweep":
+            continue
+        d = np.sign(u_cmd[i] - u_cmd[i - 1])
+        if d == 0:
+            continue
+        a = t_cmd[i] + settle
+        b = t_cmd[i + 1] if i + 1 < len(t_cmd) else t_cmd[i] + 10 * settle
+        sel = (rec.t >= a) & (rec.t < b) & (rec.sigma <= sigma_max)
+        if sel.sum() == 0:
+            continue
+        rows.append([u_cmd[i], d > 0, d < 0])
+        ys.append(float(np.median(rec.y[sel])))
+    if len(rows) < 4:
+        return {"offset": math.nan, "gain": math.nan, "hysteresis": math.nan, "rms": math.nan, "levels": len(rows)}
+    A = np.array(rows, float)
+    y = np.array(ys)
+    if A[:, 1].sum() < 2 or A[:, 2].sum() < 2:
+        return {"offset": math.nan, "gain": math.nan, "hysteresis": math.nan, "rms": math.nan, "levels": len(rows)}
+    coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+    g, c_up, c_dn = coef
+    res = y - A @ coef
+    return {"offset": float(0.5 * (c_up + c_dn)), "gain": float(g),
+            "hysteresis": float((c_dn - c_up) / g) if g else math.nan,
+            "rms": float(np.sqrt(np.mean(res ** 2))), "levels": len(rows)}
+
+
+_LO = np.array([-np.inf, 1e-3, 0.0, 0.0, 0.004, 0.0, 0.2])
+_HI = np.array([np.inf, np.inf, 1.0, 0.5, 1.0, 0.3, 50.0])
+
+
+def _residual_fn(rec: ExcitationRecord, used: np.ndarray, sig: np.ndarray, y: np.ndarray, p0: float, x0: float):
+    t_eval = rec.t[used]
+
+    def f(v):
+        q = simulate(ServoResponse.from_vector(v), rec.t_cmd, rec.u_cmd, t_eval, p0=p0, x0=x0)
+        return (q - y) / sig
+    return f
+
+
+def fit_joint(rec: ExcitationRecord, *, sigma_max: float = 0.15, sigma_floor: float = 0.01, n_boot: int = 30,
+              block: int = 15, max_speed: float | None = None, seed: int = 0) -> JointFit:
+    """Fit the response model to one joint's excitation record (see the module docstring).
+
+    ``sigma_max`` (rad): frames whose σ is larger are left out. ``sigma_floor`` (rad) is added in
+    quadrature to each frame's σ (a sensor's σ of 0 must not get infinite weight). ``n_boot``
+    bootstrap refits give the σ of each parameter; ``block`` frames per bootstrap block.
+    ``max_speed`` (command rad/s), when given, is held fixed instead of fitted.
+    """
+    from scipy.optimize import least_squares
+
+    N = len(rec.t)
+    used = np.isfinite(rec.y) & np.isfinite(rec.sigma) & (rec.sigma <= sigma_max) & (rec.t >= rec.t_cmd[0])
+    sig = np.sqrt(np.maximum(rec.sigma[used], 0) ** 2 + sigma_floor ** 2)
+    y = rec.y[used]
+    span = (float(np.min(rec.u_cmd)), float(np.max(rec.u_cmd)))
+    st = fit_static(rec, sigma_max=sigma_max)
+    reasons: list[str] = []
+    n_used = int(used.sum())
+    if n_used < MIN_FRAMES:
+        reasons.append(f"only {n_used} of {N} frames were usable (σ ≤ {sigma_max} rad); need {MIN_FRAMES}")
+    if span[1] - span[0] < MIN_SPAN:
+        reasons.append(f"the excitation spans {span[1] - span[0]:.3f} rad of command; need at least {MIN_SPAN} rad "
+                       "(too little excitation)")
+    if not math.isfinite(st["gain"]) or n_used < 10:
+        reasons.append("too few settled sweep levels in each direction to fit the static map")
+        p = ServoResponse(offset=math.nan if False else 0.0)
+        return JointFit(rec.joint, p, {k: math.inf for k in JOINT_KEYS}, math.nan, math.nan, n_used, N, span, st,
+                        reasons, used=used)
+    p0 = float(rec.u_cmd[0])
+    hyst = max(0.0, st["hysteresis"])
+    fixed_v = max_speed
+    free = np.ones(len(PARAMS), bool)
+    if fixed_v is not None:
+        free[PARAMS.index("max_speed")] = False
+    f_full = _residual_fn(rec, used, sig, y, p0, p0)
+
+    def solve(v0, fun):
+        v0 = np.clip(v0, _LO + 1e-9, _HI - 1e-9)
+
+        def g(vf):
+            v = v0.copy()
+            v[free] = vf
+            return fun(v)
+        r = least_squares(g, v0[free], bounds=(_LO[free], _HI[free]), loss="soft_l1", f_scale=2.5,
+                          x_scale=np.array([0.05, 0.05, 0.02, 0.02, 0.02, 0.01, 1.0])[free], diff_step=1e-3,
+                          max_nfev=400)
+        v = v0.copy()
+        v[free] = r.x
+        return v, r
+
+    best = None
+    vmax0 = fixed_v if fixed_v is not None else 6.2
+    for split in (0.1, 0.5, 0.9):  # share of the hysteresis that is backlash
+        v0 = np.array([st["offset"], st["gain"], split * hyst, (1 - split) * hyst / 2, 0.05, 0.01, vmax0])
+        v, r = solve(v0, f_full)
+        if best is None or r.cost < best[1].cost:
+            best = (v, r)
+    v_hat, r_hat = best
+    res = f_full(v_hat)  # σ-weighted
+    q_hat = y + res * sig
+    resid = y - q_hat
+    rms = float(np.sqrt(np.mean(resid ** 2)))
+    chi2 = float(np.sum(res ** 2) / max(1, n_used - int(free.sum())))
+
+    # moving-block bootstrap of the weighted residuals around the fit
+    rng = np.random.default_rng(seed)
+    boot = []
+    nb = int(math.ceil(n_used / block))
+    for _ in range(n_boot):
+        starts = rng.integers(0, max(1, n_used - block + 1), nb)
+        rb = np.concatenate([res[s:s + block] for s in starts])[:n_used]
+        y_b = q_hat + rb * sig
+        f_b = _residual_fn(rec, used, sig, y_b, p0, p0)
+        vb, _ = solve(v_hat, f_b)
+        boot.append(vb)
+    boot = np.array(boot) if boot else np.full((1, len(PARAMS)), np.nan)
+    sd = np.std(boot, axis=0, ddof=1) if len(boot) > 1 else np.full(len(PARAMS), np.inf)
+    params = ServoResponse.from_vector(v_hat)
+    sigma = {k: float(sd[i]) for i, k in enumerate(PARAMS)}
+    if not r_hat.success:
+        reasons.append(f"the fit did not converge ({r_hat.message})")
+    if rms > MAX_RESIDUAL_RMS:
+        reasons.append(f"residual RMS {rms:.3f} rad exceeds {MAX_RESIDUAL_RMS} rad: the sensor is too poor "
+                       "or the model does not describe this joint")
+    for k, tol in TOLERANCE.items():
+        if k == "tau":
+            tol = max(tol, TAU_REL_TOLERANCE * params.tau)
+        if not sigma[k] <= tol:
+            reasons.append(f"{k} uncertain: σ = {sigma[k]:.4g} exceeds {tol:.4g}")
+    return JointFit(rec.joint, params, sigma, rms, chi2, n_used, N, span, st, reasons, residuals=resid,
+                    used=used, boot=boot)
+
+
+# --------------------------------------------------------------------------------------------
+# The whole procedure
+
+
+def _joint_range(jcfg, margin: float = 0.1) -> tuple[float, float]:
+    return float(jcfg.min) + margin, float(jcfg.max) - margin
+
+
+def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: ExcitationPlan | None = None,
+              span: tuple[float, float] | None = None, sigma_max: float = 0.15, n_boot: int = 30,
+              seed: int = 0, rig=None, progress: Callable[[str], None] | None = None) -> dict:
+    """Calibrate the joints of a rig through its camera and ``sensor``.
+
+    Args:
+        rig_cfg: ``rig.rigfile.RigConfig``.
+        sensor: anything with ``.joints`` and ``.measure(frame) -> Measurement`` (``i2j.JointSensor``).
+        joints: which joints (default: every joint the sensor and the rig share).
+        span: optional command window (rad) to keep the excitation in; the probe narrows it to
+            where the sensor sees the joint.
+        rig: an opened rig (default: ``rig.assembly.open_rig(rig_cfg, seed=seed)``, closed after).
+
+    Returns ``{"trusted", "reasons", "joints": {name: JointFit}, "records": {name: ExcitationRecord},
+    "probes": {...}, "vision_latency", "compute_p50", "calibration": dict | None}``.
+    """
+    plan = plan or ExcitationPlan(seed=seed)
+    say = progress or (lambda s: None)
+    own = rig is None
+    if own:
+        from rig.assembly import open_rig
+
+        rig = open_rig(rig_cfg, realtime=False, seed=seed)
+    try:
+        names = joints or [j.name for j in rig_cfg.joints if j.name in getattr(sensor, "joints", [j.name])]
+        if not names:
+            raise CalibrationError(f"the sensor's joints {list(getattr(sensor, 'joints', []))} and the rig's "
+                                   f"{rig_cfg.joint_names} have none in common")
+        hold = {j.name: 0.5 * sum(_joint_range(j)) for j in rig_cfg.joints}
+        fits, records, probes, reasons = {}, {}, {}, []
+        for name in names:
+            _sensor_joint_check(sensor, rig, name)
+            jcfg = rig_cfg.joint(name)
+            lo, hi = _joint_range(jcfg)
+            if span is not None:
+                lo, hi = max(lo, span[0]), min(hi, span[1])
+            others = {k: v for k, v in hold.items() if k != name}
+            say(f"joint {name}: probing [{lo:.2f}, {hi:.2f}] rad")
+            if hi - lo >= 2 * plan.probe_step:
+                probe = record_probe(rig, sensor, name, lo, hi, plan, others)
+                probes[name] = probe
+                win = choose_window(probe, sigma_max)
+            else:
+                win = (lo, hi)
+            if win is None or win[1] - win[0] < MIN_SPAN:
+                w = 0.0 if win is None else win[1] - win[0]
+                reasons.append(f"joint {name}: the sensor sees it over {w:.2f} rad of command only "
+                               f"(σ ≤ {sigma_max} rad); need {MIN_SPAN} rad")
+                win = win or (lo, hi)
+            say(f"joint {name}: exciting [{win[0]:.2f}, {win[1]:.2f}] rad")
+            rec = record_excitation(rig, sensor, name, win, plan, others)
+            records[name] = rec
+            say(f"joint {name}: fitting {len(rec.t)} frames")
+            fit = fit_joint(rec, sigma_max=sigma_max, n_boot=n_boot, seed=seed)
+            fits[name] = fit
+            reasons += [f"joint {name}: {r}" for r in fit.reasons]
+            rig.servos[name].command(hold[name])
+        delivery = np.concatenate([r.delivery for r in records.values()]) if records else np.zeros(1)
+        compute = np.concatenate([r.compute for r in records.values()]) if records else np.zeros(1)
+        latency = float(np.median(delivery) + np.median(compute))
+    finally:
+        if own:
+            rig.close()
+    out = {"trusted": not reasons, "reasons": reasons, "joints": fits, "records": records, "probes": probes,
+           "vision_latency": latency, "delivery_p50": float(np.median(delivery)),
+           "compute_p50": float(np.median(compute)), "calibration": None}
+    if not reasons:
+        tables = {}
+        for name, fit in fits.items():
+            v = fit.values()
+            v["max_speed"] = fit.params.max_speed * abs(fit.params.gain)  # joint side, as controller.plant has it
+            tables[name] = {**v, "sigma": {k: fit.sigma[k] for k in JOINT_KEYS},
+                            "fit": {"residual_rms": fit.residual_rms, "chi2_dof": fit.chi2_dof, "frames": fit.frames,
+                                    "span": list(fit.span)}}
+        out["calibration"] = new_calibration(tables, rig=rig_cfg.path, model=str(getattr(sensor, "name", "")),
+                                             vision_latency=latency)
+    return out
+
+
+def summary(result: dict, rig_cfg=None) -> dict:
+    """The JSON summary of DESIGN.md: ``{"trusted", "joints": {joint: {offset, gain, backlash,
+    deadband, tau, dead_time, "sigma": {...}, ...}}}`` (rad, s). An untrusted joint carries its
+    values as null (no numbers to act on) and the reasons; the fitted values stay in the report."""
+    joints = {}
+    for name, fit in result["joints"].items():
+        ok = result["trusted"]
+        d = {k: (float(getattr(fit.params, k)) if ok else None) for k in JOINT_KEYS}
+        d["sigma"] = {k: fit.sigma[k] for k in JOINT_KEYS}
+        d["residual_rms"] = fit.residual_rms
+        d["frames"] = fit.frames
+        d["span"] = list(fit.span)
+        if not ok:
+            d["reasons"] = fit.reasons
+        if rig_cfg is not None:
+            jc = rig_cfg.joint(name)
+            if jc.servo == "sim":
+                inj = {k: jc.sim_value(k) for k in JOINT_KEYS}
+                d["injected"] = inj
+                if ok:
+                    d["error"] = {k: float(getattr(fit.params, k)) - inj[k] for k in JOINT_KEYS}
+        joints[name] = d
+    return {"trusted": result["trusted"], "reasons": result["reasons"], "joints": joints,
+            "vision_latency": result["vision_latency"], "compute_p50": result["compute_p50"]}
+
+
+# --------------------------------------------------------------------------------------------
+# Report
+
+
+def write_report(result: dict, out: str | Path, summary_dict: dict | None = None) -> list[Path]:
+    """Plots (PNG, matplotlib Agg), the raw records (.npz) and ``summary.json`` into ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, rec in result["records"].items():
+        fit: JointFit = result["joints"][name]
+        rec.save(out / f"record_{name}.npz")
+        written.append(out / f"record_{name}.npz")
+        fig, ax = plt.subplots(2, 2, figsize=(12, 8))
+        # time series
+        a = ax[0, 0]
+        a.plot(rec.t - rec.t[0], rec.y, ".", ms=2, label="sensor")
+        tt = np.linspace(rec.t[0], rec.t[-1], 4000)
+        if math.isfinite(fit.params.offset):
+            a.plot(tt - rec.t[0], simulate(fit.params, rec.t_cmd, rec.u_cmd, tt, p0=rec.u_cmd[0], x0=rec.u_cmd[0]),
+                   "-", lw=0.8, label="fitted model")
+        if rec.truth is not None:
+            a.plot(rec.t - rec.t[0], rec.truth, "-", lw=0.6, alpha=0.7, label="truth (sim)")
+        a.step(rec.t_cmd - rec.t[0], rec.u_cmd, where="post", lw=0.6, color="grey", label="command")
+        a.set_xlabel("t (s)")
+        a.set_ylabel(f"{name} (rad)")
+        a.legend(fontsize=7)
+        a.set_title(f"joint {name}: excitation and fit")
+        # static map
+        a = ax[0, 1]
+        u_at = rec.u_cmd[np.clip(np.searchsorted(rec.t_cmd, rec.t, side="right") - 1, 0, None)]
+        ph = rec.phase_of_samples()
+        sel = ph == "sweep"
+        a.scatter(u_at[sel], rec.y[sel], s=3, c=np.gradient(u_at)[sel] if sel.any() else None, cmap="coolwarm")
+        uu = np.linspace(*fit.span, 50)
+        p = fit.params
+        for d, c in ((1, "tab:red"), (-1, "tab:blue")):
+            a.plot(uu, p.offset + p.gain * (uu - d * (p.deadband + p.backlash / 2)), c=c, lw=1,
+                   label="up" if d > 0 else "down")
+        a.set_xlabel("command u (rad)")
+        a.set_ylabel("sensor (rad)")
+        a.legend(fontsize=7)
+        a.set_title(f"static map: offset {p.offset:.3f}, gain {p.gain:.3f}, b {p.backlash:.3f}, d {p.deadband:.3f}")
+        # residuals
+        a = ax[1, 0]
+        if fit.residuals is not None:
+            a.plot(rec.t[fit.used] - rec.t[0], fit.residuals, ".", ms=2)
+            a.set_title(f"residuals: RMS {fit.residual_rms:.4f} rad, {fit.frames}/{fit.frames_total} frames")
+        a.set_xlabel("t (s)")
+        a.set_ylabel("rad")
+        # bootstrap
+        a = ax[1, 1]
+        if fit.boot is not None and len(fit.boot) > 1:
+            for i, k in enumerate(("tau", "dead_time", "backlash", "deadband")):
+                j = PARAMS.index(k)
+                a.hist(fit.boot[:, j], bins=12, alpha=0.5, label=f"{k} σ={fit.sigma[k]:.3g}")
+            a.legend(fontsize=7)
+            a.set_title("bootstrap distributions")
+        fig.tight_layout()
+        f = out / f"calibration_{name}.png"
+        fig.savefig(f, dpi=90)
+        plt.close(fig)
+        written.append(f)
+    for name, pr in result.get("probes", {}).items():
+        fig, ax = plt.subplots(figsize=(6, 4))
+        ax.plot(pr["u"], pr["y"], "o-", label="median sensor")
+        ax2 = ax.twinx()
+        ax2.plot(pr["u"], pr["sigma"], "s--", c="tab:orange", label="median σ")
+        rec = result["records"].get(name)
+        if rec is not None:
+            ax.axvspan(*rec.window, alpha=0.15, label="window")
+        ax.set_xlabel("command (rad)")
+        ax.set_ylabel("sensor (rad)")
+        ax2.set_ylabel("σ (rad)")
+        ax.set_title(f"joint {name}: probe")
+        fig.tight_layout()
+        f = out / f"probe_{name}.png"
+        fig.savefig(f, dpi=90)
+        plt.close(fig)
+        written.append(f)
+    if summary_dict is not None:
+        (out / "summary.json").write_text(json.dumps(summary_dict, indent=1, default=float))
+        written.append(out / "summary.json")
+    return written
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+
+
+def cli(args) -> dict:
+    """``i2j calibrate --rig sim|RIG.toml --model MODEL --out CALIB.toml [--report DIR] [--json]``."""
+    from i2j.sensor import JointSensor
+    from rig.rigfile import load_rig
+
+    cfg = load_rig(args.rig)
+    sensor = JointSensor.load(args.model)
+    if not hasattr(sensor, "name"):
+        try:
+            sensor.name = str(args.model)
+        except AttributeError:
+            pass
+    plan = ExcitationPlan(seed=int(getattr(args, "seed", 0) or 0))
+    span = None
+    if getattr(args, "span", None):
+        lo, hi = (float(x) for x in str(args.span).split(":"))
+        span = (lo, hi)
+    joints = [j.strip() for j in args.joints.split(",")] if getattr(args, "joints", None) else None
+    quiet = getattr(args, "json", False)
+    t0 = time.perf_counter()
+    res = calibrate(cfg, sensor, joints=joints, plan=plan, span=span, seed=plan.seed,
+                    sigma_max=float(getattr(args, "sigma_max", 0.15) or 0.15),
+                    n_boot=int(getattr(args, "n_boot", 30) or 30),
+                    progress=None if quiet else (lambda s: print(s, flush=True)))
+    summ = summary(res, cfg)
+    summ["wall_s"] = time.perf_counter() - t0
+    if getattr(args, "report", None):
+        write_report(res, args.report, summ)
+        summ["report"] = str(args.report)
+    if res["trusted"]:
+        save_calibration(res["calibration"], args.out)
+        summ["calibration"] = str(args.out)
+    else:
+        summ["exit_code"] = 1
+        summ["calibration"] = None
+    return summ

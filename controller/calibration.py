@@ -1,0 +1,259 @@
+"""The calibration file (``CALIB.toml``) and what the filter and the controller take from it.
+
+``i2j calibrate`` writes it (``controller.calibrate``); the loop loads it with
+:func:`load_calibration`, compensates its commands with :class:`Compensator` (feed-forward of
+offset, gain, dead band and backlash) and takes its process model from :func:`process_model`.
+
+Format (TOML; rad, s)::
+
+    [calibration]
+    format = 1                  # this file's version
+    trusted = true              # only trusted calibrations are written
+    created = "2026-12-13T06:00:00Z"
+    rig = "sim"                 # the rig file it was measured on
+    model = "sim"               # the sensor model that measured it
+    vision_latency = 0.004      # s, image time → measurement available (camera + network)
+
+    [joint.b]
+    offset = 0.1012             # rad: joint value at command 0
+    gain = 1.049                # joint rad per commanded rad
+    backlash = 0.118            # rad: total width of the slack, in command rad
+    deadband = 0.0195           # rad: compliance margin, in command rad
+    tau = 0.079                 # s: first-order time constant
+    dead_time = 0.021           # s: transport delay command → motion
+    max_speed = 6.1             # rad/s (command rad)
+    [joint.b.sigma]             # one standard error per value above (bootstrap)
+    offset = 0.003
+    ...
+    [joint.b.fit]               # how good the fit was
+    residual_rms = 0.021        # rad
+    frames = 1410
+    span = [-1.2, 1.4]          # command range swept, rad
+
+The model behind the numbers is ``controller.servo_response``: joint
+``q = offset + gain · slack(servo(u(t − dead_time)))``. A move up settles at
+``offset + gain (u − deadband − backlash/2)``; compensation adds ``deadband + backlash/2`` in the
+direction of motion and inverts the static map.
+
+This module imports only the standard library, numpy and (for :func:`process_model`) python-control,
+so the loop can load a calibration cheaply.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+FORMAT = 1
+#: The values each joint table must carry (rad, s).
+JOINT_KEYS = ("offset", "gain", "backlash", "deadband", "tau", "dead_time")
+OPTIONAL_KEYS = ("max_speed",)
+
+
+class CalibrationError(ValueError):
+    """A calibration file is missing, malformed or untrusted (exit status 2), or a calibration
+    run could not be trusted (raised by ``controller.calibrate`` with exit status 1)."""
+
+    exit_code = 2
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise ValueError(f"TOML has no {v}; refusing to write a non-finite calibration value")
+        return repr(float(f"{v:.6g}"))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _quote_key(k: str) -> str:
+    return k if k.replace("_", "").replace("-", "").isalnum() else _toml_value(k)
+
+
+def dumps(calib: dict) -> str:
+    """The TOML text of a calibration dict (as :func:`load_calibration` returns it)."""
+    head = calib["calibration"]
+    lines = ["# i2j calibration (rad, s); written by `i2j calibrate`; format in controller/calibration.py", "",
+             "[calibration]"]
+    lines += [f"{k} = {_toml_value(v)}" for k, v in head.items()]
+    for name, j in calib["joint"].items():
+        lines += ["", f"[joint.{_quote_key(name)}]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in j.items() if not isinstance(v, dict)]
+        for sub, table in j.items():
+            if isinstance(table, dict):
+                lines += [f"[joint.{_quote_key(name)}.{sub}]"]
+                lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def save_calibration(calib: dict, path: str | os.PathLike) -> Path:
+    """Write ``calib`` to ``path`` atomically (a crash leaves the old file or the new one)."""
+    validate(calib, str(path))
+    if not calib["calibration"].get("trusted", False):
+        raise CalibrationError(f"refusing to write an untrusted calibration to {path}")
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(dumps(calib))
+    os.replace(tmp, p)
+    return p
+
+
+def new_calibration(joints: dict[str, dict], *, rig: str, model: str, vision_latency: float) -> dict:
+    """A calibration dict from per-joint tables (each with ``JOINT_KEYS``, optional ``sigma``/``fit``)."""
+    return {
+        "calibration": {
+            "format": FORMAT,
+            "trusted": True,
+            "created": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+            "rig": str(rig),
+            "model": str(model),
+            "vision_latency": float(vision_latency),
+        },
+        "joint": joints,
+    }
+
+
+def validate(calib: dict, where: str = "<calibration>") -> dict:
+    """Check a calibration dict; raise :class:`CalibrationError` naming the first problem."""
+    head = calib.get("calibration")
+    if not isinstance(head, dict):
+        raise CalibrationError(f"{where}: no [calibration] table; is this a file written by `i2j calibrate`?")
+    if head.get("format") != FORMAT:
+        raise CalibrationError(f"{where}: format = {head.get('format')!r}; this version of i2j reads format {FORMAT}. "
+                               "Run `i2j calibrate` again to write a current file")
+    if head.get("trusted") is not True:
+        raise CalibrationError(f"{where}: the calibration is not marked trusted; run `i2j calibrate` again")
+    joints = calib.get("joint")
+    if not isinstance(joints, dict) or not joints:
+        raise CalibrationError(f"{where}: needs at least one [joint.NAME] table")
+    for name, j in joints.items():
+        for k in JOINT_KEYS:
+            v = j.get(k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise CalibrationError(f"{where} [joint.{name}]: {k} = {v!r} must be a finite number")
+        if j["gain"] == 0:
+            raise CalibrationError(f"{where} [joint.{name}]: gain must not be 0")
+        if j["tau"] <= 0:
+            raise CalibrationError(f"{where} [joint.{name}]: tau = {j['tau']} must be > 0 s")
+        for k in ("backlash", "deadband", "dead_time"):
+            if j[k] < 0:
+                raise CalibrationError(f"{where} [joint.{name}]: {k} = {j[k]} must be ≥ 0")
+    return calib
+
+
+def load_calibration(path: str | os.PathLike) -> dict:
+    """Read and check a ``CALIB.toml``.
+
+    Returns ``{"calibration": {...}, "joint": {name: {"offset", "gain", "backlash", "deadband",
+    "tau", "dead_time", ["max_speed"], "sigma": {...}, "fit": {...}}}}`` (rad, s).
+    """
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise CalibrationError(f"calibration file {p} does not exist; write one with "
+                               "`i2j calibrate --rig RIG --model MODEL --out CALIB.toml`") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise CalibrationError(f"calibration file {p} is not valid TOML: {e}") from None
+    return validate(data, str(p))
+
+
+class Compensator:
+    """Feed-forward compensation of the static map, dead band and backlash.
+
+    ``command(name, v)`` turns a wanted joint value ``v`` (rad) into the servo command (rad) that
+    settles the joint there: the inverse of the static map, plus ``deadband + backlash/2`` in the
+    direction the command is moving (the side the slack must be taken up on). The direction is
+    that of the last change larger than ``hysteresis`` rad, so a command that holds still keeps
+    its side and noise does not chatter across the slack.
+
+    Joints missing from the calibration pass through unchanged.
+    """
+
+    def __init__(self, calib: dict, *, hysteresis: float = 1e-3, slack: bool = True) -> None:
+        self.joints = {n: dict(j) for n, j in calib["joint"].items()}
+        self.hysteresis = float(hysteresis)
+        self.slack = bool(slack)
+        self._last: dict[str, float] = {}
+        self._dir: dict[str, float] = {}
+
+    def reset(self) -> None:
+        self._last.clear()
+        self._dir.clear()
+
+    def direction(self, name: str, v: float) -> float:
+        """+1 or −1: the side the joint is approached from; 0 before the first move."""
+        last = self._last.get(name)
+        if last is None:
+            self._last[name] = v
+            return self._dir.get(name, 0.0)
+        if abs(v - last) > self.hysteresis:
+            self._dir[name] = 1.0 if v > last else -1.0
+            self._last[name] = v
+        return self._dir.get(name, 0.0)
+
+    def command(self, name: str, v: float, direction: float | None = None) -> float:
+        """Servo command (rad) for the wanted joint value ``v`` (rad)."""
+        j = self.joints.get(name)
+        if j is None:
+            return float(v)
+        d = self.direction(name, float(v)) if direction is None else float(math.copysign(1.0, direction) if direction else 0.0)
+        u = (float(v) - j["offset"]) / j["gain"]
+        if self.slack:
+            u += d * (j["deadband"] + j["backlash"] / 2)
+        return u
+
+    def commands(self, v: dict[str, float]) -> dict[str, float]:
+        return {n: self.command(n, q) for n, q in v.items()}
+
+    def joint_of_command(self, name: str, u: float) -> float:
+        """Where the static map puts the joint for command ``u`` (rad), the slack centred: what
+        a process model should take as the commanded joint value."""
+        j = self.joints.get(name)
+        return float(u) if j is None else j["offset"] + j["gain"] * float(u)
+
+
+def compensate(calib: dict, name: str, v: float, direction: float) -> float:
+    """Stateless form of :meth:`Compensator.command`: servo command (rad) that settles joint
+    ``name`` at ``v`` (rad) when approached from ``direction`` (+1 from below, −1 from above)."""
+    return Compensator(calib).command(name, v, direction=direction)
+
+
+def process_model(calib: dict, name: str, *, pade_order: int = 1):
+    """The fitted command → joint response of one joint as a python-control transfer function:
+    ``gain · e^(−s·dead_time) / (tau·s + 1)``, the delay as a Padé approximant of ``pade_order``
+    (none when dead_time is 0). Linear: dead band and backlash are left to :class:`Compensator`."""
+    import control
+
+    j = calib["joint"][name]
+    s = control.tf("s")
+    g = j["gain"] / (j["tau"] * s + 1)
+    if j["dead_time"] > 0 and pade_order > 0:
+        num, den = control.pade(j["dead_time"], pade_order)
+        g = g * control.tf(num, den)
+    return g
+
+
+def filter_settings(calib: dict) -> dict[str, dict[str, float]]:
+    """Per joint the process-model figures a joint filter takes: ``tau``, ``dead_time`` (s), and
+    ``latency`` (s, the vision latency the filter must bring readings forward by)."""
+    lat = float(calib["calibration"].get("vision_latency", 0.0))
+    return {n: {"tau": j["tau"], "dead_time": j["dead_time"], "latency": lat} for n, j in calib["joint"].items()}
