@@ -1,0 +1,445 @@
+"""The servo loop: camera → sensor → filter → law → servo, once per camera frame.
+
+Each frame::
+
+    frame = camera.read()                      # paces the loop (30 Hz); CameraError → stop
+    m = sensor.measure(frame)                  # q̂, σ per joint at the *image* time
+    filter.update(m); filter.predict(now)      # late readings applied at their time; estimate now
+    u = law.step(now, target, q_est, now)      # feed-forward + PI on model mismatch
+    u = limits(u)                              # joint range and command rate, whatever the law says
+    servo.command(u); filter.command(now, u)   # ServoError → torque off, stop
+
+and a **watchdog** that stops the servos when
+
+- the estimate goes stale: no reading accepted for ``stale_after`` s (the filter's
+  ``staleness``) — the servos hold where they are (a position servo holds its goal; the goal is
+  set to the encoder's reading where there is one, so a move in progress stops);
+- the camera raises ``CameraError`` — the same hold;
+- a servo raises ``ServoError`` — torque off on every servo (a silent servo cannot be trusted
+  to hold, and the others must not pull against it);
+
+each with an event in the recording and ``stopped`` in the summary. A target outside the limits
+is refused before anything moves (``controller.limits.TargetError``, exit 2).
+
+**Convergence**: every joint's estimate within ``tolerance`` (0.05 rad) of its target for
+``hold_frames`` consecutive frames. The summary's figures (``final``, ``error``, ``settle_s``,
+``overshoot``) come from the simulator's truth where there is one (``source: "truth"``) and from
+the estimate otherwise.
+
+**Simulated time**: with a simulated clock the loop charges the compute time it measured
+(sensor, filter, control) to the clock before commanding, so the simulated servo sees the same
+sensing-to-command latency a real rig would.
+
+**Timing**: per section (camera wait, sensor, filter, control, servo I/O, telemetry), p50 / p99
+in ms; *compute* is sensor + filter + control + telemetry.
+"""
+
+from __future__ import annotations
+
+import inspect
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+
+from controller.law import ControlLaw
+from controller.limits import JointLimits, as_limits, check_targets
+
+log = logging.getLogger(__name__)
+
+SECTIONS = ("camera", "sensor", "filter", "control", "servo", "telemetry")
+COMPUTE = ("sensor", "filter", "control", "telemetry")
+
+
+class _MonotonicClock:
+    """Wall clock for real rigs: ``time.monotonic``."""
+
+    realtime = True
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    def sleep(self, dt: float) -> None:
+        if dt > 0:
+            time.sleep(dt)
+
+
+def _is_simulated(clock) -> bool:
+    return not getattr(clock, "realtime", True)
+
+
+class SectionTimer:
+    """Durations per named section (s); ``summary()`` gives p50/p99 in ms."""
+
+    def __init__(self, sections=SECTIONS) -> None:
+        self.samples: dict[str, list[float]] = {s: [] for s in sections}
+        self.compute: list[float] = []
+
+    def add(self, section: str, seconds: float) -> None:
+        self.samples.setdefault(section, []).append(seconds)
+
+    def summary(self) -> dict:
+        out = {}
+        for s, v in self.samples.items():
+            if v:
+                a = np.asarray(v) * 1e3
+                out[s] = {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+                          "mean_ms": float(a.mean())}
+        if self.compute:
+            a = np.asarray(self.compute) * 1e3
+            out["compute"] = {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
+                              "mean_ms": float(a.mean())}
+            tel = np.asarray(self.samples.get("telemetry") or [0.0]) * 1e3
+            out["telemetry_share"] = float(tel.sum() / max(a.sum(), 1e-12)) if len(tel) == len(a) else math.nan
+        return out
+
+
+class LoopStopped(RuntimeError):
+    """The watchdog stopped the loop (``reason``: "stale", "camera", "servo")."""
+
+    def __init__(self, reason: str, text: str) -> None:
+        super().__init__(text)
+        self.reason = reason
+
+
+@dataclass
+class FrameLog:
+    """One frame of the loop (rad, s), kept for the summary's figures."""
+
+    index: int
+    t: float
+    estimate: dict
+    command: dict
+    truth: dict | None
+
+
+@dataclass
+class LoopResult:
+    """The outcome of one ``run`` (one target)."""
+
+    reached: bool
+    frames: int
+    targets: dict
+    start: dict
+    t_start: float
+    t_end: float
+    history: list[FrameLog] = field(repr=False, default_factory=list)
+    stopped: str | None = None
+    stop_text: str | None = None
+    reached_at: float | None = None
+    tolerance: float = 0.05
+
+    def joint_figures(self, name: str) -> dict:
+        """target, final, error (final − target), settle_s, overshoot (rad, s) of one joint."""
+        r = self.targets[name]
+        src = "truth" if self.history and self.history[-1].truth is not None else "estimate"
+        xs = np.array([(h.truth if src == "truth" else h.estimate)[name] for h in self.history]) if self.history \
+            else np.array([self.start[name]])
+        ts = np.array([h.t for h in self.history]) if self.history else np.array([self.t_start])
+        q0 = self.start[name]
+        final = float(xs[-1])
+        inside = np.abs(xs - r) <= self.tolerance
+        settle = math.nan
+        if inside[-1]:
+            bad = np.flatnonzero(~inside)
+            settle = float((ts[bad[-1] + 1] if len(bad) else ts[0]) - self.t_start) if len(bad) else 0.0
+        direction = np.sign(r - q0) if abs(r - q0) > 1e-9 else 0.0
+        overshoot = float(max(0.0, np.max((xs - r) * direction))) if direction else float(np.max(np.abs(xs - r)))
+        return {"target": r, "start": float(q0), "final": final, "error": final - r, "settle_s": settle,
+                "overshoot": overshoot, "final_estimate": float(self.history[-1].estimate[name]) if self.history
+                else math.nan, "source": src}
+
+    def summary(self) -> dict:
+        out = {"reached": self.reached, "frames": self.frames,
+               "joints": {n: self.joint_figures(n) for n in self.targets},
+               "time_s": self.t_end - self.t_start}
+        if self.stopped:
+            out["stopped"] = self.stopped
+            out["stop_reason"] = self.stop_text
+        return out
+
+
+class ServoLoop:
+    """Camera, sensor, filter, law and servos tied together at the camera rate.
+
+    Args:
+        camera: a ``rig.Camera`` (its ``read`` paces the loop).
+        sensor: an ``i2j.sensor.JointSensor`` (anything with ``measure(frame) -> Measurement``).
+        filter: an ``estimation.JointFilter``.
+        servos: ``{joint name: rig.Servo}``.
+        limits: ``{joint: JointLimits}`` or ``{joint: (lo, hi[, rate])}`` (rad, rad/s).
+        law: a ``controller.law.ControlLaw``.
+        recorder: a ``rig.telemetry.Recorder`` or None.
+        clock: ``now()``/``sleep(dt)`` (a ``rig.sim.SimClock``); default the monotonic clock.
+        truth: optional callable returning the true joint values (simulation only).
+        tolerance: convergence band, rad. hold_frames: frames within it to call a target reached.
+        stale_after: watchdog bound on the estimate's staleness, s.
+        log_images: log camera images to the recorder (every ``image_every``-th frame).
+    """
+
+    def __init__(self, camera, sensor, filter, servos: Mapping, limits: Mapping, law: ControlLaw,
+                 recorder=None, clock=None, *, truth: Callable[[], dict] | None = None,
+                 tolerance: float = 0.05, hold_frames: int = 10, stale_after: float = 0.3,
+                 log_images: bool = True, image_every: int = 1, charge_compute: bool = True) -> None:
+        self.camera, self.sensor, self.filter = camera, sensor, filter
+        self.servos = dict(servos)
+        self.limits: dict[str, JointLimits] = as_limits(limits)
+        self.law = law
+        self.recorder = recorder
+        self.clock = clock if clock is not None else _MonotonicClock()
+        self.truth = truth
+        self.tolerance, self.hold_frames, self.stale_after = float(tolerance), int(hold_frames), float(stale_after)
+        self.log_images, self.image_every = log_images, max(1, int(image_every))
+        self.charge_compute = charge_compute and _is_simulated(self.clock)
+        names = set(self.servos)
+        for what, keys in (("limits", set(self.limits)), ("law", set(law.names))):
+            if keys != names:
+                raise ValueError(f"ServoLoop: the {what} name joints {sorted(keys)}, the servos {sorted(names)}")
+        self.joints = list(self.servos)
+        self.timer = SectionTimer()
+        self.frames = 0  # frames processed since the loop was built (the recording's frame count)
+        self.events: list[dict] = []
+        self.stopped: str | None = None
+        self.command: dict[str, float] = {}
+        self._t_cmd: float | None = None
+        self._started = False
+        self._log_kw = _recorder_keywords(recorder)
+
+    # ------------------------------------------------------------------ events and safety
+    def event(self, text: str, level: str = "info", t: float | None = None) -> None:
+        t = self.clock.now() if t is None else t
+        self.events.append({"t": t, "level": level, "text": text})
+        getattr(log, "warning" if level in ("warn", "warning", "error", "critical") else "info")(text)
+        if self.recorder is not None:
+            try:
+                self.recorder.event(text, level)
+            except Exception as e:  # telemetry must never take the safety path down with it
+                log.warning("recording the event failed: %s", e)
+
+    def _hold(self) -> None:
+        """Stop where the joints are: goal := encoder position (or the last command)."""
+        for n, s in self.servos.items():
+            try:
+                q = s.read()
+                if q is not None and math.isfinite(q):
+                    q = self.limits[n].clip(q)
+                    s.command(q)
+                    self.command[n] = q
+            except Exception as e:
+                self.event(f"joint {n}: could not hold ({e}); torque off", "error")
+                self._torque_off(only=n)
+
+    def _torque_off(self, only: str | None = None) -> None:
+        for n, s in self.servos.items():
+            if only is not None and n != only:
+                continue
+            try:
+                s.torque(False)
+            except Exception as e:
+                log.warning("torque off of joint %s failed: %s", n, e)
+
+    def stop(self, reason: str, text: str) -> None:
+        """The watchdog's action: hold (stale estimate, lost camera) or torque off (servo fault)."""
+        self.stopped = reason
+        if reason == "servo":
+            self._torque_off()
+            self.event(f"watchdog: {text}; torque off on every servo", "error")
+        else:
+            self._hold()
+            self.event(f"watchdog: {text}; servos hold their position", "error")
+
+    # ------------------------------------------------------------------ one frame
+    def _read_frame(self):
+        from rig.errors import CameraError
+
+        t0 = time.perf_counter()
+        try:
+            frame = self.camera.read()
+        except CameraError as e:
+            raise LoopStopped("camera", f"camera lost: {e}") from e
+        self.timer.add("camera", time.perf_counter() - t0)
+        return frame
+
+    def _estimate(self, frame):
+        t0 = time.perf_counter()
+        m = self.sensor.measure(frame)
+        t1 = time.perf_counter()
+        if self.charge_compute:
+            self.clock.sleep(t1 - t0)
+        now = self.clock.now()
+        accepted = self.filter.update(m)
+        if self.filter.time is None or now > self.filter.time:
+            self.filter.predict(now)
+        q, qd, _P = self.filter.state
+        t2 = time.perf_counter()
+        if self.charge_compute:
+            self.clock.sleep(t2 - t1)
+        return m, accepted, q, qd, t1 - t0, t2 - t1
+
+    def _send(self, cmd: dict[str, float], now: float) -> None:
+        from rig.errors import ServoError
+
+        t0 = time.perf_counter()
+        for n, u in cmd.items():
+            try:
+                self.servos[n].command(u)
+            except ServoError as e:
+                raise LoopStopped("servo", f"joint {n}: servo failed: {e}") from e
+        self.command.update(cmd)
+        self._t_cmd = now
+        self.filter.command(now, cmd)
+        self.timer.add("servo", time.perf_counter() - t0)
+
+    def _read_servos(self) -> dict[str, float] | None:
+        from rig.errors import ServoError
+
+        out = {}
+        for n, s in self.servos.items():
+            try:
+                v = s.read()
+            except ServoError as e:
+                raise LoopStopped("servo", f"joint {n}: servo failed: {e}") from e
+            if v is not None:
+                out[n] = float(v)
+        return out or None
+
+    def _limit(self, cmd: dict[str, float], now: float) -> dict[str, float]:
+        out = {}
+        for n, u in cmd.items():
+            lim = self.limits[n]
+            v = lim.clip(u)
+            if self._t_cmd is not None and n in self.command and math.isfinite(lim.rate):
+                step = lim.rate * max(now - self._t_cmd, 1e-3)
+                v = min(max(v, self.command[n] - step), self.command[n] + step)
+            if abs(v - lim.clip(u)) > 1e-9 or lim.clip(u) != u:
+                if lim.clip(u) != u:
+                    self.event(f"joint {n}: command {u:.3f} rad clipped to the limit [{lim.lo:g}, {lim.hi:g}]", "warn", now)
+            out[n] = v
+        return out
+
+    def start(self, max_frames: int = 30) -> dict[str, float]:
+        """Initialise: read frames until the filter has accepted a reading of every joint, then
+        start the law from that estimate and the servos' present goals. Raises ``LoopStopped``
+        when no reading is accepted within ``max_frames``."""
+        for _ in range(max_frames):
+            frame = self._read_frame()
+            m, accepted, q, _qd, _ts, _tf = self._estimate(frame)
+            now = self.clock.now()
+            if math.isfinite(self.filter.staleness(now)):
+                enc = self._read_servos() or {}
+                self.law.reset(now, q, {n: enc[n] for n in enc})
+                self.command = {n: enc.get(n, self.law.joints[n].u_prev) for n in self.joints}
+                self._t_cmd = now
+                self._started = True
+                return q
+        raise LoopStopped("stale", f"no sensor reading accepted in {max_frames} frames at start")
+
+    def step(self, targets: Mapping[str, float]) -> FrameLog:
+        """One frame of the loop toward ``targets`` (checked by ``run``)."""
+        frame = self._read_frame()
+        m, accepted, q, qd, dt_sensor, dt_filter = self._estimate(frame)
+        now = self.clock.now()
+        stale = self.filter.staleness(now)
+        if stale > self.stale_after:
+            raise LoopStopped("stale", f"estimate stale for {stale:.3f} s (bound {self.stale_after} s)")
+        t0 = time.perf_counter()
+        cmd = self._limit(self.law.step(now, targets, q, now), now)
+        t1 = time.perf_counter()
+        if self.charge_compute:
+            self.clock.sleep(t1 - t0)
+            now = self.clock.now()
+        self._send(cmd, now)
+        enc = self._read_servos()
+        truth = self.truth() if self.truth is not None else None
+        t2 = time.perf_counter()
+        if self.recorder is not None:
+            self._record(frame, m, q, qd, targets, cmd, enc, truth, accepted)
+        t3 = time.perf_counter()
+        self.timer.add("sensor", dt_sensor)
+        self.timer.add("filter", dt_filter)
+        self.timer.add("control", t1 - t0)
+        self.timer.add("telemetry", t3 - t2)
+        self.timer.compute.append(dt_sensor + dt_filter + (t1 - t0) + (t3 - t2))
+        self.frames += 1
+        return FrameLog(self.frames - 1, now, dict(q), dict(cmd), dict(truth) if truth else None)
+
+    def _record(self, frame, m, q, qd, targets, cmd, enc, truth, accepted) -> None:
+        kw = {"image": frame.image if (self.log_images and self.frames % self.image_every == 0) else None,
+              "sensor": dict(m.q), "estimate": dict(q), "target": dict(targets), "command": dict(cmd),
+              "servo": enc, "truth": truth}
+        extra = {"sensor_sigma": dict(m.sigma), "estimate_q_dot": dict(qd), "estimate_sigma": self.filter.sigma}
+        kw.update({k: v for k, v in extra.items() if k in self._log_kw})
+        try:
+            self.recorder.log_frame(self.frames, frame.t, **kw)
+        except Exception as e:
+            self.event(f"telemetry failed ({e}); recording off", "error")
+            self.recorder = None
+        if not accepted and self.recorder is not None:
+            dec = getattr(self.filter, "last_decision", {})
+            rejected = [n for n, d in dec.items() if d == "rejected"] if isinstance(dec, dict) else []
+            if rejected:
+                self.recorder.event(f"frame {frame.index}: reading of {', '.join(rejected)} rejected by the gate", "debug")
+
+    # ------------------------------------------------------------------ a run
+    def run(self, targets: Mapping[str, float], timeout: float = 10.0) -> LoopResult:
+        """Drive every joint to ``targets`` (rad; joints left out keep their present target:
+        the estimate at the start). Ends when reached (convergence criterion), at ``timeout``
+        (simulated or wall seconds), or when the watchdog stops the loop."""
+        targets = check_targets(targets, self.limits)
+        if self.stopped:
+            raise LoopStopped(self.stopped, f"the loop was stopped ({self.stopped}); build a new one")
+        result = None
+        try:
+            if not self._started:
+                self.start()
+            q0, _qd, _P = self.filter.state
+            truth0 = self.truth() if self.truth is not None else None
+            start = dict(truth0 or q0)
+            full = {n: targets.get(n, q0[n]) for n in self.joints}
+            t_start = self.clock.now()
+            self.event(f"target {', '.join(f'{n}={v:.3f}' for n, v in full.items())} rad", "info", t_start)
+            hist: list[FrameLog] = []
+            inside = 0
+            result = LoopResult(False, 0, full, start, t_start, t_start, hist, tolerance=self.tolerance)
+            while True:
+                fl = self.step(full)
+                hist.append(fl)
+                ok = all(abs(fl.estimate[n] - full[n]) <= self.tolerance for n in self.joints)
+                inside = inside + 1 if ok else 0
+                if inside >= self.hold_frames:
+                    result.reached, result.reached_at = True, fl.t
+                    break
+                if fl.t - t_start >= timeout:
+                    self.event(f"target not reached in {timeout:g} s", "warn", fl.t)
+                    break
+        except LoopStopped as e:
+            self.stop(e.reason, str(e))
+            if result is None:
+                q0 = {n: math.nan for n in self.joints}
+                result = LoopResult(False, 0, dict(targets), q0, self.clock.now(), self.clock.now(),
+                                    tolerance=self.tolerance)
+            result.stopped, result.stop_text = e.reason, str(e)
+        except BaseException:
+            self._hold()  # a bug or Ctrl-C must not leave a move running
+            raise
+        result.frames = len(result.history)
+        result.t_end = self.clock.now()
+        return result
+
+    def timing(self) -> dict:
+        return self.timer.summary()
+
+
+def _recorder_keywords(recorder) -> set[str]:
+    if recorder is None:
+        return set()
+    try:
+        sig = inspect.signature(recorder.log_frame)
+    except (TypeError, ValueError):
+        return set()
+    if any(p.kind == p.VAR_KEYWORD for p in sig.parameters.values()):
+        return {"sensor_sigma", "estimate_q_dot", "estimate_sigma"}
+    return set(sig.parameters)
