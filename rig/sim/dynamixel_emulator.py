@@ -1,0 +1,568 @@
+"""An emulated Dynamixel bus on a pseudo-terminal: the real SDK talks to it as to a U2D2.
+
+The emulator opens a pseudo-terminal (``os.openpty``), puts it in raw mode, keeps the slave end open
+(so the master does not see a hang-up when a client closes and reopens the port) and answers on the
+master end from a background thread. ``emulator.port`` is the device path to hand to the SDK or to
+``DynamixelBus``. It speaks Protocol 1.0 (AX-12A) and Protocol 2.0 (XL430/XM430, CRC-16 and byte
+stuffing), recognised per packet from its header: ping, read, write, sync write, and Protocol 2.0 sync
+read. Each servo keeps a control table (``rig.dynamixel_tables``) with factory defaults and moves toward
+its goal at its speed (AX-12A ``moving_speed``, X-series ``profile_velocity``; 0 means the model's top
+speed), in real time (``time.monotonic``).
+
+Faults are injected per servo with :meth:`DynamixelEmulator.inject`: ``"no_reply"`` (silent),
+``"bad_checksum"`` (status packet with a wrong checksum/CRC), ``"error_bits"`` (Protocol 1.0 status
+error bits such as 4 = overheating; Protocol 2.0 alert bit with ``hardware_error_status`` = bits).
+
+Optional physics: an :class:`EmulatedServo` may be given ``physics``, any object with
+``goal(ticks, now)`` and ``position(now) -> ticks``; :class:`SimServoPhysics` wraps a
+``rig.sim.SimServo`` (duck-typed: ``command(q)``, ``true_q``) so the emulated servo follows the
+simulated joint's imperfections. Without it the servo moves at constant speed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import select
+import threading
+import time
+import tty
+from typing import Any, Protocol
+
+from rig.dynamixel_tables import (
+    MODELS, P2_ALERT, X_MODE_EXTENDED_POSITION, X_MODE_POSITION, X_MODE_VELOCITY, Register, model_spec,
+)
+
+log = logging.getLogger(__name__)
+
+FAULT_KINDS = ("no_reply", "bad_checksum", "error_bits")
+
+# Instructions (both protocols share the numbers).
+PING, READ, WRITE, REG_WRITE, ACTION, SYNC_READ, SYNC_WRITE = 1, 2, 3, 4, 5, 0x82, 0x83
+BROADCAST = 0xFE
+# Protocol 1.0 status error bits; Protocol 2.0 error numbers.
+P1_ANGLE, P1_RANGE, P1_CHECKSUM, P1_INSTRUCTION = 2, 8, 16, 64
+P2_INSTRUCTION, P2_CRC, P2_DATA_LIMIT, P2_ACCESS = 2, 3, 6, 7
+
+
+def _crc_table() -> list[int]:
+    table = []
+    for i in range(256):
+        c = i << 8
+        for _ in range(8):
+            c = ((c << 1) ^ 0x8005) if c & 0x8000 else (c << 1)
+            c &= 0xFFFF
+        table.append(c)
+    return table
+
+
+_CRC = _crc_table()
+
+
+def crc16(data: bytes | bytearray) -> int:
+    """Protocol 2.0's CRC-16 (polynomial 0x8005, not reflected, initial value 0)."""
+    crc = 0
+    for b in data:
+        crc = ((crc << 8) ^ _CRC[((crc >> 8) ^ b) & 0xFF]) & 0xFFFF
+    return crc
+
+
+def _stuff(body: bytes) -> bytes:
+    """Insert 0xFD after every FF FF FD inside a Protocol 2.0 packet body (instruction onward)."""
+    out = bytearray()
+    for b in body:
+        out.append(b)
+        if b == 0xFD and len(out) >= 3 and out[-3] == 0xFF and out[-2] == 0xFF:
+            out.append(0xFD)
+    return bytes(out)
+
+
+def _unstuff(body: bytes) -> bytes:
+    out = bytearray()
+    i = 0
+    while i < len(body):
+        out.append(body[i])
+        if body[i] == 0xFD and len(out) >= 3 and out[-3] == 0xFF and out[-2] == 0xFF \
+                and i + 1 < len(body) and body[i + 1] == 0xFD:
+            i += 1  # skip the stuffed byte
+        i += 1
+    return bytes(out)
+
+
+class ServoPhysics(Protocol):
+    def goal(self, ticks: float, now: float) -> None: ...
+    def position(self, now: float) -> float: ...
+
+
+class SimServoPhysics:
+    """Let an emulated servo follow a ``rig.sim.SimServo`` (backlash, dead band, lag...).
+
+    ``rad_per_tick``/``zero_tick`` are the joint's, as in the rig file: goal ticks become a joint
+    command ``(ticks - zero_tick) * rad_per_tick`` rad, and the simulated true joint value becomes the
+    reported position. The SimServo's clock should run in real time (``SimClock(realtime=True)``).
+    """
+
+    def __init__(self, sim_servo: Any, rad_per_tick: float, zero_tick: float):
+        self.sim, self.rad_per_tick, self.zero_tick = sim_servo, rad_per_tick, zero_tick
+
+    def goal(self, ticks: float, now: float) -> None:
+        self.sim.command((ticks - self.zero_tick) * self.rad_per_tick)
+
+    def position(self, now: float) -> float:
+        return self.zero_tick + float(self.sim.true_q) / self.rad_per_tick
+
+
+class EmulatedServo:
+    """One emulated servo: a control table and a shaft.
+
+    Args:
+        id: bus id, 0..252.
+        model: ``"ax-12a"`` | ``"xl430"`` | ``"xm430"``.
+        position: initial shaft position, ticks (default: mid-range 512 for the AX-12A, 2048 for X).
+        model_number: override the model number the servo reports (to emulate a wrong model).
+        physics: optional :class:`ServoPhysics` replacing the constant-speed motion.
+    """
+
+    def __init__(self, id: int, model: str = "ax-12a", *, position: float | None = None,
+                 model_number: int | None = None, physics: ServoPhysics | None = None):
+        self.id = id
+        self.spec = model_spec(model)
+        self.protocol = self.spec.protocol
+        self.physics = physics
+        self.mem = bytearray(256)
+        self._defaults(model_number if model_number is not None else self.spec.model_numbers[0])
+        self.pos = float(position if position is not None else (512 if self.protocol == 1.0 else 2048))
+        self.set("goal_position", int(round(self.pos)))
+        self._t = time.monotonic()
+        self.writes: list[tuple[str, int]] = []   # (register, value) history, for tests and debugging
+        self.status_error = 0                     # Protocol 1.0 persistent error bits (injected)
+        self._sync()
+
+    # -- the control table
+    def _reg(self, name: str) -> Register:
+        return self.spec.register(name)
+
+    def get(self, name: str) -> int:
+        r = self._reg(name)
+        raw = int.from_bytes(self.mem[r.address:r.address + r.size], "little")
+        if r.signed and raw >= 1 << (8 * r.size - 1):
+            raw -= 1 << (8 * r.size)
+        return raw
+
+    def set(self, name: str, value: int) -> None:
+        r = self._reg(name)
+        self.mem[r.address:r.address + r.size] = (int(value) & ((1 << (8 * r.size)) - 1)).to_bytes(r.size, "little")
+
+    def _defaults(self, model_number: int) -> None:
+        self.set("model_number", model_number)
+        self.set("id", self.id)
+        self.set("status_return_level", 2)
+        if self.protocol == 1.0:
+            for k, v in (("firmware_version", 24), ("baud_rate", 1), ("return_delay_time", 250), ("cw_angle_limit", 0),
+                         ("ccw_angle_limit", 1023), ("temperature_limit", 70), ("min_voltage_limit", 60),
+                         ("max_voltage_limit", 140), ("max_torque", 1023), ("alarm_led", 36), ("shutdown", 36),
+                         ("torque_limit", 1023), ("present_voltage", 120), ("present_temperature", 30),
+                         ("cw_compliance_margin", 1), ("ccw_compliance_margin", 1), ("cw_compliance_slope", 32),
+                         ("ccw_compliance_slope", 32), ("punch", 32)):
+                self.set(k, v)
+        else:
+            for k, v in (("firmware_version", 45), ("baud_rate", 1), ("return_delay_time", 250),
+                         ("operating_mode", X_MODE_POSITION), ("protocol_type", 2), ("moving_threshold", 10),
+                         ("temperature_limit", 72), ("max_voltage_limit", 140), ("min_voltage_limit", 60),
+                         ("pwm_limit", 885), ("velocity_limit", 265 if self.spec.name == "xl430" else 200),
+                         ("max_position_limit", 4095), ("min_position_limit", 0), ("shutdown", 52),
+                         ("position_p_gain", 640), ("velocity_i_gain", 1000), ("velocity_p_gain", 100),
+                         ("present_input_voltage", 120), ("present_temperature", 30)):
+                self.set(k, v)
+
+    # -- motion
+    def _wheel(self) -> bool:
+        if self.protocol == 1.0:
+            return self.get("cw_angle_limit") == 0 and self.get("ccw_angle_limit") == 0
+        return self.get("operating_mode") == X_MODE_VELOCITY
+
+    def speed_ticks(self) -> float:
+        """Speed toward the goal in position mode, ticks/s."""
+        spec = self.spec
+        if self.protocol == 1.0:
+            units = self.get("moving_speed") & 0x3FF
+        else:
+            units = self.get("profile_velocity") or self.get("velocity_limit")
+        rad_s = min(spec.max_speed, units * spec.speed_unit) if units else spec.max_speed
+        return rad_s / spec.rad_per_tick
+
+    def step(self, now: float | None = None) -> None:
+        """Advance the shaft to ``now`` (s, monotonic)."""
+        now = time.monotonic() if now is None else now
+        dt, self._t = max(0.0, now - self._t), now
+        torque = self.get("torque_enable") == 1
+        velocity = 0.0
+        if self.physics is not None:
+            new = float(self.physics.position(now))
+            velocity = (new - self.pos) / dt if dt > 0 else 0.0
+            self.pos = new
+        elif torque and self._wheel():
+            if self.protocol == 1.0:
+                raw = self.get("moving_speed")
+                units = (raw & 0x3FF) * (-1 if raw & 0x400 else 1)
+            else:
+                units = self.get("goal_velocity")
+            velocity = units * self.spec.speed_unit / self.spec.rad_per_tick
+            self.pos = (self.pos + velocity * dt) % self.spec.ticks_per_rev if self.protocol == 1.0 \
+                else self.pos + velocity * dt
+        elif torque:
+            err = self.get("goal_position") - self.pos
+            v = self.speed_ticks()
+            move = math.copysign(min(abs(err), v * dt), err)
+            self.pos += move
+            velocity = move / dt if dt > 0 else 0.0
+        self._sync(velocity)
+
+    def _sync(self, velocity_ticks: float = 0.0) -> None:
+        moving = abs(velocity_ticks) > 1e-6
+        if self.protocol == 1.0:
+            self.set("present_position", min(1023, max(0, int(round(self.pos)))))
+            mag = min(1023, int(abs(velocity_ticks) * self.spec.rad_per_tick / self.spec.speed_unit))
+            self.set("present_speed", mag | (0x400 if velocity_ticks < 0 else 0))
+        else:
+            self.set("present_position", int(round(self.pos)))
+            self.set("present_velocity", int(velocity_ticks * self.spec.rad_per_tick / self.spec.speed_unit))
+        self.set("moving", 1 if moving else 0)
+
+    # -- instructions
+    def read(self, address: int, length: int) -> bytes:
+        self.step()
+        return bytes(self.mem[address:address + length])
+
+    def _names_at(self, address: int, length: int) -> list[tuple[str, Register]]:
+        return [(n, r) for n, r in self.spec.table.items()
+                if address <= r.address < address + length]
+
+    def write(self, address: int, data: bytes) -> int:
+        """Apply a write; returns the protocol's error (P1 bits / P2 error number), 0 when accepted."""
+        self.step()
+        regs = self._names_at(address, len(data))
+        if not regs or address + len(data) > 256:
+            return P1_RANGE if self.protocol == 1.0 else P2_ACCESS
+        torque = self.get("torque_enable") == 1
+        for name, r in regs:
+            if r.area == "ro":
+                return P1_RANGE if self.protocol == 1.0 else P2_ACCESS
+            if r.area == "eeprom" and torque and self.protocol == 2.0:
+                return P2_ACCESS  # X-series: EEPROM is locked while torque is on
+        new = bytearray(self.mem)
+        new[address:address + len(data)] = data
+        values = {}
+        for name, r in regs:
+            raw = int.from_bytes(new[r.address:r.address + r.size], "little")
+            if r.signed and raw >= 1 << (8 * r.size - 1):
+                raw -= 1 << (8 * r.size)
+            values[name] = raw
+        if "goal_position" in values:
+            g = values["goal_position"]
+            if self.protocol == 1.0:
+                if not self._wheel() and not self.get("cw_angle_limit") <= g <= self.get("ccw_angle_limit"):
+                    return P1_ANGLE
+            else:
+                mode = self.get("operating_mode")
+                if mode == X_MODE_POSITION and not self.get("min_position_limit") <= g <= self.get("max_position_limit"):
+                    return P2_DATA_LIMIT
+                if mode == X_MODE_EXTENDED_POSITION and not -1_048_575 <= g <= 1_048_575:
+                    return P2_DATA_LIMIT
+        if self.protocol == 1.0 and any(v > 1023 for n, v in values.items()
+                                        if n in ("goal_position", "torque_limit", "cw_angle_limit", "ccw_angle_limit")):
+            return P1_RANGE
+        self.mem[:] = new
+        for name, v in values.items():
+            self.writes.append((name, v))
+        if "goal_position" in values:
+            if self.protocol == 1.0:
+                self.set("torque_enable", 1)  # an AX-12A enables torque when it gets a goal
+            if self.physics is not None:
+                self.physics.goal(values["goal_position"], time.monotonic())
+        if "torque_enable" in values and values["torque_enable"] == 0:
+            self.set("goal_position", int(round(self.pos)))
+        return 0
+
+
+class DynamixelEmulator:
+    """Emulated servos behind one pseudo-terminal.
+
+    Args:
+        servos: the servos on the bus (:class:`EmulatedServo`), or ``(id, model)`` pairs.
+        reply_delay: s to wait before each status packet (a real AX-12A waits ``2 µs × return_delay_time``).
+
+    Use as a context manager, or call :meth:`close`. ``port`` is the device path for the SDK.
+    """
+
+    def __init__(self, servos: list[EmulatedServo | tuple[int, str]] = (), *, reply_delay: float = 0.0):
+        self.servos: dict[int, EmulatedServo] = {}
+        for s in servos:
+            self.add(s if isinstance(s, EmulatedServo) else EmulatedServo(s[0], s[1]))
+        self.reply_delay = reply_delay
+        self._faults: dict[int, list[dict]] = {}
+        self._lock = threading.RLock()
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        tty.setraw(self._master)
+        self.port = os.ttyname(self._slave)
+        self.packets = 0            # instruction packets received
+        self.bad_packets = 0        # instruction packets with a wrong checksum
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"dxl-emulator {self.port}", daemon=True)
+        self._thread.start()
+
+    # -- setup and inspection
+    def add(self, servo: EmulatedServo) -> EmulatedServo:
+        self.servos[servo.id] = servo
+        return servo
+
+    def remove(self, id: int) -> None:
+        """Unplug a servo: it stops answering."""
+        self.servos.pop(id, None)
+
+    def servo(self, id: int) -> EmulatedServo:
+        return self.servos[id]
+
+    def inject(self, id: int, kind: str, *, count: int | None = None, bits: int = 4) -> None:
+        """Make servo ``id`` misbehave on its next ``count`` status packets (None: until cleared).
+
+        ``kind``: ``"no_reply"``, ``"bad_checksum"`` or ``"error_bits"`` (``bits``: Protocol 1.0
+        status bits, 4 = overheating; Protocol 2.0 ``hardware_error_status`` bits, 4 = overheating).
+        """
+        if kind not in FAULT_KINDS:
+            raise ValueError(f"fault kind {kind!r}; choose one of {FAULT_KINDS}")
+        with self._lock:
+            self._faults.setdefault(id, []).append({"kind": kind, "count": count, "bits": bits})
+            if kind == "error_bits" and id in self.servos:
+                s = self.servos[id]
+                if s.protocol == 2.0:
+                    s.set("hardware_error_status", bits)
+                else:
+                    s.status_error = bits
+
+    def clear_faults(self, id: int | None = None) -> None:
+        with self._lock:
+            for i in ([id] if id is not None else list(self._faults)):
+                self._faults.pop(i, None)
+                if i in self.servos:
+                    self.servos[i].status_error = 0
+                    if self.servos[i].protocol == 2.0:
+                        self.servos[i].set("hardware_error_status", 0)
+
+    def _take_fault(self, id: int) -> dict | None:
+        faults = self._faults.get(id)
+        if not faults:
+            return None
+        f = faults[0]
+        if f["count"] is not None:
+            f["count"] -= 1
+            if f["count"] <= 0:
+                faults.pop(0)
+                if f["kind"] == "error_bits" and not any(g["kind"] == "error_bits" for g in faults):
+                    s = self.servos.get(id)
+                    if s is not None:
+                        s.status_error = 0
+                        if s.protocol == 2.0:
+                            s.set("hardware_error_status", 0)
+        return f
+
+    # -- the serial side
+    def _run(self) -> None:
+        buf = bytearray()
+        since = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                r, _, _ = select.select([self._master], [], [], 0.05)
+            except (OSError, ValueError):
+                return
+            if r:
+                try:
+                    chunk = os.read(self._master, 4096)
+                except OSError:
+                    return
+                if not buf:
+                    since = time.monotonic()
+                buf.extend(chunk)
+            while buf:
+                used = self._parse(buf)
+                if used == 0:
+                    # An incomplete packet that never completes is line noise: drop a byte after 0.1 s.
+                    if time.monotonic() - since > 0.1:
+                        del buf[0]
+                        since = time.monotonic()
+                        continue
+                    break
+                del buf[:used]
+                since = time.monotonic()
+
+    def _parse(self, buf: bytearray) -> int:
+        """Handle one packet at the start of ``buf``; bytes consumed (0: need more)."""
+        if len(buf) >= 1 and buf[0] != 0xFF:
+            return 1
+        if len(buf) < 4:
+            return 0
+        if buf[1] != 0xFF:
+            return 1
+        if buf[2] == 0xFD and buf[3] == 0x00:
+            if len(buf) < 7:
+                return 0
+            length = buf[5] | (buf[6] << 8)
+            total = 7 + length
+            if length < 3 or length > 1024:
+                return 1
+            if len(buf) < total:
+                return 0
+            pkt = bytes(buf[:total])
+            self.packets += 1
+            ok = crc16(pkt[:-2]) == (pkt[-2] | (pkt[-1] << 8))
+            body = _unstuff(pkt[7:-2])
+            with self._lock:
+                self._handle2(pkt[4], body[0], body[1:], ok)
+            return total
+        length = buf[3]
+        total = 4 + length
+        if length < 2:
+            return 1
+        if len(buf) < total:
+            return 0
+        pkt = bytes(buf[:total])
+        self.packets += 1
+        ok = (~sum(pkt[2:-1])) & 0xFF == pkt[-1]
+        with self._lock:
+            self._handle1(pkt[2], pkt[4], pkt[5:-1], ok)
+        return total
+
+    def _send(self, data: bytes) -> None:
+        if self.reply_delay:
+            time.sleep(self.reply_delay)
+        try:
+            os.write(self._master, data)
+        except OSError:
+            pass
+
+    # -- Protocol 1.0
+    def _status1(self, s: EmulatedServo, error: int, params: bytes = b"") -> None:
+        error |= s.status_error  # read before the fault's countdown can clear it
+        fault = self._take_fault(s.id)
+        if fault and fault["kind"] == "no_reply":
+            return
+        body = bytes([s.id, len(params) + 2, error & 0x7F]) + params
+        chk = (~sum(body)) & 0xFF
+        if fault and fault["kind"] == "bad_checksum":
+            chk ^= 0x5A
+        self._send(b"\xff\xff" + body + bytes([chk]))
+
+    def _handle1(self, id: int, inst: int, params: bytes, ok: bool) -> None:
+        if id == BROADCAST:
+            if ok and inst == SYNC_WRITE and len(params) >= 2:
+                addr, n = params[0], params[1]
+                for k in range(2, len(params) - n, n + 1):
+                    s = self.servos.get(params[k])
+                    if s is not None and s.protocol == 1.0:
+                        s.write(addr, params[k + 1:k + 1 + n])
+            return
+        s = self.servos.get(id)
+        if s is None or s.protocol != 1.0:
+            return
+        level = s.get("status_return_level")
+        if not ok:
+            self.bad_packets += 1
+            self._status1(s, P1_CHECKSUM)
+            return
+        if inst == PING:
+            self._status1(s, 0)
+        elif inst == READ and len(params) == 2:
+            if level >= 1:
+                self._status1(s, 0, s.read(params[0], params[1]))
+        elif inst == WRITE and len(params) >= 2:
+            err = s.write(params[0], params[1:])
+            if level >= 2:
+                self._status1(s, err)
+        else:
+            self._status1(s, P1_INSTRUCTION)
+
+    # -- Protocol 2.0
+    def _status2(self, s: EmulatedServo, error: int, params: bytes = b"") -> None:
+        if s.get("hardware_error_status"):  # read before the fault's countdown can clear it
+            error |= P2_ALERT
+        fault = self._take_fault(s.id)
+        if fault and fault["kind"] == "no_reply":
+            return
+        body = _stuff(bytes([0x55, error]) + params)
+        n = len(body) + 2
+        head = bytes([0xFF, 0xFF, 0xFD, 0x00, s.id, n & 0xFF, n >> 8])
+        crc = crc16(head + body)
+        if fault and fault["kind"] == "bad_checksum":
+            crc ^= 0x5A5A
+        self._send(head + body + bytes([crc & 0xFF, crc >> 8]))
+
+    def _handle2(self, id: int, inst: int, params: bytes, ok: bool) -> None:
+        if id == BROADCAST:
+            if not ok:
+                return
+            if inst == SYNC_WRITE and len(params) >= 4:
+                addr, n = params[0] | (params[1] << 8), params[2] | (params[3] << 8)
+                for k in range(4, len(params) - n, n + 1):
+                    s = self.servos.get(params[k])
+                    if s is not None and s.protocol == 2.0:
+                        s.write(addr, params[k + 1:k + 1 + n])
+            elif inst == SYNC_READ and len(params) >= 4:
+                addr, n = params[0] | (params[1] << 8), params[2] | (params[3] << 8)
+                for i in params[4:]:
+                    s = self.servos.get(i)
+                    if s is not None and s.protocol == 2.0:
+                        self._status2(s, 0, s.read(addr, n))
+            elif inst == PING:
+                for s in sorted(self.servos.values(), key=lambda s: s.id):
+                    if s.protocol == 2.0:
+                        self._status2(s, 0, self._ping_params(s))
+            return
+        s = self.servos.get(id)
+        if s is None or s.protocol != 2.0:
+            return
+        level = s.get("status_return_level")
+        if not ok:
+            self.bad_packets += 1
+            self._status2(s, P2_CRC)
+            return
+        if inst == PING:
+            self._status2(s, 0, self._ping_params(s))
+        elif inst == READ and len(params) == 4:
+            if level >= 1:
+                self._status2(s, 0, s.read(params[0] | (params[1] << 8), params[2] | (params[3] << 8)))
+        elif inst == WRITE and len(params) >= 3:
+            err = s.write(params[0] | (params[1] << 8), params[2:])
+            if level >= 2:
+                self._status2(s, err)
+        else:
+            self._status2(s, P2_INSTRUCTION)
+
+    @staticmethod
+    def _ping_params(s: EmulatedServo) -> bytes:
+        m = s.get("model_number")
+        return bytes([m & 0xFF, m >> 8, s.get("firmware_version")])
+
+    # -- lifetime
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        for fd in (self._master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def __enter__(self) -> "DynamixelEmulator":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        ids = {i: s.spec.name for i, s in sorted(self.servos.items())}
+        return f"DynamixelEmulator(port={self.port!r}, servos={ids})"
+
+
+__all__ = ["DynamixelEmulator", "EmulatedServo", "SimServoPhysics", "ServoPhysics", "FAULT_KINDS", "crc16", "MODELS"]
