@@ -94,6 +94,8 @@ class ExcitationPlan:
     probe_dwell: float = 0.2      # s per probe level
     settle: float = 0.5           # s at the start before recording counts
     dither: bool = True           # step times at random phases of the frame period
+    max_window: float = 2.5       # rad: the widest window excited (centred in the visible stretch)
+    edge_margin: float = 0.15     # rad kept clear of the ends of the visible stretch (slack beyond)
     seed: int = 0
 
 
@@ -513,6 +515,11 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
                 win = choose_window(probe, sigma_max)
             else:
                 win = (lo, hi)
+            if win is not None:
+                win = (win[0] + plan.edge_margin, win[1] - plan.edge_margin)
+            if win is not None and win[1] - win[0] > plan.max_window:
+                c = 0.5 * (win[0] + win[1])
+                win = (c - plan.max_window / 2, c + plan.max_window / 2)
             if win is None or win[1] - win[0] < MIN_SPAN:
                 w = 0.0 if win is None else win[1] - win[0]
                 reasons.append(f"joint {name}: the sensor sees it over {w:.2f} rad of command only "

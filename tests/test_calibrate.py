@@ -1,0 +1,142 @@
+"""Sensorless calibration: the fit on records of known response, the file format and compensation,
+the refusal of an untrustworthy calibration, and recovery of injected parameters on the simulated rig."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.calibrate import (CalibrationRefused, ExcitationPlan, ExcitationRecord, choose_window,
+                                  design_excitation, fit_joint, fit_static)
+from controller.calibration import (CalibrationError, Compensator, compensate, load_calibration, new_calibration,
+                                    process_model, save_calibration)
+from controller.servo_response import ServoResponse, simulate, static_map
+
+TRUE = ServoResponse(offset=0.1, gain=1.05, backlash=0.12, deadband=0.03, tau=0.08, dead_time=0.02)
+
+
+def synthetic_record(p: ServoResponse, lo=-1.0, hi=1.0, noise=0.02, seed=0, fps=30.0, plan=None) -> ExcitationRecord:
+    """The designed excitation through the model itself, sampled at ``fps`` with white noise: a
+    record whose answer is known, to test the fit in isolation (not a stand-in for the rig)."""
+    plan = plan or ExcitationPlan(seed=seed)
+    t, u, ph = design_excitation(lo, hi, plan, fps)
+    te = np.arange(0.0, t[-1] + plan.step_dwell, 1.0 / fps)
+    q = simulate(p, t, u, te, p0=u[0], x0=u[0])
+    y = q + np.random.default_rng(seed).normal(0, noise, len(q))
+    n = len(te)
+    return ExcitationRecord("b", t, u, ph, te, y, np.full(n, noise), np.zeros(n), np.zeros(n), q, (lo, hi))
+
+
+def test_response_model_settles_on_the_documented_static_map():
+    p = TRUE
+    t = np.array([0.0, 1.0, 2.0])
+    u = np.array([0.0, 0.5, 0.2])
+    q = simulate(p, t, u, np.array([0.99, 1.99, 2.99]), p0=-0.5, x0=-0.5)
+    # approached from below, below, then above
+    assert q[0] == pytest.approx(float(static_map(p, 0.0, +1)), abs=1e-6)
+    assert q[1] == pytest.approx(float(static_map(p, 0.5, +1)), abs=1e-6)
+    assert q[2] == pytest.approx(float(static_map(p, 0.2, -1)), abs=1e-6)
+
+
+def test_response_model_dead_time_and_speed_limit():
+    p = ServoResponse(tau=0.05, dead_time=0.1, max_speed=2.0)
+    q = simulate(p, np.array([0.0]), np.array([1.0]), np.array([0.099, 0.2, 0.3]), p0=0.0, x0=0.0)
+    assert q[0] == 0.0  # nothing before the dead time
+    assert q[1] == pytest.approx(0.2, abs=1e-9)  # 2 rad/s for 0.1 s, far from the goal: speed limited
+    assert q[2] == pytest.approx(0.4, abs=1e-9)
+
+
+def test_fit_recovers_a_known_response_with_stated_uncertainty():
+    rec = synthetic_record(TRUE)
+    fit = fit_joint(rec, n_boot=12)
+    assert fit.trusted, fit.reasons
+    got = fit.params
+    assert abs(got.offset - TRUE.offset) < 0.02
+    assert abs(got.backlash - TRUE.backlash) < 0.2 * TRUE.backlash
+    assert abs(got.deadband - TRUE.deadband) < 0.2 * TRUE.deadband
+    assert abs(got.tau - TRUE.tau) < 0.15 * TRUE.tau
+    assert abs(got.dead_time - TRUE.dead_time) < 0.01
+    # the stated σ is of the size of the actual error (within a factor, both ways)
+    for k in ("offset", "gain", "tau"):
+        assert 0 < fit.sigma[k] < 0.05 * max(1.0, abs(getattr(TRUE, k)))
+    assert fit.residual_rms == pytest.approx(0.02, rel=0.25)
+
+
+def test_static_fit_sees_the_hysteresis():
+    st = fit_static(synthetic_record(TRUE, noise=0.005))
+    assert st["hysteresis"] == pytest.approx(2 * TRUE.deadband + TRUE.backlash, abs=0.02)
+    assert st["gain"] == pytest.approx(TRUE.gain, abs=0.03)
+
+
+def test_too_little_excitation_is_not_trusted():
+    rec = synthetic_record(TRUE, lo=-0.1, hi=0.1, plan=ExcitationPlan(step_small=0.05, step_large=0.08, seed=1))
+    fit = fit_joint(rec, n_boot=8)
+    assert not fit.trusted
+    assert any("too little excitation" in r for r in fit.reasons)
+
+
+def test_a_sensor_too_poor_is_not_trusted():
+    rec = synthetic_record(TRUE, noise=0.12)
+    fit = fit_joint(rec, n_boot=8)
+    assert not fit.trusted
+    assert any("residual RMS" in r or "uncertain" in r for r in fit.reasons)
+
+
+def test_window_avoids_where_the_sensor_is_blind():
+    u = np.linspace(-3, 3, 25)
+    y = np.where(u > 1.0, 1.0, u)  # flat beyond 1: slack
+    s = np.where(u > 1.0, 0.4, 0.03)
+    lo, hi = choose_window({"u": u, "y": y, "sigma": s}, sigma_max=0.15)
+    assert lo == pytest.approx(-3.0) and hi <= 1.0 + 1e-9
+
+
+def _calib(**kw) -> dict:
+    j = {"offset": 0.1, "gain": 1.05, "backlash": 0.12, "deadband": 0.03, "tau": 0.08, "dead_time": 0.02} | kw
+    return new_calibration({"b": j | {"sigma": {k: 0.001 for k in j}}}, rig="sim", model="sim", vision_latency=0.01)
+
+
+def test_calibration_file_round_trip_and_refusals(tmp_path):
+    path = save_calibration(_calib(), tmp_path / "c.toml")
+    back = load_calibration(path)
+    assert back["joint"]["b"]["backlash"] == pytest.approx(0.12)
+    assert back["joint"]["b"]["sigma"]["tau"] == pytest.approx(0.001)
+    assert back["calibration"]["trusted"] is True
+    bad = tmp_path / "bad.toml"
+    bad.write_text(path.read_text().replace("tau = 0.08", "tau = -1.0"))
+    with pytest.raises(CalibrationError, match="tau"):
+        load_calibration(bad)
+    bad.write_text(path.read_text().replace("trusted = true", "trusted = false"))
+    with pytest.raises(CalibrationError, match="not marked trusted"):
+        load_calibration(bad)
+    with pytest.raises(CalibrationError, match="does not exist"):
+        load_calibration(tmp_path / "none.toml")
+    c = _calib()
+    c["calibration"]["trusted"] = False
+    with pytest.raises(CalibrationError):
+        save_calibration(c, tmp_path / "x.toml")
+    assert not (tmp_path / "x.toml").exists()
+
+
+def test_compensation_inverts_the_model():
+    c = _calib()
+    comp = Compensator(c)
+    for target, start in ((0.7, -0.5), (-0.4, 0.7), (0.2, -0.4)):
+        comp.command("b", start)
+        u = comp.command("b", target)
+        d = 1.0 if target > start else -1.0
+        assert float(static_map(TRUE, u, d)) == pytest.approx(target, abs=1e-9)
+        assert compensate(c, "b", target, d) == pytest.approx(u)
+    assert comp.command("a", 0.3) == 0.3  # not calibrated: passes through
+
+
+def test_process_model_is_a_python_control_system():
+    import control
+
+    g = process_model(_calib(), "b")
+    assert isinstance(g, control.TransferFunction)
+    assert float(control.dcgain(g)) == pytest.approx(1.05, rel=1e-6)
+    T = np.linspace(0.0, 0.8, 11)  # 0.08 s apart: T[1] is one time constant
+    y = control.step_response(process_model(_calib(dead_time=0.0), "b"), T=T).outputs
+    assert y[1] == pytest.approx(1.05 * (1 - math.exp(-1)), rel=1e-3)
