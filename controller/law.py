@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from bisect import bisect_left
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Mapping
 
 from controller.design import Design, design_pid
@@ -98,6 +98,9 @@ class JointLaw:
         self.u_ff_prev: float | None = None
         self.t_prev: float | None = None
         self.state = LawState()
+        self._rest_since: float | None = None
+        # The servo has settled once the reference model has rested this long (s).
+        self.settle_time = plant.dead_time + 4 * plant.tau + 2 * design.loop_delay
 
     @property
     def name(self) -> str:
@@ -114,6 +117,32 @@ class JointLaw:
         self.u_prev = self.u_ff_prev = u0
         self.t_prev = t
         self.state = LawState(command=u0)
+
+    def resting(self, t: float) -> bool:
+        """True once the reference model has been at rest on the feed-forward goal for
+        ``settle_time`` s: the joint should be still, so (command, reading) pairs describe the
+        static map."""
+        return self._rest_since is not None and t - self._rest_since >= self.settle_time
+
+    def set_map(self, offset: float, gain: float) -> None:
+        """Replace the plant's static map (``q = offset + gain·u``) while at rest, without
+        changing the command: the feed-forward's change moves out of the integrator, and the
+        reference model is shifted to the new goal."""
+        tgt = self.state.target
+        if not math.isfinite(tgt):
+            return
+        old = self.plant.command_for(tgt)
+        self.plant = replace(self.plant, offset=float(offset), gain=float(gain), source=self.plant.source + "+online")
+        new = self.plant.command_for(tgt)
+        delta = new - old
+        self.ref.plant = self.plant
+        self.ref.x += delta
+        self.ref._u += delta
+        self.ref._pending = type(self.ref._pending)((t, u + delta) for t, u in self.ref._pending)
+        self.u_ff_prev += delta
+        self.x_i -= delta
+        c1, c2 = self.plant.command_for(self.q_min), self.plant.command_for(self.q_max)
+        self.u_min, self.u_max = min(c1, c2), max(c1, c2)
 
     def _ref_at(self, t: float) -> float:
         h = self._ref_hist
@@ -170,6 +199,11 @@ class JointLaw:
             self.x_i += d.ki * h * e
         if d.kd:
             self.x_d = self._a_d * self.x_d + self._b_d * e
+        at_rest = u_ff == u_ff_goal and abs(u_ff_goal - self.ref.x) < 5e-3 and not self.ref._pending_after(t)
+        if not at_rest:
+            self._rest_since = None
+        elif self._rest_since is None:
+            self._rest_since = t
         self.u_prev, self.u_ff_prev, self.t_prev = u, u_ff, t
         self.state = LawState(target=float(target), ff=u_ff, ref=r_m, error=e, integral=self.x_i, derivative=u_d,
                               unsaturated=u_unsat, command=u, saturated=saturated, rate_limited=rate_limited,

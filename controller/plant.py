@@ -187,6 +187,10 @@ class NominalServo:
         self.advance(t)
         self._pending.append((t + self.plant.dead_time, float(u)))
 
+    def _pending_after(self, t: float) -> bool:
+        """A command issued but not yet acting at ``t``, whose goal differs from the present one."""
+        return any(abs(u - self._u) > 1e-9 for _, u in self._pending)
+
     def advance(self, t: float) -> float:
         """Advance to time ``t`` (s); returns the joint position, rad."""
         if self.t is None:

@@ -183,7 +183,8 @@ class ServoLoop:
     def __init__(self, camera, sensor, filter, servos: Mapping, limits: Mapping, law: ControlLaw,
                  recorder=None, clock=None, *, truth: Callable[[], dict] | None = None,
                  tolerance: float = 0.05, hold_frames: int = 10, stale_after: float = 0.3,
-                 log_images: bool = True, image_every: int = 1, charge_compute: bool = True) -> None:
+                 log_images: bool = True, image_every: int = 1, charge_compute: bool = True,
+                 adapt_map: bool = True, filter_joint_space: bool = True) -> None:
         self.camera, self.sensor, self.filter = camera, sensor, filter
         self.servos = dict(servos)
         self.limits: dict[str, JointLimits] = as_limits(limits)
@@ -207,6 +208,16 @@ class ServoLoop:
         self._t_cmd: float | None = None
         self._started = False
         self._log_kw = _recorder_keywords(recorder)
+        # Online static map (controller.static_map): fitted from resting frames, moved into the
+        # law's feed-forward. The filter is then told the joint value each command should give
+        # (its own servo model has offset 0, gain 1), so it shares the law's latest map.
+        self.adapt_map, self.filter_joint_space = adapt_map, filter_joint_space
+        self.maps = {}
+        if adapt_map:
+            from controller.static_map import StaticMapEstimator
+
+            self.maps = {n: StaticMapEstimator(law.joints[n].plant.offset, law.joints[n].plant.gain)
+                         for n in self.joints}
 
     # ------------------------------------------------------------------ events and safety
     def event(self, text: str, level: str = "info", t: float | None = None) -> None:
@@ -290,7 +301,10 @@ class ServoLoop:
                 raise LoopStopped("servo", f"joint {n}: servo failed: {e}") from e
         self.command.update(cmd)
         self._t_cmd = now
-        self.filter.command(now, cmd)
+        if self.filter_joint_space:
+            self.filter.command(now, {n: self.law.joints[n].plant.joint_of_command(u) for n, u in cmd.items()})
+        else:
+            self.filter.command(now, cmd)
         self.timer.add("servo", time.perf_counter() - t0)
 
     def _read_servos(self) -> dict[str, float] | None:
@@ -320,6 +334,17 @@ class ServoLoop:
             out[n] = v
         return out
 
+    def _adapt(self, m, now: float) -> None:
+        for n, est in self.maps.items():
+            law = self.law.joints[n]
+            if not law.resting(now) or n not in self.command:
+                continue
+            z, s = m.q.get(n), m.sigma.get(n)
+            if z is None or s is None or not math.isfinite(s):
+                continue
+            est.add(self.command[n], float(z), float(s))
+            law.set_map(*est.estimate)
+
     def start(self, max_frames: int = 30) -> dict[str, float]:
         """Initialise: read frames until the filter has accepted a reading of every joint, then
         start the law from that estimate and the servos' present goals. Raises ``LoopStopped``
@@ -347,6 +372,8 @@ class ServoLoop:
             raise LoopStopped("stale", f"estimate stale for {stale:.3f} s (bound {self.stale_after} s)")
         t0 = time.perf_counter()
         cmd = self._limit(self.law.step(now, targets, q, now), now)
+        if self.adapt_map:
+            self._adapt(m, now)
         t1 = time.perf_counter()
         if self.charge_compute:
             self.clock.sleep(t1 - t0)
