@@ -75,7 +75,8 @@ class JointFilter:
     accel : spectral density root of d's white noise while commanded (rad/s^1.5).
     free_accel : the same before any command (constant-velocity mode), rad/s^1.5.
     walk : random walk of q (rad/√s). model_error : relative error of the commanded displacement.
-    tau_d : correlation time of the unmodelled rate d (s).
+    tau_d : correlation time of the unmodelled rate d (s); the default ``inf`` makes d a random
+        walk, so the angle's σ keeps growing while readings are missing.
     history : how far back (s) a late reading can still be applied at its image time.
     reset_after : rejections lasting this long (s) make the filter trust the sensor again.
     engine : ``"fast"`` or ``"filterpy"`` (same equations; see the module docstring).
@@ -84,7 +85,7 @@ class JointFilter:
     def __init__(self, joints: Iterable[str], params: dict | None = None, *, q0: dict | None = None,
                  sigma0: float = 5.0, rate_sigma0: float = 1.0, gate: float = 0.99,
                  accel: float = 3.0, free_accel: float = 30.0, walk: float = 0.02,
-                 model_error: float = 0.1, tau_d: float = 0.5, history: float = 1.0,
+                 model_error: float = 0.1, tau_d: float = math.inf, history: float = 1.0,
                  reset_after: float = 1.5, engine: str = "fast"):
         self.joints: list[str] = list(joints)
         if not self.joints:
@@ -94,8 +95,11 @@ class JointFilter:
         for k, v in dict(sigma0=sigma0, rate_sigma0=rate_sigma0, accel=accel, free_accel=free_accel,
                          walk=walk, model_error=model_error, tau_d=tau_d, history=history,
                          reset_after=reset_after).items():
-            if not (math.isfinite(_num(v, k)) and v >= 0) or (k in ("sigma0", "tau_d") and v <= 0):
-                raise EstimationError(f"JointFilter: {k} = {v!r} must be a finite number > 0")
+            v = _num(v, k)
+            if math.isnan(v) or v < 0 or (k in ("sigma0", "tau_d") and v <= 0) or (
+                    math.isinf(v) and k != "tau_d"):
+                raise EstimationError(f"JointFilter: {k} = {v!r} must be a finite number ≥ 0"
+                                      + (" (> 0; inf allowed)" if k == "tau_d" else ""))
         if not 0.0 < gate < 1.0:
             raise EstimationError(f"JointFilter: gate = {gate} is a probability, 0 < gate < 1")
         if engine not in ("fast", "filterpy"):
@@ -136,6 +140,8 @@ class JointFilter:
                     raise EstimationError(f"q0[{n!r}] = {v} must be finite (rad)")
                 self._s[i][_Q] = v
         self._t: float | None = None
+        # Offline smoothing traces the composite transition since the last event, [f00, f01, f11].
+        self._trace: list[list[float]] | None = None
         # Command log per joint: times (s) and the servo targets q* (rad) from then on.
         self._cmd_t: list[list[float]] = [[] for _ in self.joints]
         self._cmd_q: list[list[float]] = [[] for _ in self.joints]
@@ -345,13 +351,16 @@ class JointFilter:
             qn, E, phi, qc, disp = q, 1.0, 1.0, self._qc_free, 0.0
         else:
             qn, E = self.models[i].propagate(q, target, dt)
-            phi, qc = math.exp(-dt / self.tau_d), self._qc
+            phi, qc = (math.exp(-dt / self.tau_d) if self.tau_d != math.inf else 1.0), self._qc
             disp = qn - q
         # Q: continuous white noise on (q, d) + random walk + model error of the displacement.
         dt2 = dt * dt
         q00 = qc * dt2 * dt / 3.0 + self._walk2 * dt + self._kappa2 * disp * disp
         q01 = qc * dt2 / 2.0
         q11 = qc * dt
+        if self._trace is not None:
+            f = self._trace[i]  # F_total ← F_step · F_total (both upper triangular)
+            f[0], f[1], f[2] = E * f[0], E * f[1] + dt * f[2], phi * f[2]
         if self._kf is not None:
             self._step_filterpy(i, qn, E, dt, phi, q00, q01, q11)
             return
