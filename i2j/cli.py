@@ -157,6 +157,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--perturb", help="'all' or a comma list of perturbations to evaluate under")
     p.add_argument("--kfold", type=int, help="k-fold cross-validation without shuffling (the paper: 10)")
     p.add_argument("--report", help="folder for the report (PNG figures, JSON, Markdown)")
+    p.add_argument("--compare-augmented", action="store_true",
+                   help="robustness table: train the recipe with and without the perturbations as augmentation")
+    p.add_argument("--backbones", help="backbone table: 'all' or a comma list of architectures to train and compare")
+    p.add_argument("--train-range", help="samples the comparison models train on, as START:STOP "
+                   "(default: all outside --range)")
+    p.add_argument("--train-epochs", type=int, help="epochs of each model trained by --kfold, --compare-augmented, "
+                   "--backbones (default: the model's recipe)")
+    p.add_argument("--truth", choices=["label", "true"], default="label",
+                   help="score against the labels (commanded values, the paper's) or the true values (simulation)")
+    p.add_argument("--batch", type=int, default=32, help="images per forward pass (default 32)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the perturbations (and of trainings)")
 
     p = _add(sub, "adapt", "i2j.adapt:cli", "session adaptation from a few labelled frames")
     p.add_argument("--model", required=True, help="checkpoint path or shipped name")
