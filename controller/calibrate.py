@@ -92,7 +92,7 @@ class ExcitationPlan:
     step_dwell: float = 0.45      # s after each step
     probe_step: float = 0.25      # rad between probe levels
     probe_dwell: float = 0.2      # s per probe level
-    settle: float = 0.5           # s at the start before recording counts
+    settle: float = 0.8           # s for each of the two settling moves before the record counts
     dither: bool = True           # step times at random phases of the frame period
     max_window: float = 2.5       # rad: the widest window excited (centred in the visible stretch)
     edge_margin: float = 0.15     # rad kept clear of the ends of the visible stretch (slack beyond)
@@ -121,6 +121,9 @@ def design_excitation(lo: float, hi: float, plan: ExcitationPlan, fps: float = 3
         ph.append(phase)
         t += dwell
 
+    # Settle: come down onto ``lo`` from above, so the fit knows the state it starts from (servo a
+    # dead band above lo, slack taken up on the upper side) without knowing where the servo was.
+    add(min(hi, lo + 0.5), plan.settle, "settle")
     add(lo, plan.settle, "settle")
     n = max(2, int(round((hi - lo) / plan.sweep_step)))
     levels = np.linspace(lo, hi, n + 1)
@@ -360,12 +363,27 @@ _LO = np.array([-np.inf, 1e-3, 0.0, 0.0, 0.004, 0.0, 0.2])
 _HI = np.array([np.inf, np.inf, 1.0, 0.5, 1.0, 0.3, 50.0])
 
 
-def _residual_fn(rec: ExcitationRecord, used: np.ndarray, sig: np.ndarray, y: np.ndarray, p0: float, x0: float):
+def start_index(rec: ExcitationRecord) -> int:
+    """Index of the last settling command: the fit starts there, the servo at rest on it."""
+    k = [i for i, p in enumerate(rec.phase_cmd) if p == "settle"]
+    return k[-1] if k else 0
+
+
+def model_at(p: ServoResponse, rec: ExcitationRecord, t_eval) -> np.ndarray:
+    """The model's joint (rad) at ``t_eval`` for the record's commands, starting at rest on the
+    last settling command, approached from above (as :func:`design_excitation` arranges)."""
+    k = start_index(rec)
+    u0 = float(rec.u_cmd[k])
+    p0 = u0 + max(p.deadband, 0.0)
+    x0 = p0 + max(p.backlash, 0.0) / 2
+    return simulate(p, rec.t_cmd[k:], rec.u_cmd[k:], t_eval, p0=p0, x0=x0)
+
+
+def _residual_fn(rec: ExcitationRecord, used: np.ndarray, sig: np.ndarray, y: np.ndarray):
     t_eval = rec.t[used]
 
     def f(v):
-        q = simulate(ServoResponse.from_vector(v), rec.t_cmd, rec.u_cmd, t_eval, p0=p0, x0=x0)
-        return (q - y) / sig
+        return (model_at(ServoResponse.from_vector(v), rec, t_eval) - y) / sig
     return f
 
 
@@ -381,7 +399,9 @@ def fit_joint(rec: ExcitationRecord, *, sigma_max: float = 0.15, sigma_floor: fl
     from scipy.optimize import least_squares
 
     N = len(rec.t)
-    used = np.isfinite(rec.y) & np.isfinite(rec.sigma) & (rec.sigma <= sigma_max) & (rec.t >= rec.t_cmd[0])
+    k0 = start_index(rec)
+    t_from = rec.t_cmd[k0 + 1] if k0 + 1 < len(rec.t_cmd) else rec.t_cmd[k0]
+    used = np.isfinite(rec.y) & np.isfinite(rec.sigma) & (rec.sigma <= sigma_max) & (rec.t >= t_from)
     sig = np.sqrt(np.maximum(rec.sigma[used], 0) ** 2 + sigma_floor ** 2)
     y = rec.y[used]
     span = (float(np.min(rec.u_cmd)), float(np.max(rec.u_cmd)))
@@ -398,13 +418,12 @@ def fit_joint(rec: ExcitationRecord, *, sigma_max: float = 0.15, sigma_floor: fl
         p = ServoResponse(offset=math.nan if False else 0.0)
         return JointFit(rec.joint, p, {k: math.inf for k in JOINT_KEYS}, math.nan, math.nan, n_used, N, span, st,
                         reasons, used=used)
-    p0 = float(rec.u_cmd[0])
     hyst = max(0.0, st["hysteresis"])
     fixed_v = max_speed
     free = np.ones(len(PARAMS), bool)
     if fixed_v is not None:
         free[PARAMS.index("max_speed")] = False
-    f_full = _residual_fn(rec, used, sig, y, p0, p0)
+    f_full = _residual_fn(rec, used, sig, y)
 
     def solve(v0, fun):
         v0 = np.clip(v0, _LO + 1e-9, _HI - 1e-9)
@@ -442,7 +461,7 @@ def fit_joint(rec: ExcitationRecord, *, sigma_max: float = 0.15, sigma_floor: fl
         starts = rng.integers(0, max(1, n_used - block + 1), nb)
         rb = np.concatenate([res[s:s + block] for s in starts])[:n_used]
         y_b = q_hat + rb * sig
-        f_b = _residual_fn(rec, used, sig, y_b, p0, p0)
+        f_b = _residual_fn(rec, used, sig, y_b)
         vb, _ = solve(v_hat, f_b)
         boot.append(vb)
     boot = np.array(boot) if boot else np.full((1, len(PARAMS)), np.nan)
@@ -605,8 +624,8 @@ def write_report(result: dict, out: str | Path, summary_dict: dict | None = None
         a.plot(rec.t - rec.t[0], rec.y, ".", ms=2, label="sensor")
         tt = np.linspace(rec.t[0], rec.t[-1], 4000)
         if math.isfinite(fit.params.offset):
-            a.plot(tt - rec.t[0], simulate(fit.params, rec.t_cmd, rec.u_cmd, tt, p0=rec.u_cmd[0], x0=rec.u_cmd[0]),
-                   "-", lw=0.8, label="fitted model")
+            tt = tt[tt >= rec.t_cmd[start_index(rec)]]
+            a.plot(tt - rec.t[0], model_at(fit.params, rec, tt), "-", lw=0.8, label="fitted model")
         if rec.truth is not None:
             a.plot(rec.t - rec.t[0], rec.truth, "-", lw=0.6, alpha=0.7, label="truth (sim)")
         a.step(rec.t_cmd - rec.t[0], rec.u_cmd, where="post", lw=0.6, color="grey", label="command")

@@ -1,8 +1,14 @@
 """The calibration file (``CALIB.toml``) and what the filter and the controller take from it.
 
 ``i2j calibrate`` writes it (``controller.calibrate``); the loop loads it with
-:func:`load_calibration`, compensates its commands with :class:`Compensator` (feed-forward of
-offset, gain, dead band and backlash) and takes its process model from :func:`process_model`.
+:func:`load_calibration` and then
+
+- drives its servos through :func:`compensated_servos` (:class:`CompensatedServo`, feed-forward of
+  offset, gain, dead band and backlash by :class:`Compensator`), so the servo it sees is an ideal
+  position servo in joint radians;
+- takes that servo's plant from :func:`plant_figures` (for ``controller.plant.ServoPlant.calibrated``)
+  and the filter's process model from :func:`filter_params` (for ``estimation.JointFilter(params=)``);
+- :func:`process_model` gives the fitted linear response as a python-control transfer function.
 
 Format (TOML; rad, s)::
 
@@ -252,8 +258,76 @@ def process_model(calib: dict, name: str, *, pade_order: int = 1):
     return g
 
 
-def filter_settings(calib: dict) -> dict[str, dict[str, float]]:
-    """Per joint the process-model figures a joint filter takes: ``tau``, ``dead_time`` (s), and
-    ``latency`` (s, the vision latency the filter must bring readings forward by)."""
-    lat = float(calib["calibration"].get("vision_latency", 0.0))
-    return {n: {"tau": j["tau"], "dead_time": j["dead_time"], "latency": lat} for n, j in calib["joint"].items()}
+def plant_figures(calib: dict, name: str) -> dict[str, float]:
+    """What ``controller.plant.ServoPlant.calibrated`` takes for joint ``name`` once its commands go
+    through :class:`CompensatedServo`: the compensated servo is an ideal position servo (offset 0,
+    gain 1, no slack) with the fitted time constant, dead time and speed (joint side), s and rad/s."""
+    j = calib["joint"][name]
+    out = {"tau": float(j["tau"]), "dead_time": float(j["dead_time"]), "offset": 0.0, "gain": 1.0,
+           "backlash": 0.0, "deadband": 0.0}
+    if "max_speed" in j:
+        out["max_speed"] = float(j["max_speed"])
+    return out
+
+
+def filter_params(calib: dict, compensated: bool = True) -> dict[str, dict[str, float]]:
+    """Per joint the process model ``estimation.JointFilter(params=...)`` takes (rad, s).
+
+    ``compensated=True`` (the loop drives :class:`CompensatedServo`): the ideal servo of
+    :func:`plant_figures`. ``False`` (raw servo commands): the fitted static map, with the slack
+    folded into the filter's dead band (its model has no backlash state; a move settles
+    ``gain·(deadband + backlash/2)`` short of the static map either way, which is what its dead
+    band does)."""
+    out = {}
+    for n, j in calib["joint"].items():
+        if compensated:
+            p = plant_figures(calib, n)
+        else:
+            g = float(j["gain"])
+            p = {"tau": float(j["tau"]), "dead_time": float(j["dead_time"]), "offset": float(j["offset"]), "gain": g,
+                 "deadband": abs(g) * (float(j["deadband"]) + float(j["backlash"]) / 2),
+                 "backlash": abs(g) * float(j["backlash"])}
+            if "max_speed" in j:
+                p["max_speed"] = float(j["max_speed"])
+        out[n] = p
+    return out
+
+
+class CompensatedServo:
+    """A ``rig.Servo`` seen through its calibration: ``command(v)`` takes the *joint* value wanted
+    (rad) and sends the servo the compensated command (:class:`Compensator`); ``read()`` maps the
+    encoder (servo rad) through the static map to joint rad. To the loop above it the servo is an
+    ideal position servo whose goal is the joint, with the fitted lag and dead time."""
+
+    def __init__(self, servo, name: str, compensator: Compensator) -> None:
+        self.servo, self.name, self.compensator = servo, name, compensator
+        self.last_command: float | None = None  # servo rad, as sent
+
+    def command(self, q: float) -> None:
+        u = self.compensator.command(self.name, float(q))
+        self.last_command = u
+        self.servo.command(u)
+
+    def read(self) -> float | None:
+        v = self.servo.read()
+        return None if v is None else self.compensator.joint_of_command(self.name, v)
+
+    def torque(self, on: bool) -> None:
+        self.servo.torque(on)
+
+    def close(self) -> None:
+        self.servo.close()
+
+    def __getattr__(self, item):  # true_q and the like of a simulated servo
+        if item == "servo":
+            raise AttributeError(item)
+        return getattr(self.servo, item)
+
+
+def compensated_servos(calib: dict, servos: dict, *, hysteresis: float = 0.01) -> dict:
+    """``{name: CompensatedServo}`` for the servos the calibration covers; others unchanged.
+
+    ``hysteresis`` (rad): a command must move this far back before the slack is crossed the
+    other way (below it, the noise of a settled loop would chatter across the slack)."""
+    comp = Compensator(calib, hysteresis=hysteresis)
+    return {n: (CompensatedServo(s, n, comp) if n in calib["joint"] else s) for n, s in servos.items()}
