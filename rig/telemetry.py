@@ -1,0 +1,512 @@
+"""Telemetry: a run written to a Rerun ``.rrd`` file (Rerun 0.41), and read back.
+
+Layout (DESIGN.md). Timelines ``frame`` (sequence: the loop's frame number) and ``time`` (duration,
+s: the frame's image time). Entity paths:
+
+=================  =========================================================================
+``camera/image``   the camera frame, JPEG (``rr.Image(bgr).compress``); every frame or every n-th
+``sensor/q``       the image sensor's reading, rad          ``sensor/sigma``   its σ, rad
+``estimate/q``     the filter's joint estimate, rad         ``estimate/q_dot`` rad/s
+``estimate/sigma`` the estimate's σ, rad                    ``target/q``       the target, rad
+``command/q``      the goal sent to the servo, rad          ``servo/q``        the encoder, rad
+``truth/q``        the simulator's true joint (simulation only), rad
+``events``         ``rr.TextLog``: gating rejections, faults, limit hits, targets
+=================  =========================================================================
+
+**One entity per quantity, one scalar per joint**: each scalar path holds one ``rr.Scalars`` row
+per frame, a vector in a fixed joint order, with a static ``rr.SeriesLines`` whose names are
+``"<path>:<joint>"`` (``"estimate/q:b"``), so the viewer labels every line and the reader knows
+the columns. A joint missing from one frame's dict is NaN there (a gap in the plot). The joint
+order of a path is fixed by ``joints=`` or by the first dict logged to it.
+
+:class:`Recorder` also writes a default blueprint (the image beside the estimate/target/command
+plot, with sensor/servo/truth, σ and the event log), ends cleanly on SIGTERM (turned into a clean
+shutdown: the recording is closed, then ``SystemExit(143)``) and at interpreter exit (SIGINT raises
+KeyboardInterrupt as usual; the context manager or the exit hook closes the file), so the file keeps
+its footer. ``spawn=True`` opens a live viewer beside the file where one can run.
+
+:func:`read_recording` reads a file back with ``rerun.chunk.RrdReader(path).stream()``: per entity
+path the frame numbers, times and values; ``truncated`` for a file cut short (a killed run, read as
+far as it goes); :class:`rig.errors.RecordingError` for a file that is not an ``.rrd`` or comes from
+another Rerun minor version (``.rrd`` files migrate only one version ahead; use ``rerun rrd migrate``).
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import math
+import os
+import signal
+import struct
+import tempfile
+import threading
+import warnings
+import weakref
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator, Mapping
+
+import numpy as np
+
+from rig.errors import RecordingError
+
+log = logging.getLogger(__name__)
+
+SCALAR_PATHS = ("sensor/q", "sensor/sigma", "estimate/q", "estimate/q_dot", "estimate/sigma", "target/q",
+                "command/q", "servo/q", "truth/q")
+IMAGE_PATH = "camera/image"
+EVENTS_PATH = "events"
+ENTITY_PATHS = (IMAGE_PATH, *SCALAR_PATHS, EVENTS_PATH)
+LEVELS = {"trace": "TRACE", "debug": "DEBUG", "info": "INFO", "warn": "WARN", "warning": "WARN", "error": "ERROR",
+          "critical": "CRITICAL"}
+
+# log_frame keyword → entity path
+_KEYWORDS = {"sensor": "sensor/q", "sensor_sigma": "sensor/sigma", "estimate": "estimate/q",
+             "estimate_q_dot": "estimate/q_dot", "estimate_sigma": "estimate/sigma", "target": "target/q",
+             "command": "command/q", "servo": "servo/q", "truth": "truth/q"}
+
+
+def _rerun():
+    import rerun as rr
+
+    return rr
+
+
+def default_blueprint():
+    """The viewer layout: the camera image beside the joint plots, events below."""
+    import rerun.blueprint as rrb
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(rrb.Spatial2DView(origin=IMAGE_PATH, name="camera"),
+                         rrb.TextLogView(origin=EVENTS_PATH, name="events"), row_shares=[3, 1]),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/", contents=["estimate/q", "target/q", "command/q"],
+                                   name="q: estimate, target, command (rad)"),
+                rrb.TimeSeriesView(origin="/", contents=["sensor/q", "servo/q", "truth/q", "estimate/q"],
+                                   name="q: sensor, servo, truth (rad)"),
+                rrb.TimeSeriesView(origin="/", contents=["sensor/sigma", "estimate/sigma"], name="σ (rad)"),
+            ),
+            column_shares=[2, 3],
+        ),
+        collapse_panels=True,
+    )
+
+
+_OPEN: "weakref.WeakSet[Recorder]" = weakref.WeakSet()
+_HANDLERS_LOCK = threading.Lock()
+_PREVIOUS_SIGTERM = None
+_INSTALLED = False
+
+
+def _close_all() -> None:
+    for r in list(_OPEN):
+        try:
+            r.close()
+        except Exception as e:  # closing at exit must never raise
+            log.warning("closing recording %s at exit failed: %s", r.path, e)
+
+
+def _on_sigterm(signum, frame) -> None:
+    _close_all()
+    prev = _PREVIOUS_SIGTERM
+    if callable(prev) and prev not in (signal.SIG_DFL, signal.SIG_IGN):
+        prev(signum, frame)
+    raise SystemExit(128 + signum)
+
+
+def _install_handlers() -> None:
+    global _INSTALLED, _PREVIOUS_SIGTERM
+    with _HANDLERS_LOCK:
+        if _INSTALLED:
+            return
+        atexit.register(_close_all)
+        if threading.current_thread() is threading.main_thread():
+            prev = signal.getsignal(signal.SIGTERM)
+            if prev is not signal.SIG_IGN:
+                _PREVIOUS_SIGTERM = prev
+                signal.signal(signal.SIGTERM, _on_sigterm)
+        _INSTALLED = True
+
+
+class Recorder:
+    """Write one run to a Rerun ``.rrd`` file.
+
+    Args:
+        path: the ``.rrd`` file to write (parent folders are made).
+        app_id: Rerun application id.
+        joints: joint order for every scalar path (default: the first dict logged to each path).
+        jpeg_quality: JPEG quality of ``camera/image`` (1..100).
+        spawn: also open a live Rerun viewer (where one can run; a warning otherwise).
+        blueprint: write the default blueprint into the file.
+        recording_id: Rerun recording id (default: a fresh one).
+    """
+
+    def __init__(self, path: str | os.PathLike, *, app_id: str = "i2j", joints: list[str] | None = None,
+                 jpeg_quality: int = 80, spawn: bool = False, blueprint: bool = True,
+                 recording_id: str | None = None):
+        rr = _rerun()
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if not 1 <= int(jpeg_quality) <= 100:
+            raise ValueError(f"jpeg_quality = {jpeg_quality}; it is 1..100")
+        self.jpeg_quality = int(jpeg_quality)
+        self._joints = list(joints) if joints else None
+        self._order: dict[str, list[str]] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+        self._frame = 0
+        self._t = 0.0
+        self.frames = 0
+        self.rec = rr.RecordingStream(app_id, recording_id=recording_id)
+        bp = default_blueprint() if blueprint else None
+        self.viewer = False
+        if spawn:
+            try:
+                self.rec.spawn(connect=False)
+                self.rec.set_sinks(rr.FileSink(str(self.path)), rr.GrpcSink(), default_blueprint=bp)
+                self.viewer = True
+            except Exception as e:  # no viewer binary, no display: the file is what matters
+                warnings.warn(f"no live Rerun viewer ({e}); recording to {self.path} only", stacklevel=2)
+        if not self.viewer:
+            self.rec.save(str(self.path), default_blueprint=bp)
+        _install_handlers()
+        _OPEN.add(self)
+
+    # -- logging
+    def _set_time(self, frame: int, t: float) -> None:
+        self.rec.set_time("frame", sequence=int(frame))
+        self.rec.set_time("time", duration=float(t))
+
+    def _scalars(self, path: str, values: Mapping[str, float | None]) -> None:
+        rr = _rerun()
+        order = self._order.get(path)
+        if order is None:
+            order = list(self._joints) if self._joints else list(values)
+            extra = [k for k in values if k not in order]
+            order += extra
+            self._order[path] = order
+            self.rec.log(path, rr.SeriesLines(names=[f"{path}:{j}" for j in order]), static=True)
+        unknown = [k for k in values if k not in order]
+        if unknown:
+            raise ValueError(f"recording {self.path}: {path} got joint(s) {unknown} not in its joints {order}")
+        vec = [float(values[j]) if values.get(j) is not None else math.nan for j in order]
+        self.rec.log(path, rr.Scalars(vec))
+
+    def log_frame(self, frame_index: int, t: float, image: np.ndarray | None = None, sensor=None, estimate=None,
+                  target=None, command=None, servo=None, truth=None, *, sensor_sigma=None, estimate_q_dot=None,
+                  estimate_sigma=None) -> None:
+        """Log one frame of the loop.
+
+        Args:
+            frame_index: the ``frame`` timeline value.
+            t: the ``time`` timeline value, s (the image's time).
+            image: ``[H, W, 3]`` uint8 BGR, or None.
+            sensor, estimate, target, command, servo, truth, sensor_sigma, estimate_q_dot,
+                estimate_sigma: dicts joint name → value (rad, rad/s), or None to skip the path.
+        """
+        rr = _rerun()
+        with self._lock:
+            if self._closed:
+                raise RecordingError(f"recording {self.path} is closed")
+            self._frame, self._t = int(frame_index), float(t)
+            self._set_time(self._frame, self._t)
+            if image is not None:
+                img = np.ascontiguousarray(image)
+                if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                    raise ValueError(f"camera image must be [H, W, 3] uint8 BGR, got {img.shape} {img.dtype}")
+                self.rec.log(IMAGE_PATH, rr.Image(img, color_model="BGR").compress(jpeg_quality=self.jpeg_quality))
+            given = {"sensor": sensor, "sensor_sigma": sensor_sigma, "estimate": estimate,
+                     "estimate_q_dot": estimate_q_dot, "estimate_sigma": estimate_sigma, "target": target,
+                     "command": command, "servo": servo, "truth": truth}
+            for key, values in given.items():
+                if values is not None:
+                    self._scalars(_KEYWORDS[key], values)
+            self.frames += 1
+
+    def event(self, text: str, level: str = "info", *, frame_index: int | None = None, t: float | None = None) -> None:
+        """A line in ``events`` (level: debug, info, warn, error, critical), at the last frame unless given."""
+        rr = _rerun()
+        lv = LEVELS.get(str(level).lower(), str(level).upper())
+        with self._lock:
+            if self._closed:
+                log.debug("event after close of %s: %s", self.path, text)
+                return
+            self._set_time(self._frame if frame_index is None else frame_index, self._t if t is None else t)
+            self.rec.log(EVENTS_PATH, rr.TextLog(str(text), level=lv))
+
+    # -- lifetime
+    def close(self) -> None:
+        """Flush and close the file (writes its footer). Safe to call twice."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        try:
+            self.rec.flush(timeout_sec=10.0)
+        finally:
+            self.rec.disconnect()
+            _OPEN.discard(self)
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Recorder({str(self.path)!r}, frames={self.frames})"
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading back.
+
+
+@dataclass
+class Stream:
+    """One entity path of a recording, sorted by frame.
+
+    ``frames`` [N] int64, ``times`` [N] float64 s (NaN where a row had no time). ``values``:
+    scalar paths [N, J] float64 (rad, rad/s; NaN: missing) with ``names`` the J joint names;
+    ``camera/image`` a list of N encoded images (bytes; :meth:`image` decodes one to BGR);
+    ``events`` a list of N strings with ``levels`` beside.
+    """
+
+    path: str
+    frames: np.ndarray
+    times: np.ndarray
+    values: object
+    names: list[str] = field(default_factory=list)
+    levels: list[str] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def joint(self, name: str) -> np.ndarray:
+        """One joint's column, [N]."""
+        try:
+            return self.values[:, self.names.index(name)]
+        except ValueError:
+            raise KeyError(f"{self.path} has no joint {name!r}; it has {self.names}") from None
+
+    def as_dicts(self) -> list[dict[str, float]]:
+        return [dict(zip(self.names, map(float, row))) for row in self.values]
+
+    def image(self, i: int) -> np.ndarray:
+        """Frame ``i`` of ``camera/image`` decoded, [H, W, 3] uint8 BGR."""
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(self.values[i], np.uint8), cv2.IMREAD_COLOR)
+        if img is None:
+            raise RecordingError(f"{self.path} row {i}: the image does not decode")
+        return img
+
+
+@dataclass
+class Recording:
+    """A recording read back: ``streams`` by entity path (only the paths present)."""
+
+    path: str
+    truncated: bool
+    streams: dict[str, Stream]
+    rerun_version: str
+    application_id: str = ""
+    recording_id: str = ""
+
+    def __getitem__(self, path: str) -> Stream:
+        try:
+            return self.streams[path]
+        except KeyError:
+            raise KeyError(f"recording {self.path} has no {path!r}; it has {sorted(self.streams)}") from None
+
+    def __contains__(self, path: str) -> bool:
+        return path in self.streams
+
+    @property
+    def paths(self) -> list[str]:
+        return sorted(self.streams)
+
+    @property
+    def joints(self) -> list[str]:
+        out: list[str] = []
+        for s in self.streams.values():
+            out += [n for n in s.names if n not in out]
+        return out
+
+    @property
+    def frames(self) -> int:
+        """Frames of the longest stream."""
+        return max((len(s) for s in self.streams.values() if s.path != EVENTS_PATH), default=0)
+
+
+def _installed_version() -> tuple[int, int, int]:
+    rr = _rerun()
+    parts = rr.__version__.split(".")
+    return int(parts[0]), int(parts[1]), int("".join(c for c in parts[2] if c.isdigit()) or 0)
+
+
+def _scan(path: Path) -> tuple[tuple[int, int, int], bool, int]:
+    """Header version, whether the file ends with a footer, and the byte length of its complete messages."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(12)
+        if len(head) < 4 or head[:4] != b"RRF2":
+            what = "is empty" if size == 0 else f"starts with {head[:4]!r}, not the Rerun header 'RRF2'"
+            raise RecordingError(f"{path} is not a Rerun recording (.rrd): it {what}")
+        if len(head) < 12:
+            raise RecordingError(f"{path} is a Rerun recording cut short inside its header ({size} bytes): nothing to read")
+        version = (head[4], head[5], head[6])
+        f.seek(max(0, size - 16))
+        footer = b"RRF2FOOT" in f.read(16)
+        # Walk the message frames (kind: u64, length: u64, payload) to find where the last whole one ends.
+        off, good = 12, 12
+        f.seek(off)
+        while off + 16 <= size:
+            hdr = f.read(16)
+            kind, length = struct.unpack("<QQ", hdr)
+            if kind > 64 or off + 16 + length > size:
+                break
+            off += 16 + length
+            good = off
+            f.seek(off)
+            if kind == 0:  # end of stream (its payload is the manifest); the footer frame follows
+                good = size
+                break
+    return version, footer, good
+
+
+def read_recording(path: str | os.PathLike) -> Recording:
+    """Read a recording written by :class:`Recorder` (or any Rerun 0.41 ``.rrd`` with these paths).
+
+    A file cut short (no footer: a run killed by SIGKILL or a power cut) is read as far as its last
+    complete message, with ``truncated=True``. Raises :class:`RecordingError` for a missing file, a
+    file that is not an ``.rrd``, or one from another Rerun minor version.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise RecordingError(f"recording {p} does not exist" + (" (it is a folder)" if p.is_dir() else ""))
+    version, footer, good = _scan(p)
+    mine = _installed_version()
+    vtext = ".".join(map(str, version))
+    if version[:2] != mine[:2]:
+        raise RecordingError(
+            f"{p} was written by Rerun {vtext}; this installation reads Rerun {mine[0]}.{mine[1]} files. Read it with "
+            f"rerun-sdk=={version[0]}.{version[1]}.*, or convert it (rerun rrd migrate, from a Rerun at most one minor "
+            "version newer than the file)")
+    truncated = not footer
+    size = p.stat().st_size
+    tmp = None
+    source = p
+    if truncated and good < size:
+        # The last message is incomplete: read a copy of the complete part.
+        fd, tmp = tempfile.mkstemp(suffix=".rrd", prefix="i2j-trunc-")
+        with os.fdopen(fd, "wb") as out, open(p, "rb") as src:
+            out.write(src.read(good))
+        source = Path(tmp)
+    try:
+        return _read(source, p, truncated, vtext)
+    finally:
+        if tmp is not None:
+            os.unlink(tmp)
+
+
+def _read(source: Path, shown: Path, truncated: bool, vtext: str) -> Recording:
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "no footer/manifest": we report truncated ourselves
+        try:
+            reader = RrdReader(str(source))
+            stores = reader.recordings()
+        except (RuntimeError, ValueError, OSError) as e:
+            raise RecordingError(f"{shown} cannot be read as a Rerun recording: {e}") from None
+    if not stores:
+        raise RecordingError(f"{shown} holds no recording (only {len(reader.blueprints())} blueprint(s))")
+    store = stores[0]
+    rows: dict[str, dict[str, list]] = {}
+    names: dict[str, list[str]] = {}
+    try:
+        for chunk in reader.stream(store=store):
+            _collect(chunk, rows, names)
+    except RuntimeError as e:
+        # A file damaged in the middle: keep what came before, and say so.
+        log.warning("%s: stopped reading at a damaged message: %s", shown, e)
+        truncated = True
+    streams = {path: _stream(path, r, names.get(path, [])) for path, r in rows.items()}
+    return Recording(str(shown), truncated, streams, vtext, store.application_id, store.recording_id)
+
+
+def _collect(chunk, rows: dict, names: dict) -> None:
+    import pyarrow as pa
+
+    path = chunk.entity_path.lstrip("/")
+    if path not in ENTITY_PATHS:
+        return
+    rb = chunk.to_record_batch()
+    cols = set(rb.schema.names)
+    if chunk.is_static:
+        if "SeriesLines:names" in cols:
+            for row in rb.column("SeriesLines:names").to_pylist():
+                if row:
+                    names[path] = [n[len(path) + 1:] if n.startswith(path + ":") else n for n in row]
+        return
+    n = rb.num_rows
+    frames = rb.column("frame").cast(pa.int64()).to_numpy(zero_copy_only=False) if "frame" in cols \
+        else np.full(n, -1, np.int64)
+    if "time" in cols:
+        t = rb.column("time").cast(pa.int64())
+        times = np.array([np.nan if v is None else v * 1e-9 for v in t.to_pylist()], float)
+    else:
+        times = np.full(n, np.nan)
+    r = rows.setdefault(path, {"frames": [], "times": [], "values": [], "levels": []})
+    if path == IMAGE_PATH:
+        if "EncodedImage:blob" not in cols:
+            return
+        vals = rb.column("EncodedImage:blob").to_pylist()
+        for i, v in enumerate(vals):
+            if v:
+                r["frames"].append(frames[i]); r["times"].append(times[i]); r["values"].append(bytes(v[0]))
+    elif path == EVENTS_PATH:
+        if "TextLog:text" not in cols:
+            return
+        texts = rb.column("TextLog:text").to_pylist()
+        levels = rb.column("TextLog:level").to_pylist() if "TextLog:level" in cols else [None] * n
+        for i, v in enumerate(texts):
+            if v:
+                r["frames"].append(frames[i]); r["times"].append(times[i]); r["values"].append(v[0])
+                r["levels"].append((levels[i] or ["INFO"])[0])
+    else:
+        if "Scalars:scalars" not in cols:
+            return
+        for i, v in enumerate(rb.column("Scalars:scalars").to_pylist()):
+            if v is not None:
+                r["frames"].append(frames[i]); r["times"].append(times[i])
+                r["values"].append([np.nan if x is None else x for x in v])
+
+
+def _stream(path: str, r: dict, names: list[str]) -> Stream:
+    frames = np.asarray(r["frames"], np.int64)
+    times = np.asarray(r["times"], float)
+    order = np.argsort(frames, kind="stable")
+    frames, times = frames[order], times[order]
+    if path in (IMAGE_PATH, EVENTS_PATH):
+        values = [r["values"][i] for i in order]
+        levels = [r["levels"][i] for i in order] if path == EVENTS_PATH else []
+        return Stream(path, frames, times, values, [], levels)
+    width = max((len(v) for v in r["values"]), default=len(names))
+    arr = np.full((len(frames), width), np.nan)
+    for k, i in enumerate(order):
+        v = r["values"][i]
+        arr[k, :len(v)] = v
+    names = names if len(names) == width else [f"j{k}" for k in range(width)]
+    return Stream(path, frames, times, arr, list(names))
+
+
+def iter_images(recording: Recording) -> Iterator[tuple[int, float, np.ndarray]]:
+    """``(frame, t, BGR image)`` for every recorded camera frame."""
+    if IMAGE_PATH not in recording:
+        return
+    s = recording[IMAGE_PATH]
+    for i in range(len(s)):
+        yield int(s.frames[i]), float(s.times[i]), s.image(i)
