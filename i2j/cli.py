@@ -119,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--randomize", action="store_true", help="domain randomisation (lighting, pose, background, noise)")
     p.add_argument("--size", default="480x330", help="image size WxH (default 480x330; the paper's camera: 1080x720)")
+    p.add_argument("--setpoints", action="store_true",
+                   help="hold joint a at the real photographs' five set-points (default: uniform in its limits)")
     p = _add(dsub, "acquire", "rig.acquisition:cli_acquire", "acquire a data set on a rig (the paper's protocol)")
     p.add_argument("--rig", required=True, help="rig file (TOML) or 'sim'")
     p.add_argument("--out", required=True, help="data-set folder to create or resume")

@@ -54,6 +54,7 @@ SIM_KEYS: dict[str, tuple[float, str]] = {
     "tau": (0.05, "s: first-order time constant"),
     "max_speed": (6.2, "rad/s: speed limit (AX-12A about 6.2 rad/s unloaded)"),
     "dead_time": (0.0, "s: transport delay from command to motion"),
+    "drop": (0.0, "probability that one servo reply is lost (fault injection; 0 <= drop < 1)"),
 }
 
 
@@ -188,6 +189,8 @@ def _joint(where: str, t: dict, base: Path | None) -> JointConfig:
             raise RigFileError(f"{where}: {k} = {v} must be ≥ 0 ({SIM_KEYS[k][1]})")
         if k in ("tau", "max_speed") and v <= 0:
             raise RigFileError(f"{where}: {k} = {v} must be > 0 ({SIM_KEYS[k][1]})")
+        if k == "drop" and not 0 <= v < 1:
+            raise RigFileError(f"{where}: drop = {v} must be in [0, 1) ({SIM_KEYS[k][1]})")
         if k == "gain" and v == 0:
             raise RigFileError(f"{where}: gain must not be 0")
         j.sim[k] = v
