@@ -263,7 +263,9 @@ def kfold(ds, indices: Sequence[int], k: int, config, *, out_dir: Path | None = 
         secs = time.perf_counter() - t0
         r = evaluate(res.sensor, ds, test, batch=batch, truth=truth, keep_predictions=True)
         p = r.pop("predictions")[CLEAN]
+        prov = (getattr(res.sensor, "checkpoint", None) or {}).get("provenance") or {}
         r.update(fold=i, test=[int(test[0]), int(test[-1]) + 1], train_seconds=secs,
+                 trained_on=prov.get("train_range"), validated_on=prov.get("val_range"),
                  history=list(res.history))
         rows.append(r)
         errors.append((p["pred"] - p["truth"]).tolist())
