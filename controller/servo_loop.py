@@ -470,3 +470,66 @@ def _recorder_keywords(recorder) -> set[str]:
     if any(p.kind == p.VAR_KEYWORD for p in sig.parameters.values()):
         return {"sensor_sigma", "estimate_q_dot", "estimate_sigma"}
     return set(sig.parameters)
+
+
+# ------------------------------------------------------------------------------------------
+# Putting a loop together for an open rig.
+
+COMPUTE_BUDGET = 0.015  # s: the loop's compute bound (sensor + filter + control + telemetry), p99
+
+
+def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, filter_kw: dict | None = None,
+               law_kw: dict | None = None, camera=None, **loop_kw) -> ServoLoop:
+    """A :class:`ServoLoop` for an open ``rig.assembly.Rig`` and a joint sensor.
+
+    - Plants: the nominal plant of each joint (``ServoPlant.nominal``), or, with a calibration
+      (a ``CALIB.toml`` path or its loaded dict, ``controller.calibration``), the servos are
+      driven through ``compensated_servos`` and each plant is the compensated, ideal servo with
+      the fitted lag, dead time and speed.
+    - Design: at the camera's frame period, with the camera latency (the simulated camera's
+      ``latency``; one frame period for a real camera, or the calibration's ``vision_latency``)
+      plus the compute budget as the loop delay.
+    - Filter: ``estimation.JointFilter`` over the rig's joints with the plants' lag, dead time and
+      speed, and an ideal static map (the loop tells it joint-space goals; see ``ServoLoop``).
+
+    ``camera`` replaces the rig's camera (e.g. a perturbing wrapper); the rest of ``loop_kw`` goes
+    to :class:`ServoLoop`.
+    """
+    from controller.limits import limits_from_rig
+    from controller.plant import ServoPlant
+    from estimation import JointFilter
+
+    cfg = rig.cfg
+    joints = [j.name for j in cfg.joints]
+    missing = [n for n in joints if n not in getattr(sensor, "joints", joints)]
+    if missing:
+        from controller.limits import TargetError
+
+        raise TargetError(f"the sensor model measures joints {list(sensor.joints)}, the rig has {joints}: "
+                          f"no reading for {missing}; use a model trained on this rig's joints")
+    servos = dict(rig.servos)
+    plants = {j.name: ServoPlant.nominal(j) for j in cfg.joints}
+    camera = rig.camera if camera is None else camera
+    fps = float(getattr(camera, "fps", None) or cfg.camera.fps)
+    cam_latency = getattr(camera, "latency", None)
+    vision_latency = (float(cam_latency) if cam_latency is not None else 1.0 / fps)
+    if calib is not None:
+        from controller.calibration import compensated_servos, load_calibration, plant_figures
+
+        if not isinstance(calib, dict):
+            calib = load_calibration(calib)
+        servos = compensated_servos(calib, servos)
+        for n in joints:
+            if n in calib["joint"]:
+                plants[n] = plants[n].calibrated(plant_figures(calib, n))
+        vision_latency = float(calib.get("calibration", {}).get("vision_latency", vision_latency))
+    from controller.law import ControlLaw
+
+    limits = limits_from_rig(cfg, plants=plants)
+    law = ControlLaw.build(plants, {n: (lim.lo, lim.hi) for n, lim in limits.items()}, dt=1.0 / fps,
+                           loop_delay=vision_latency + COMPUTE_BUDGET, **(law_kw or {}))
+    params = {n: {"tau": p.tau, "dead_time": p.dead_time, "max_speed": abs(p.gain) * p.max_speed,
+                  "deadband": abs(p.gain) * p.deadband} for n, p in plants.items()}
+    filt = JointFilter(joints, params, **(filter_kw or {}))
+    return ServoLoop(camera, sensor, filt, servos, limits, law, recorder, rig.clock,
+                     truth=rig.truth if rig.truth() is not None else None, **loop_kw)

@@ -1,0 +1,189 @@
+"""``i2j bench loop``: the closed loop on the simulated rig at 30 Hz with the shipped model in it.
+
+Phase 1 — positioning: ``targets`` random targets across the joint ranges (5 % margin), one after
+the other, each run until the loop's convergence criterion (estimate within 0.05 rad for
+``hold_frames`` frames). Per target: the speed-limited minimum duration of the move
+``max_j |Δq_j| / v_j`` (v = the servo's speed limit, 6.2 rad/s for the AX-12A), the settling time
+(the last entry of the *true* joints into ±0.05 rad, all joints), their ratio, the overshoot (the
+largest true excursion past the target in the direction of motion) and the final true error.
+Loop compute (sensor + filter + control + telemetry, a Rerun recording written as in ``i2j
+servo --record``) p50/p99 per frame, with telemetry's share.
+
+Phase 2 — hostile camera: ``perturbed`` runs, each with one of the paper's perturbations on every
+frame plus random bursts of occlusion (``controller.perturbed_camera``). A run *converges* (reached
+and truly within 0.05 rad), *stops safely* (the watchdog held the servos), or times out. Every
+command is checked against the limits and the true joints against the limits (+ the tolerance
+band, the servo's own overrun at a limit): ``limit_violations`` must be 0.
+
+The calibration hook: ``run_bench(calib=CALIB.toml)`` runs the same targets (same seeds) through
+the calibrated loop; :func:`compare` runs both side by side.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import tempfile
+import time
+
+import numpy as np
+
+from controller.limits import limits_from_rig
+
+TOL = 0.05
+
+
+def random_targets(cfg, n: int, seed: int, margin: float = 0.05) -> list[dict[str, float]]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        out.append({j.name: float(rng.uniform(j.min + margin * (j.max - j.min), j.max - margin * (j.max - j.min)))
+                    for j in cfg.joints})
+    return out
+
+
+def _figures(summary: dict, plants: dict) -> dict:
+    js = summary["joints"]
+    t_min = max(abs(j["target"] - j["start"]) / plants[n].max_speed for n, j in js.items())
+    settle = max((j["settle_s"] for j in js.values()), default=math.nan)
+    if any(not math.isfinite(j["settle_s"]) for j in js.values()):
+        settle = math.nan
+    held = all(abs(j["error"]) <= TOL for j in js.values())
+    return {"reached": bool(summary["reached"] and held and math.isfinite(settle)),
+            "loop_reached": bool(summary["reached"]), "frames": summary["frames"],
+            "min_time_s": t_min, "settle_s": settle,
+            "settle_ratio": settle / t_min if t_min > 0 and math.isfinite(settle) else math.nan,
+            "overshoot": max(j["overshoot"] for j in js.values()),
+            "error": max(abs(j["error"]) for j in js.values()),
+            "stopped": summary.get("stopped"),
+            "joints": {n: {k: j[k] for k in ("start", "target", "final", "error", "settle_s", "overshoot")}
+                       for n, j in js.items()}}
+
+
+class _LimitWatch:
+    """Checks every command and every true joint value of a loop against the limits."""
+
+    def __init__(self, loop, limits) -> None:
+        self.loop, self.limits = loop, limits
+        self.violations: list[str] = []
+        self.max_excess = 0.0
+        inner = loop._send
+
+        def send(cmd, now):
+            for n, u in cmd.items():
+                lim = limits[n]
+                if not lim.lo - 1e-9 <= u <= lim.hi + 1e-9:
+                    self.violations.append(f"command {n}={u:.4f} outside [{lim.lo}, {lim.hi}] at t={now:.3f}")
+            inner(cmd, now)
+            tr = loop.truth() if loop.truth is not None else None
+            for n, q in (tr or {}).items():
+                lim = limits[n]
+                ex = max(lim.lo - q, q - lim.hi, 0.0)
+                self.max_excess = max(self.max_excess, ex)
+                if ex > TOL:
+                    self.violations.append(f"joint {n} truly at {q:.4f}, past [{lim.lo}, {lim.hi}] at t={now:.3f}")
+
+        loop._send = send
+
+
+def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: int = 0, calib=None,
+              record: str | None = None, sensor=None, hold_frames: int = 10) -> dict:
+    """Both phases (see the module docstring); returns the figures (rad, s, ms)."""
+    from controller.perturbed_camera import PerturbedCamera
+    from controller.servo_loop import build_loop
+    from i2j.perturb import PERTURBATIONS
+    from rig.assembly import open_rig
+    from rig.rigfile import load_rig
+    from rig.telemetry import Recorder
+
+    if sensor is None:
+        from i2j.sensor import JointSensor
+
+        sensor = JointSensor.load(model)
+    cfg = load_rig("sim")
+    tmp = None
+    if record is None:
+        tmp = tempfile.TemporaryDirectory(prefix="i2j-bench-loop-")
+        record = os.path.join(tmp.name, "bench.rrd")
+    t_wall = time.perf_counter()
+    per_target: list[dict] = []
+    with open_rig(cfg, seed=seed) as rig, Recorder(record, joints=rig.joints) as rec:
+        loop = build_loop(rig, sensor, calib=calib, recorder=rec, hold_frames=hold_frames)
+        plants = {n: law.plant for n, law in loop.law.joints.items()}
+        limits = limits_from_rig(cfg)
+        watches = [_LimitWatch(loop, limits)]
+        timer = loop.timer
+        for tg in random_targets(cfg, targets, seed + 1):
+            t_min = max(abs(tg[n] - (rig.truth() or tg)[n]) / plants[n].max_speed for n in tg)
+            res = loop.run(tg, timeout=max(3.0, 3.0 * t_min + 2.0))
+            per_target.append(_figures(res.summary(), plants))
+            if res.stopped:  # a fresh loop (fresh filter and law) on the same rig, as an operator would
+                loop = build_loop(rig, sensor, calib=calib, recorder=rec, hold_frames=hold_frames)
+                loop.timer = timer
+                watches.append(_LimitWatch(loop, limits))
+        frames = rec.frames
+        timing = timer.summary()
+        violations = [v for w in watches for v in w.violations]
+        max_excess = max(w.max_excess for w in watches)
+    ratios = np.array([p["settle_ratio"] for p in per_target], float)
+    reached = sum(p["reached"] for p in per_target)
+
+    hostile: list[dict] = []
+    for k in range(perturbed):
+        name = PERTURBATIONS[k % len(PERTURBATIONS)]
+        with open_rig(cfg, seed=seed + 100 + k) as rig:
+            cam = PerturbedCamera(rig.camera, name, seed=seed + k)
+            loop = build_loop(rig, sensor, calib=calib, camera=cam, hold_frames=hold_frames)
+            watch = _LimitWatch(loop, limits_from_rig(cfg))
+            tg = random_targets(cfg, 1, seed + 200 + k)[0]
+            res = loop.run(tg, timeout=8.0)
+            f = _figures(res.summary(), {n: law.plant for n, law in loop.law.joints.items()})
+            outcome = "converged" if f["reached"] else ("stopped" if res.stopped else "timeout")
+            hostile.append({"perturbation": name, "outcome": outcome, "stopped": res.stopped,
+                            "error": f["error"], "frames": f["frames"], "occluded_frames": cam.stats["occluded"],
+                            "limit_violations": len(watch.violations), "max_excess_rad": watch.max_excess,
+                            "rejected": loop.filter.stats.get("rejected", 0)})
+            violations += watch.violations
+    if tmp is not None:
+        tmp.cleanup()
+        record = None
+    comp = timing.get("compute", {})
+    out = {
+        "targets": len(per_target), "reached": reached,
+        "median_settle_ratio": float(np.nanmedian(ratios)) if np.isfinite(ratios).any() else math.nan,
+        "max_settle_ratio": float(np.nanmax(ratios)) if np.isfinite(ratios).any() else math.nan,
+        "max_overshoot": max((p["overshoot"] for p in per_target), default=math.nan),
+        "max_error": max((p["error"] for p in per_target), default=math.nan),
+        "p99_ms": comp.get("p99_ms", math.nan), "p50_ms": comp.get("p50_ms", math.nan),
+        "telemetry_share": timing.get("telemetry_share", math.nan),
+        "sections_ms": {k: v for k, v in timing.items() if isinstance(v, dict)},
+        "frames": frames, "calibrated": calib is not None,
+        "perturbed": {"runs": len(hostile), "converged": sum(h["outcome"] == "converged" for h in hostile),
+                      "stopped_safely": sum(h["outcome"] == "stopped" for h in hostile),
+                      "timed_out": sum(h["outcome"] == "timeout" for h in hostile), "per_run": hostile},
+        "limit_violations": len(violations), "violations": violations[:10], "max_excess_rad": max_excess,
+        "per_target": per_target, "wall_s": time.perf_counter() - t_wall,
+        "criteria": {"tolerance_rad": TOL, "settle_ratio_max": 1.5, "overshoot_max": 0.1, "p99_ms_max": 15.0},
+    }
+    if record:
+        out["recording"] = record
+    out["pass"] = bool(out["reached"] == out["targets"] and out["median_settle_ratio"] <= 1.5
+                       and out["max_overshoot"] <= 0.1 and out["p99_ms"] <= 15.0 and out["limit_violations"] == 0
+                       and out["perturbed"]["timed_out"] == 0)
+    return out
+
+
+def compare(calib, **kw) -> dict:
+    """The same bench without and with a calibration, side by side: ``{"nominal": …, "calibrated": …}``."""
+    return {"nominal": run_bench(calib=None, **kw), "calibrated": run_bench(calib=calib, **kw)}
+
+
+def cli(args: argparse.Namespace) -> dict:
+    quick = bool(getattr(args, "quick", False))
+    kw = dict(model=getattr(args, "model", None) or "sim", targets=8 if quick else 50, perturbed=3 if quick else 12,
+              seed=int(getattr(args, "seed", 0) or 0))
+    calib = getattr(args, "calib", None)
+    out = run_bench(calib=calib, **kw)
+    out["quick"] = quick
+    return out
