@@ -691,13 +691,15 @@ class DynamixelServo(Servo):
         self.bus.write(self.id, "torque_enable", 1 if on else 0)
         self._torque = bool(on)
 
-    def close(self) -> None:
-        """Torque off (three tries), then release the bus; safe to call twice."""
+    def close(self, torque_off: bool = True) -> None:
+        """Torque off (three tries; ``torque_off=False`` leaves it holding), then release the bus.
+
+        Safe to call twice."""
         if self._closed:
             return
         self._closed = True
         try:
-            if self.bus.is_open:
+            if self.bus.is_open and torque_off:
                 for attempt in range(1, 4):
                     try:
                         self.torque(False)
