@@ -1,0 +1,57 @@
+"""The image-to-joint networks, built by architecture name.
+
+Every model maps ``x [N, 3, H, W]`` (float, after :mod:`i2j.preprocess`) to
+``(value [N, J] rad, log_sigma [N, J])``.
+
+- ``fast``: the real-time default (:mod:`i2j.models.fast`).
+- ``vgg16``: the paper's modified VGG-16 (:mod:`i2j.models.vgg16`).
+- ``densenet121``, ``densenet201``, ``inception_v3``, ``efficientnet_b0``, ``mobilenet_v2``: the
+  paper's comparison backbones, through torchvision when it is installed (:mod:`i2j.models.backbones`).
+"""
+
+from __future__ import annotations
+
+from i2j.errors import ArchitectureError
+from i2j.models.backbones import BACKBONES, BackboneJoints
+from i2j.models.base import JointNet
+from i2j.models.fast import FastJoints
+from i2j.models.vgg16 import VGG16Joints
+from i2j.preprocess import Preprocess
+
+ARCHITECTURES = ("fast", "vgg16") + tuple(BACKBONES)
+# The paper calls MobileNet what torchvision ships as mobilenet_v2 (v1 is not in torchvision).
+ALIASES = {"mobilenet": "mobilenet_v2", "inceptionv3": "inception_v3", "efficientnetb0": "efficientnet_b0"}
+
+
+def canonical_arch(arch: str) -> str:
+    a = ALIASES.get(arch.lower(), arch.lower())
+    if a not in ARCHITECTURES:
+        raise ArchitectureError(f"unknown architecture {arch!r}: choose one of {', '.join(ARCHITECTURES)}")
+    return a
+
+
+def default_preprocess(arch: str) -> Preprocess:
+    """The input settings an architecture is trained with unless told otherwise."""
+    arch = canonical_arch(arch)
+    if arch == "fast":
+        return Preprocess(128, 96, "area", None, "bgr")
+    if arch == "vgg16":
+        return Preprocess(300, 300, "nearest", None, "rgb")  # the paper's
+    w, h = BACKBONES[arch][2]
+    return Preprocess(w, h, "nearest", None, "rgb")
+
+
+def build_model(arch: str, n_joints: int, preprocess: Preprocess | None = None, **options) -> JointNet:
+    """A fresh model of ``arch`` for ``n_joints`` joints at ``preprocess``'s input size."""
+    arch = canonical_arch(arch)
+    pre = preprocess or default_preprocess(arch)
+    size = (pre.width, pre.height)
+    if arch == "fast":
+        return FastJoints(n_joints, size, **options)
+    if arch == "vgg16":
+        return VGG16Joints(n_joints, size, **options)
+    return BackboneJoints(arch, n_joints, size, **options)
+
+
+__all__ = ["ARCHITECTURES", "build_model", "canonical_arch", "default_preprocess", "JointNet",
+           "FastJoints", "VGG16Joints", "BackboneJoints"]

@@ -1,0 +1,121 @@
+"""From a camera frame to the network's input tensor, with the settings the checkpoint carries.
+
+A frame of any size is accepted: an optional crop (fractions of the frame, so it means the same
+region at 480×330 and at 1080×720), then a resize to the model's input size, then ``/ 255`` and
+an optional per-channel mean/std. The paper's setting is the whole frame, 300×300,
+nearest-neighbour, ``/ 255``, RGB.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from i2j.errors import SensorError
+
+_INTERP = {"nearest": cv2.INTER_NEAREST, "area": cv2.INTER_AREA, "linear": cv2.INTER_LINEAR}
+
+
+@dataclass(frozen=True)
+class Preprocess:
+    """Resize and normalisation settings (stored in every checkpoint).
+
+    Attributes:
+        width, height: the network's input size, pixels.
+        interpolation: ``nearest`` (the paper's), ``area`` or ``linear``.
+        crop: ``(x0, y0, x1, y1)`` as fractions of the frame's width and height, or None for
+            the whole frame.
+        color: channel order fed to the network, ``rgb`` or ``bgr``.
+        mean, std: per-channel normalisation applied after ``/ 255`` (None: none).
+    """
+
+    width: int = 300
+    height: int = 300
+    interpolation: str = "nearest"
+    crop: tuple[float, float, float, float] | None = None
+    color: str = "rgb"
+    mean: tuple[float, float, float] | None = None
+    std: tuple[float, float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.width < 8 or self.height < 8:
+            raise ValueError(f"input size {self.width}x{self.height} is too small (at least 8x8)")
+        if self.interpolation not in _INTERP:
+            raise ValueError(f"interpolation {self.interpolation!r}: use one of {sorted(_INTERP)}")
+        if self.color not in ("rgb", "bgr"):
+            raise ValueError(f"color {self.color!r}: use 'rgb' or 'bgr'")
+        if self.crop is not None:
+            x0, y0, x1, y1 = self.crop
+            if not (0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1):
+                raise ValueError(f"crop {self.crop}: need 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        for k in ("crop", "mean", "std"):
+            if d[k] is not None:
+                d[k] = [float(v) for v in d[k]]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Preprocess":
+        d = dict(d)
+        for k in ("crop", "mean", "std"):
+            if d.get(k) is not None:
+                d[k] = tuple(float(v) for v in d[k])
+        return cls(**d)
+
+    # ---------------------------------------------------------------------------------------
+
+    def image(self, image: np.ndarray, what: str = "image") -> np.ndarray:
+        """One BGR uint8 frame [H, W, 3] → uint8 [height, width, 3] in the network's channel order."""
+        check_image(image, what)
+        if self.crop is not None:
+            h, w = image.shape[:2]
+            x0, y0, x1, y1 = self.crop
+            image = image[int(round(y0 * h)) : max(int(round(y1 * h)), int(round(y0 * h)) + 1),
+                          int(round(x0 * w)) : max(int(round(x1 * w)), int(round(x0 * w)) + 1)]
+        if image.shape[1] != self.width or image.shape[0] != self.height:
+            image = cv2.resize(image, (self.width, self.height), interpolation=_INTERP[self.interpolation])
+        if self.color == "rgb":
+            image = image[:, :, ::-1]
+        return np.ascontiguousarray(image)
+
+    def batch_uint8(self, images: Sequence[np.ndarray]) -> np.ndarray:
+        """Frames → uint8 array [N, height, width, 3] (what a training cache stores)."""
+        if len(images) == 0:
+            return np.zeros((0, self.height, self.width, 3), np.uint8)
+        return np.stack([self.image(im, f"image {i}") for i, im in enumerate(images)])
+
+    def tensor(self, batch_uint8: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """uint8 [N, H, W, 3] → float32 [N, 3, H, W] (channels-last in memory), normalised."""
+        x = torch.as_tensor(batch_uint8)
+        x = x.permute(0, 3, 1, 2).float().mul_(1.0 / 255.0)
+        if self.mean is not None:
+            x = x - torch.tensor(self.mean).view(1, 3, 1, 1)
+        if self.std is not None:
+            x = x / torch.tensor(self.std).view(1, 3, 1, 1)
+        return x.contiguous(memory_format=torch.channels_last)
+
+    def __call__(self, images: Sequence[np.ndarray]) -> torch.Tensor:
+        return self.tensor(self.batch_uint8(images))
+
+
+PAPER = Preprocess(300, 300, "nearest", None, "rgb")
+
+
+def check_image(image: object, what: str = "image") -> None:
+    """Raise :class:`SensorError` unless ``image`` is a BGR uint8 array [H, W, 3]."""
+    if not isinstance(image, np.ndarray):
+        raise SensorError(f"{what} is a {type(image).__name__}, not a numpy array: pass a BGR uint8 frame [H, W, 3]")
+    if image.dtype != np.uint8:
+        raise SensorError(f"{what} has dtype {image.dtype}: pass a BGR uint8 frame [H, W, 3] (convert with "
+                          "np.clip(x, 0, 255).astype(np.uint8))")
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise SensorError(f"{what} has shape {image.shape}: pass a 3-channel BGR frame [H, W, 3] "
+                          "(grey: cv2.cvtColor(img, cv2.COLOR_GRAY2BGR); BGRA: cv2.COLOR_BGRA2BGR)")
+    if image.shape[0] < 2 or image.shape[1] < 2:
+        raise SensorError(f"{what} has shape {image.shape}: too small to be a camera frame")

@@ -1,0 +1,590 @@
+"""Training: the paper's two stages, our better defaults, resumable, deterministic, DDP-ready.
+
+Two stages, as the paper does them: ``transfer`` (the convolutions frozen, only the head learns)
+and ``finetune`` (everything learns, at a lower learning rate). The paper's preset is VGG-16,
+300×300 nearest-neighbour input, MSE, Adam, batch 16, 150 epochs. Our default preset trains the
+``fast`` model from scratch (so its first stage trains everything), weights recent samples more
+(the real rig drifts: DESIGN.md), augments photometrically, and fits σ.
+
+The value is trained with MSE on labels normalised per joint; σ with a Gaussian negative
+log-likelihood on the *detached* value (the value is what MSE made it, σ learns how wrong it
+tends to be). After training, σ is calibrated by one scale factor per joint on held-out
+residuals (see :func:`calibrate`), so that 2σ holds about 94 % of the errors.
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the same code joins a process group (gloo on CPU, NCCL
+on GPU), wraps the model in DistributedDataParallel, splits every epoch's samples between
+ranks, and lets rank 0 alone write files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from i2j.checkpoint import read_checkpoint, model_from_checkpoint, save_checkpoint
+from i2j.errors import TrainError
+from i2j.models import JointNet, build_model, canonical_arch, default_preprocess
+from i2j.preprocess import Preprocess
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # the paper: VGG-16, frozen convs then fine-tuning, MSE, Adam, batch 16, 150 epochs
+    "paper": dict(arch="vgg16", epochs=150, transfer_fraction=0.5, batch_size=16, lr=1e-4, lr_finetune=1e-5,
+                  weight_decay=0.0, optimizer="adam", augment=[], jitter=0.0, recency_halflife=None,
+                  cosine=False),
+    # ours: the fast model, AdamW + cosine, recent samples weighted, photometric jitter
+    "default": dict(arch="fast", epochs=60, transfer_fraction=0.8, batch_size=32, lr=3e-3, lr_finetune=3e-4,
+                    weight_decay=1e-4, optimizer="adamw", augment=None, jitter=1.0, recency_halflife=150.0,
+                    cosine=True),
+}
+
+
+@dataclass
+class TrainConfig:
+    """Everything that decides a training run (stored in the checkpoint).
+
+    Attributes:
+        arch: ``fast`` | ``vgg16`` | a comparison backbone.
+        preset: the preset the other fields started from (``default`` | ``paper``).
+        epochs: total epochs, both stages together.
+        transfer_fraction: share of the epochs in the first stage (frozen convolutions when the
+            model starts from pretrained weights; all layers otherwise).
+        batch_size: samples per step (all ranks together under DDP).
+        lr, lr_finetune: learning rates of the two stages.
+        weight_decay, optimizer: ``adam`` | ``adamw``.
+        cosine: cosine decay of the learning rate inside each stage.
+        seed: decides initialisation, sample order, augmentation and dropout.
+        augment: names of :mod:`i2j.perturb` perturbations applied at random (None: all; []: none).
+        augment_p: probability that a sample gets one of those perturbations.
+        jitter: strength of our photometric/shift jitter (0 off, 1 default).
+        recency_halflife: samples are drawn with weight 2^-(age / halflife), age counted in
+            samples back from the newest training sample (None: uniform).
+        sigma_weight: weight of the σ head's NLL term.
+        input: input settings (``Preprocess`` dict) or None for the architecture's default.
+        weights: a local torchvision VGG-16 weights file (``--weights``), or None.
+        model_options: extra constructor options of the model.
+        threads: torch CPU threads (0: leave as is).
+    """
+
+    arch: str = "fast"
+    preset: str = "default"
+    epochs: int = 60
+    transfer_fraction: float = 0.8
+    batch_size: int = 32
+    lr: float = 3e-3
+    lr_finetune: float = 3e-4
+    weight_decay: float = 1e-4
+    optimizer: str = "adamw"
+    cosine: bool = True
+    seed: int = 0
+    augment: list[str] | None = None
+    augment_p: float = 0.2
+    jitter: float = 1.0
+    recency_halflife: float | None = 150.0
+    sigma_weight: float = 0.5
+    input: dict | None = None
+    weights: str | None = None
+    model_options: dict = field(default_factory=dict)
+    threads: int = 0
+
+    @classmethod
+    def from_preset(cls, preset: str = "default", **overrides) -> "TrainConfig":
+        if preset not in PRESETS:
+            raise TrainError(f"unknown preset {preset!r}: choose one of {', '.join(PRESETS)}")
+        kw = dict(PRESETS[preset])
+        kw.update({k: v for k, v in overrides.items() if v is not None or k in ("recency_halflife", "augment")})
+        names = {f.name for f in fields(cls)}
+        bad = [k for k in kw if k not in names]
+        if bad:
+            raise TrainError(f"unknown training options {bad}")
+        return cls(preset=preset, **kw)
+
+    def preprocess(self) -> Preprocess:
+        return Preprocess.from_dict(self.input) if self.input else default_preprocess(self.arch)
+
+    def stages(self) -> list[tuple[str, int, float]]:
+        """``[(name, epochs, lr), ...]``."""
+        n1 = int(round(self.epochs * self.transfer_fraction))
+        first = "transfer" if self.weights else "train"
+        out = [(first, n1, self.lr), ("finetune", self.epochs - n1, self.lr_finetune)]
+        return [s for s in out if s[1] > 0]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class TrainResult:
+    checkpoint_path: Path | None
+    sensor: Any  # i2j.sensor.JointSensor
+    history: list[dict]
+    calibration: dict
+    seconds: float
+
+
+# ------------------------------------------------------------------------------------------
+# Distributed helpers: the same code runs alone or under torchrun.
+
+
+def _dist_init() -> tuple[int, int]:
+    import torch.distributed as dist
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
+# ------------------------------------------------------------------------------------------
+# Data: decoded and resized once, kept as uint8.
+
+
+def parse_range(text: str | None, n: int, what: str = "range") -> list[int] | None:
+    """``"START:STOP"`` (0-based, STOP exclusive; either may be empty) → indices, or None."""
+    if text is None:
+        return None
+    try:
+        a, b = (text.split(":") + [""])[:2] if ":" in text else (None, None)
+        if a is None:
+            raise ValueError
+        lo = int(a) if a.strip() else 0
+        hi = int(b) if b.strip() else n
+    except ValueError:
+        raise TrainError(f"{what} {text!r} is not START:STOP (0-based sample indices, STOP exclusive)") from None
+    lo, hi = (lo + n if lo < 0 else lo), (hi + n if hi < 0 else hi)
+    if not (0 <= lo < hi <= n):
+        raise TrainError(f"{what} {text!r} is outside the data set's 0:{n}")
+    return list(range(lo, hi))
+
+
+def load_inputs(ds, indices: Sequence[int], pre: Preprocess, progress: bool = False) -> np.ndarray:
+    """Samples ``indices`` of a :class:`rig.dataset.Dataset` → uint8 [N, H, W, 3] network inputs."""
+    it = indices
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(indices, desc="load", unit="img", file=sys.stderr, leave=False)
+    return pre.batch_uint8([ds.image(i) for i in it]) if len(indices) else pre.batch_uint8([])
+
+
+def _perturb_fn(names: list[str] | None) -> tuple[Callable | None, list[str]]:
+    try:
+        from i2j import perturb as P
+    except Exception:
+        return None, []
+    chosen = list(P.PERTURBATIONS) if names is None else list(names)
+    bad = [n for n in chosen if n not in P.PERTURBATIONS]
+    if bad:
+        raise TrainError(f"unknown perturbations {bad}: choose from {list(P.PERTURBATIONS)}")
+    return P.perturb, chosen
+
+
+def _jitter(x: torch.Tensor, g: torch.Generator, strength: float) -> torch.Tensor:
+    """Photometric jitter and small shifts, on a float batch [N,3,H,W] in [0,1]."""
+    n = x.shape[0]
+    s = strength
+    u = lambda *shape: torch.rand(*shape, generator=g)
+    gain = 1 + s * 0.35 * (2 * u(n, 1, 1, 1) - 1)
+    chan = 1 + s * 0.08 * (2 * u(n, 3, 1, 1) - 1)
+    bias = s * 0.08 * (2 * u(n, 1, 1, 1) - 1)
+    gamma = torch.exp(s * 0.35 * (2 * u(n, 1, 1, 1) - 1))
+    x = (x.clamp(1e-4, 1) ** gamma) * gain * chan + bias
+    # a shift of up to ~3 % of the frame: the camera or the rig moved a little
+    h, w = x.shape[-2:]
+    dx = int(round(float(s * 0.03 * w * (2 * u(1) - 1))))
+    dy = int(round(float(s * 0.03 * h * (2 * u(1) - 1))))
+    if dx or dy:
+        x = torch.roll(x, shifts=(dy, dx), dims=(2, 3))
+    noise = s * 0.02 * u(1)
+    x = x + noise * torch.randn(x.shape, generator=g)
+    return x.clamp_(0, 1)
+
+
+def recency_weights(n: int, halflife: float | None) -> np.ndarray:
+    """Weights of samples 0..n-1 in time order, the newest weighing 1 (uniform when None)."""
+    if not halflife:
+        return np.ones(n)
+    age = np.arange(n)[::-1].astype(float)
+    return 0.5 ** (age / float(halflife))
+
+
+# ------------------------------------------------------------------------------------------
+# The loop.
+
+
+def predict_arrays(model: JointNet, pre: Preprocess, X: np.ndarray, batch: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 inputs [N,H,W,3] → (value [N,J] rad, raw σ [N,J] rad before calibration)."""
+    model.eval()
+    vs, ss = [], []
+    with torch.inference_mode():
+        for i in range(0, len(X), batch):
+            v, ls = model(pre.tensor(X[i : i + batch]))
+            vs.append(v.numpy())
+            ss.append(torch.exp(ls).numpy())
+    if not vs:
+        j = model.n_joints
+        return np.zeros((0, j)), np.zeros((0, j))
+    return np.concatenate(vs).astype(np.float64), np.concatenate(ss).astype(np.float64)
+
+
+def calibrate(values: np.ndarray, sigmas: np.ndarray, truth: np.ndarray, joints: Sequence[str],
+              cover: float = 0.94, on: str = "validation") -> dict:
+    """One σ scale per joint so that ``cover`` of held-out errors lie inside 2σ.
+
+    Returns ``{joint: {"sigma_scale", "mae", "cover_1s", "cover_2s", "n", "on"}}`` (coverages
+    after scaling, on the same residuals: an in-sample figure; report coverage on other data).
+    """
+    out = {}
+    for j, name in enumerate(joints):
+        err = np.abs(truth[:, j] - values[:, j])
+        z = err / np.maximum(sigmas[:, j], 1e-9)
+        s = float(np.quantile(z, cover) / 2.0) if len(z) else 1.0
+        s = max(s, 1e-3)
+        out[name] = {"sigma_scale": s, "mae": float(err.mean()) if len(err) else float("nan"),
+                     "cover_1s": float(np.mean(z / s <= 1)) if len(z) else float("nan"),
+                     "cover_2s": float(np.mean(z / s <= 2)) if len(z) else float("nan"),
+                     "n": int(len(z)), "on": on}
+    return out
+
+
+def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: TrainConfig,
+        val: tuple[np.ndarray, np.ndarray] | None = None, progress: bool = True,
+        state: dict | None = None, on_epoch: Callable[[dict, dict], None] | None = None,
+        stop_after: int | None = None) -> list[dict]:
+    """Train ``model`` in place on uint8 inputs ``X [N,H,W,3]`` and labels ``Y [N,J]`` (rad, time order).
+
+    ``state`` (from a checkpoint's ``train_state``) resumes after its last finished epoch;
+    ``on_epoch(entry, train_state)`` is called after every epoch (rank 0 writes checkpoints there).
+    ``stop_after`` ends the run after that epoch, as an interruption would (time-boxed runs, tests).
+    Returns the history (one dict per epoch).
+    """
+    rank, world = _dist_init()
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    if len(X) < 2:
+        raise TrainError(f"training needs at least 2 samples, got {len(X)}")
+    n, J = Y.shape
+    if state is None:
+        mean = Y.mean(0)
+        scale = np.maximum(Y.std(0), 1e-3)
+        model.set_output_affine(mean, scale)
+    scale_t = model.out_scale.clone()
+    pfn, pnames = _perturb_fn(config.augment)
+    w = recency_weights(n, config.recency_halflife)
+    w_t = torch.as_tensor(w / w.sum(), dtype=torch.float64)
+    Yt = torch.as_tensor(Y, dtype=torch.float32)
+    history: list[dict] = list(state["history"]) if state else []
+    start_epoch = int(state["epoch"]) if state else 0
+    net: nn.Module = model
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
+    per_rank = max(1, config.batch_size // world)
+    steps = max(1, n // (per_rank * world))
+
+    bar = None
+    if progress and rank == 0:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.epochs, initial=start_epoch, desc=f"train {config.arch}", unit="epoch", file=sys.stderr)
+
+    epoch = 0
+    opt = None
+    opt_stage = None
+    for stage, n_ep, lr0 in config.stages():
+        frozen = stage == "transfer"
+        for p in model.backbone_parameters():
+            p.requires_grad_(not frozen)
+        params = [p for p in model.parameters() if p.requires_grad]
+        for e in range(n_ep):
+            epoch += 1
+            if epoch <= start_epoch or (stop_after is not None and epoch > stop_after):
+                continue
+            if opt is None or opt_stage != stage:
+                cls = torch.optim.AdamW if config.optimizer == "adamw" else torch.optim.Adam
+                opt = cls(params, lr=lr0, weight_decay=config.weight_decay)
+                opt_stage = stage
+                if state and state.get("stage") == stage and state.get("optimizer"):
+                    try:
+                        opt.load_state_dict(state["optimizer"])
+                    except Exception:
+                        pass  # a changed parameter set: start the optimiser afresh
+            # everything random in this epoch derives from (seed, epoch): resumable and identical
+            torch.manual_seed(config.seed * 100003 + epoch)
+            g = torch.Generator().manual_seed(config.seed * 7919 + epoch)
+            rng = np.random.default_rng([config.seed, epoch])
+            order = torch.multinomial(w_t, steps * per_rank * world, replacement=True, generator=g)
+            order = order.view(steps, world, per_rank)[:, rank]
+            net.train()
+            if frozen:
+                for m in model.modules():  # frozen convolutions keep their batch-norm statistics too
+                    if isinstance(m, nn.BatchNorm2d) and m in set(model.features.modules()):
+                        m.eval()
+            tot = 0.0
+            for s in range(steps):
+                if config.cosine:
+                    frac = ((e * steps + s) / max(1, n_ep * steps))
+                    lr = lr0 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+                else:
+                    lr = lr0
+                for gp in opt.param_groups:
+                    gp["lr"] = lr
+                idx = order[s].numpy()
+                xb = X[idx]
+                if pfn is not None and config.augment_p > 0 and pnames:
+                    xb = xb.copy()
+                    for k in range(len(xb)):
+                        if rng.random() < config.augment_p:
+                            xb[k] = pfn(xb[k], pnames[int(rng.integers(len(pnames)))], rng)
+                x = pre.tensor(xb) if pre.mean is None and pre.std is None else None
+                if x is None:
+                    x = pre.tensor(xb)
+                if config.jitter > 0:
+                    if pre.mean is None and pre.std is None:
+                        x = _jitter(x, g, config.jitter).contiguous(memory_format=torch.channels_last)
+                yb = Yt[idx]
+                value, log_sigma = net(x)
+                err = (value - yb) / scale_t
+                mse = (err ** 2).mean()
+                ls_n = log_sigma - torch.log(scale_t)
+                nll = (ls_n + 0.5 * err.detach() ** 2 * torch.exp(-2 * ls_n)).mean()
+                loss = mse + config.sigma_weight * nll
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                tot += float(mse.detach())
+            entry = {"epoch": epoch, "stage": stage, "lr": float(opt.param_groups[0]["lr"]),
+                     "train_loss": tot / steps}
+            if world > 1:
+                import torch.distributed as dist
+
+                t = torch.tensor([entry["train_loss"]])
+                dist.all_reduce(t)
+                entry["train_loss"] = float(t) / world
+            if val is not None and len(val[0]):
+                v, _ = predict_arrays(model, pre, val[0])
+                err = np.abs(v - val[1])
+                entry["val_mae"] = float(err.mean())
+                for j in range(J):
+                    entry[f"val_mae_{j}"] = float(err[:, j].mean())
+            history.append(entry)
+            if bar is not None:
+                bar.set_postfix({k: f"{entry[k]:.3g}" for k in ("train_loss", "val_mae") if k in entry})
+                bar.update(1)
+            if on_epoch is not None and rank == 0:
+                on_epoch(entry, {"epoch": epoch, "stage": stage, "optimizer": opt.state_dict(), "history": history})
+    if bar is not None:
+        bar.close()
+    if world > 1:  # batch-norm statistics are per rank: rank 0's become everyone's
+        import torch.distributed as dist
+
+        for b in model.buffers():
+            dist.broadcast(b, 0)
+    for p in model.parameters():
+        p.requires_grad_(True)
+    model.eval()
+    return history
+
+
+# ------------------------------------------------------------------------------------------
+# From a data set to a checkpoint.
+
+
+def _write_curves(history: list[dict], out: Path) -> tuple[Path, Path | None]:
+    """Learning curves beside the checkpoint: ``NAME.curves.csv`` and ``NAME.curves.png``."""
+    csv_path = out.with_suffix(".curves.csv")
+    keys: list[str] = []
+    for h in history:
+        keys += [k for k in h if k not in keys]
+    with open(csv_path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        for h in history:
+            w.writerow(h)
+    png = out.with_suffix(".curves.png")
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        ep = [h["epoch"] for h in history]
+        ax.plot(ep, [h["train_loss"] for h in history], label="train loss (MSE, normalised)")
+        if any("val_mae" in h for h in history):
+            ax.plot([h["epoch"] for h in history if "val_mae" in h],
+                    [h["val_mae"] for h in history if "val_mae" in h], label="validation MAE (rad)")
+        ax.set_yscale("log")
+        ax.set_xlabel("epoch")
+        ax.legend()
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(png, dpi=100)
+        plt.close(fig)
+    except Exception:  # a plot is a convenience; the CSV is the record
+        png = None
+    return csv_path, png
+
+
+def _ranges(idx: Sequence[int]) -> str:
+    idx = list(idx)
+    if not idx:
+        return ""
+    if idx == list(range(idx[0], idx[-1] + 1)):
+        return f"{idx[0]}:{idx[-1] + 1}"
+    return ",".join(str(i) for i in idx)
+
+
+def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: TrainConfig,
+          out: str | os.PathLike | None = None, progress: bool = True, resume: bool = False,
+          stop_after: int | None = None) -> TrainResult:
+    """Train ``config.arch`` on samples ``train_idx`` of ``ds`` (a :class:`rig.dataset.Dataset`).
+
+    Validation samples ``val_idx`` give the per-epoch ``val_mae`` and the σ calibration (without
+    them σ is calibrated on the training residuals, which flatters it; the checkpoint says which).
+    With ``out`` the checkpoint is written after every epoch (resumable with ``resume=True``) and
+    the learning curves beside it. Samples are taken in the order given (time order matters
+    for recency weighting).
+    """
+    from i2j.models.vgg16 import VGG16Joints, load_imagenet_features
+    from i2j.sensor import JointSensor
+
+    t_start = time.time()
+    config = replace(config, arch=canonical_arch(config.arch))
+    rank, world = _dist_init()
+    train_idx, val_idx = list(train_idx), list(val_idx or [])
+    if len(train_idx) < 2:
+        raise TrainError(f"need at least 2 training samples, got {len(train_idx)}")
+    joints = list(ds.joints)
+    pre = config.preprocess()
+    torch.manual_seed(config.seed)
+    model = build_model(config.arch, len(joints), pre, **config.model_options)
+    if config.weights:
+        if not isinstance(model, VGG16Joints):
+            raise TrainError(f"--weights loads torchvision VGG-16 convolutions: it needs --arch vgg16, not {config.arch}")
+        load_imagenet_features(model, config.weights)
+    out_path = Path(out) if out else None
+    state = None
+    if resume:
+        if out_path is None or not out_path.is_file():
+            raise TrainError(f"--resume: no checkpoint at {out_path} to resume from")
+        d = read_checkpoint(out_path)
+        if not d.get("train_state"):
+            raise TrainError(f"--resume: {out_path} has no training state (a shipped or stripped file)")
+        if d["arch"] != config.arch:
+            raise TrainError(f"--resume: {out_path} holds a {d['arch']!r} model, the run asks for {config.arch!r}")
+        model = model_from_checkpoint(d, str(out_path))
+        state = d["train_state"]
+    labels = ds.labels()
+    Y = labels[train_idx]
+    Yv = labels[val_idx] if val_idx else np.zeros((0, len(joints)))
+    X = load_inputs(ds, train_idx, pre, progress and rank == 0)
+    Xv = load_inputs(ds, val_idx, pre, progress and rank == 0)
+    provenance = {"dataset": str(getattr(ds, "root", "")), "dataset_name": Path(str(getattr(ds, "root", ""))).name,
+                  "dataset_meta": {k: v for k, v in (getattr(ds, "meta", {}) or {}).items()
+                                   if isinstance(v, (str, int, float, list))},
+                  "train_range": _ranges(train_idx), "val_range": _ranges(val_idx),
+                  "label_ranges": {j: [float(Y[:, k].min()), float(Y[:, k].max())] for k, j in enumerate(joints)},
+                  "software_version": _version(), "adapted_on": []}
+
+    def pack(history, calibration, train_state=None) -> dict:
+        d = {"arch": config.arch, "model_options": dict(config.model_options),
+             "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
+             "preprocess": pre.to_dict(), "joints": joints, "config": config.to_dict(),
+             "calibration": calibration, "history": history, "provenance": provenance}
+        if train_state is not None:
+            d["train_state"] = train_state
+        return d
+
+    def on_epoch(entry, train_state):
+        if out_path is not None:
+            save_checkpoint(out_path, pack(train_state["history"], {}, train_state))
+            _write_curves(train_state["history"], out_path)
+
+    history = fit(model, pre, X, Y, config, val=(Xv, Yv) if len(Xv) else None, progress=progress,
+                  state=state, on_epoch=on_epoch, stop_after=stop_after)
+    if stop_after is not None and len(history) < config.epochs:
+        return TrainResult(out_path, None, history, {}, time.time() - t_start)
+    if len(Xv):
+        v, s = predict_arrays(model, pre, Xv)
+        calibration = calibrate(v, s, Yv, joints, on=f"validation {_ranges(val_idx)}")
+    else:
+        v, s = predict_arrays(model, pre, X)
+        calibration = calibrate(v, s, Y, joints, on="training residuals (no validation set: optimistic)")
+    final = pack(history, calibration, {"epoch": len(history), "stage": history[-1]["stage"] if history else "",
+                                        "optimizer": None, "history": history})
+    if out_path is not None and rank == 0:
+        save_checkpoint(out_path, final)
+        _write_curves(history, out_path)
+    return TrainResult(out_path, JointSensor.from_checkpoint(final), history, calibration, time.time() - t_start)
+
+
+def _version() -> str:
+    from i2j import __version__
+
+    return __version__
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = text.lower().split("x")
+        return int(w), int(h)
+    except ValueError:
+        raise TrainError(f"--input {text!r} is not WIDTHxHEIGHT (e.g. 128x96)") from None
+
+
+def cli(args: argparse.Namespace) -> dict:
+    """``i2j train``: see ``i2j train --help``."""
+    from rig.dataset import Dataset
+
+    ds = Dataset(args.data)
+    n = len(ds)
+    tr = parse_range(args.train_range, n, "--train-range")
+    va = parse_range(args.val_range, n, "--val-range")
+    if tr is None:
+        tr = list(range(n)) if va is None else [i for i in range(n) if i not in set(va)]
+    over: dict[str, Any] = {}
+    if args.arch:
+        over["arch"] = canonical_arch(args.arch)
+    for k in ("epochs", "seed", "weights"):
+        if getattr(args, k, None) is not None:
+            over[k] = getattr(args, k)
+    for k in ("batch_size", "lr", "threads"):
+        if getattr(args, k, None) is not None:
+            over[k] = getattr(args, k)
+    if getattr(args, "augment", None) is not None:
+        over["augment"] = [] if args.augment in ("", "none") else (None if args.augment == "all" else args.augment.split(","))
+    if getattr(args, "halflife", None) is not None:
+        over["recency_halflife"] = None if args.halflife <= 0 else args.halflife
+    preset = args.preset or "default"
+    if preset == "paper" and "arch" in over and args.arch == "fast":
+        over.pop("arch")  # --arch's default; the paper's preset means VGG-16
+    cfg = TrainConfig.from_preset(preset, **over)
+    if getattr(args, "input", None) or getattr(args, "crop", None):
+        base = default_preprocess(cfg.arch).to_dict()
+        if args.input:
+            base["width"], base["height"] = _size(args.input)
+        if args.crop:
+            try:
+                base["crop"] = [float(v) for v in args.crop.split(",")]
+                assert len(base["crop"]) == 4
+            except (ValueError, AssertionError):
+                raise TrainError(f"--crop {args.crop!r} is not X0,Y0,X1,Y1 (fractions of the frame)") from None
+        cfg.input = Preprocess.from_dict(base).to_dict()
+    res = train(ds, tr, va, cfg, args.out, progress=not getattr(args, "no_progress", False), resume=args.resume)
+    summary = {"checkpoint": str(res.checkpoint_path), "arch": cfg.arch, "preset": preset, "epochs": len(res.history),
+               "train_range": _ranges(tr), "val_range": _ranges(va or []), "seconds": round(res.seconds, 1),
+               "joints": {j: {"val_mae": c["mae"], "sigma_scale": c["sigma_scale"], "cover_2s": c["cover_2s"]}
+                          for j, c in res.calibration.items()}}
+    return summary

@@ -1,0 +1,123 @@
+"""Training: real small runs that must learn, resume exactly, repeat under a seed, and run under DDP."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from i2j.checkpoint import load_checkpoint
+from i2j.cli import main
+from i2j.errors import TrainError
+from i2j.train import PRESETS, TrainConfig, parse_range, recency_weights, train
+from net_helpers import make_bar_dataset
+from rig.dataset import Dataset
+
+SMALL = dict(input={"width": 64, "height": 48, "interpolation": "area", "crop": None, "color": "bgr",
+                    "mean": None, "std": None},
+             batch_size=8, lr=3e-3, lr_finetune=1e-3, augment=[], threads=1,
+             model_options={"widths": [8, 16, 16, 16], "hidden": 32})
+
+
+@pytest.fixture(scope="module")
+def bars(tmp_path_factory):
+    return Dataset(make_bar_dataset(tmp_path_factory.mktemp("bars") / "ds", n=32))
+
+
+def test_small_training_lowers_the_loss_and_writes_everything(bars, tmp_path):
+    cfg = TrainConfig.from_preset("default", epochs=20, seed=0, jitter=0.0, **SMALL)
+    out = tmp_path / "m.pt"
+    res = train(bars, range(24), range(24, 32), cfg, out, progress=False)
+    h = res.history
+    assert len(h) == 20 and {"epoch", "stage", "train_loss", "val_mae"} <= set(h[0])
+    assert [e["stage"] for e in h][-1] == "finetune" and h[0]["stage"] == "train"
+    assert np.mean([e["train_loss"] for e in h[-3:]]) < 0.5 * np.mean([e["train_loss"] for e in h[:2]])
+    assert h[-1]["val_mae"] < h[0]["val_mae"]
+    assert out.is_file() and out.with_suffix(".curves.csv").is_file() and out.with_suffix(".curves.png").is_file()
+    model, d = load_checkpoint(out)
+    assert d["arch"] == "fast" and d["joints"] == ["a", "b"]
+    assert d["provenance"]["train_range"] == "0:24" and d["provenance"]["val_range"] == "24:32"
+    assert set(d["calibration"]) == {"a", "b"} and d["calibration"]["b"]["sigma_scale"] > 0
+    v, s = res.sensor.predict([bars.image(i) for i in range(24, 32)])
+    assert v.shape == (8, 2) and (s > 0).all()
+
+
+def test_training_is_deterministic_and_resumes_exactly(bars, tmp_path):
+    cfg = TrainConfig.from_preset("default", epochs=4, seed=3, **SMALL)
+    a = train(bars, range(24), None, cfg, tmp_path / "a.pt", progress=False)
+    b = train(bars, range(24), None, cfg, tmp_path / "b.pt", progress=False)
+    # interrupted after 2 epochs, then resumed
+    part = train(bars, range(24), None, cfg, tmp_path / "c.pt", progress=False, stop_after=2)
+    assert part.sensor is None and len(part.history) == 2
+    c = train(bars, range(24), None, cfg, tmp_path / "c.pt", progress=False, resume=True)
+    sa, sb, sc = (load_checkpoint(tmp_path / f"{n}.pt")[1]["state_dict"] for n in "abc")
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+        assert torch.equal(sa[k], sc[k]), k
+    assert [e["train_loss"] for e in c.history] == [e["train_loss"] for e in a.history]
+
+
+def test_presets_and_bad_input(bars, tmp_path):
+    p = TrainConfig.from_preset("paper")
+    assert (p.arch, p.epochs, p.batch_size, p.optimizer) == ("vgg16", 150, 16, "adam")
+    assert p.lr_finetune < p.lr and p.augment == [] and p.recency_halflife is None
+    with pytest.raises(TrainError, match="unknown preset"):
+        TrainConfig.from_preset("fancy")
+    with pytest.raises(TrainError, match="START:STOP"):
+        parse_range("12", 30)
+    with pytest.raises(TrainError, match="outside"):
+        parse_range("0:99", 30)
+    assert parse_range("-5:", 30) == list(range(25, 30))
+    with pytest.raises(TrainError, match="--arch vgg16"):
+        train(bars, range(8), None, TrainConfig.from_preset("default", epochs=1, weights="x.pth", **SMALL), None,
+              progress=False)
+    w = recency_weights(300, 100)
+    assert w[-1] == 1.0 and abs(w[-101] - 0.5) < 1e-12
+
+
+def test_paper_preset_vgg16_trains_a_step(bars, tmp_path):
+    cfg = TrainConfig.from_preset("paper", epochs=2, batch_size=4, threads=1,
+                                  input={"width": 32, "height": 32, "interpolation": "nearest", "crop": None,
+                                         "color": "rgb", "mean": None, "std": None})
+    res = train(bars, range(8), range(8, 12), cfg, None, progress=False)
+    assert [e["stage"] for e in res.history] == ["train", "finetune"]
+    assert np.isfinite(res.history[-1]["val_mae"])
+
+
+def test_cli_train(bars, tmp_path, capsys):
+    out = tmp_path / "cli.pt"
+    rc = main(["train", "--data", str(bars.root), "--out", str(out), "--epochs", "2", "--train-range", "0:24",
+               "--val-range", "24:32", "--input", "64x48", "--augment", "none", "--threads", "1", "--no-progress",
+               "--json"])
+    assert rc == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["epochs"] == 2 and set(summary["joints"]) == {"a", "b"}
+    assert load_checkpoint(out)[1]["preprocess"]["width"] == 64
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_gloo_processes(bars, tmp_path):
+    out = tmp_path / "ddp.pt"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), "-m", "i2j", "train", "--data", str(bars.root), "--out", str(out),
+           "--epochs", "16", "--train-range", "0:24", "--val-range", "24:32", "--input", "64x48", "--batch-size", "8",
+           "--augment", "none", "--threads", "1", "--no-progress", "--json"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = [json.loads(l) for l in r.stdout.splitlines() if l.startswith("{")]
+    assert len(lines) == 2 and all(l["epochs"] == 16 for l in lines)  # both ranks ran the whole run
+    # gradients were averaged: both ranks end with the same weights, hence the same validation figures
+    assert lines[0]["joints"] == lines[1]["joints"]
+    _, d = load_checkpoint(out)
+    h = d["history"]
+    assert len(h) == 16 and np.mean([e["train_loss"] for e in h[-3:]]) < np.mean([e["train_loss"] for e in h[:3]])
