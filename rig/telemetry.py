@@ -39,6 +39,7 @@ import math
 import os
 import signal
 import struct
+import sys
 import tempfile
 import threading
 import warnings
@@ -92,6 +93,13 @@ def default_blueprint():
         ),
         collapse_panels=True,
     )
+
+
+def viewer_can_run() -> bool:
+    """Whether a live viewer window can open here (a display on Linux; macOS and Windows have one)."""
+    if sys.platform.startswith("linux") or "bsd" in sys.platform:
+        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return True
 
 
 _OPEN: "weakref.WeakSet[Recorder]" = weakref.WeakSet()
@@ -162,7 +170,10 @@ class Recorder:
         self.rec = rr.RecordingStream(app_id, recording_id=recording_id)
         bp = default_blueprint() if blueprint else None
         self.viewer = False
-        if spawn:
+        if spawn and not viewer_can_run():
+            warnings.warn("no display for a live Rerun viewer (DISPLAY / WAYLAND_DISPLAY unset); recording to "
+                          f"{self.path} only: open it later with `rerun {self.path}`", stacklevel=2)
+        elif spawn:
             try:
                 self.rec.spawn(connect=False)
                 self.rec.set_sinks(rr.FileSink(str(self.path)), rr.GrpcSink(), default_blueprint=bp)
@@ -245,6 +256,8 @@ class Recorder:
             self._closed = True
         try:
             self.rec.flush(timeout_sec=10.0)
+        except RuntimeError as e:  # a live viewer that went away; the file sink still gets everything
+            log.warning("recording %s: flushing to the live viewer failed: %s", self.path, e)
         finally:
             self.rec.disconnect()
             _OPEN.discard(self)

@@ -242,3 +242,24 @@ def test_errors_are_servo_errors():
     for cls in (PortNotFoundError, PortPermissionError, ServoSilentError, ServoCorruptError, ServoModelError,
                 ServoMissingError, ServoStatusError):
         assert issubclass(cls, ServoError)
+
+
+def test_emulated_servo_can_follow_a_sim_servo():
+    from rig.sim import SimClock, SimServo
+    from rig.sim.dynamixel_emulator import SimServoPhysics
+
+    joint = JointConfig(name="b", servo="sim", min=-2.0, max=2.0, sim={"offset": 0.1, "tau": 0.02})
+    sim = SimServo(joint, SimClock(realtime=True))
+    physics = SimServoPhysics(sim, rad_per_tick=0.005113, zero_tick=512)
+    with DynamixelEmulator([EmulatedServo(1, "ax-12a", physics=physics)]) as emu:
+        cfg = JointConfig(name="b", servo="dynamixel", port=emu.port, id=1, model="ax-12a")
+        servo = DynamixelServo.from_config(cfg)
+        try:
+            servo.command(0.4)
+            deadline = time.monotonic() + 3.0
+            while abs(servo.read() - 0.5) > 0.01 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            # The encoder now reports the simulated truth: command 0.4 + hidden offset 0.1.
+            assert servo.read() == pytest.approx(0.5, abs=0.01)
+        finally:
+            servo.close()

@@ -169,3 +169,13 @@ def test_joint_order_is_fixed(tmp_path):
     assert r["estimate/q"].names == ["b", "a"]
     assert r["estimate/q"].joint("a").tolist() == [1.0, 3.0]
     assert np.isnan(r["estimate/q"].joint("b")[1])
+
+
+def test_spawn_without_a_display_records_to_the_file(tmp_path, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.warns(UserWarning, match="no display for a live Rerun viewer"):
+        rec = Recorder(tmp_path / "s.rrd", spawn=True)
+    with rec:
+        rec.log_frame(0, 0.0, estimate={"a": 1.0})
+    assert not rec.viewer and len(read_recording(tmp_path / "s.rrd")["estimate/q"]) == 1
