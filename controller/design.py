@@ -20,6 +20,8 @@ python-control 0.10 has no ``pid`` helper; the controller is built from ``contro
 
 from __future__ import annotations
 
+import copy
+import functools
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -159,6 +161,36 @@ def _ok(d: Design, pm: float, gm_db: float) -> bool:
     return d.stable and d.pm_deg >= pm and d.gm_db >= gm_db
 
 
+def _loop_poly(plant_z: control.TransferFunction, kp: float, ki: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Numerator and denominator of C(z)·P(z) for the PI ``kp + ki·dt/(z − 1)`` (ZOH of Ki/s)."""
+    num_p, den_p = (np.atleast_1d(np.squeeze(x)) for x in control.tfdata(plant_z))
+    num_c, den_c = np.array([kp, ki * dt - kp]), np.array([1.0, -1.0])
+    return np.polymul(num_c, num_p), np.polymul(den_c, den_p)
+
+
+def _quick_ok(plant_z, kp: float, ki: float, dt: float, pm: float, gm_db: float, n: int = 1500) -> bool:
+    """The search's screen: margins of the discrete PI loop on a dense frequency grid (numpy),
+    and closed-loop poles from the characteristic polynomial. The chosen design is then
+    evaluated with ``control.stability_margins`` (``evaluate``)."""
+    num, den = _loop_poly(plant_z, kp, ki, dt)
+    char = np.polyadd(den, num)
+    if np.max(np.abs(np.roots(char))) >= 1.0:
+        return False
+    w = np.geomspace(1e-3, math.pi / dt, n)
+    z = np.exp(1j * w * dt)
+    L = np.polyval(num, z) / np.polyval(den, z)
+    mag, ph = np.abs(L), np.unwrap(np.angle(L))
+    # phase margin at every gain crossover, gain margin at every −180° (mod 360°) crossing
+    for i in np.flatnonzero((mag[:-1] - 1) * (mag[1:] - 1) <= 0):
+        if math.degrees(ph[i]) + 180.0 - 360.0 * math.floor((math.degrees(ph[i]) + 180.0) / 360.0) < pm:
+            return False
+    pr = (np.degrees(ph) + 180.0) / 360.0
+    for i in np.flatnonzero(np.floor(pr[:-1]) != np.floor(pr[1:])):
+        if 20 * math.log10(max(mag[i], 1e-300)) > -gm_db:
+            return False
+    return True
+
+
 def design_pid(plant: ServoPlant, dt: float = 1 / 30, loop_delay: float = 0.05, *,
                kp: float | None = None, ki: float | None = None, kd: float = 0.0, tf: float = 0.01,
                pm_target: float = PM_TARGET_DEG, gm_target_db: float = GM_TARGET_DB,
@@ -175,20 +207,42 @@ def design_pid(plant: ServoPlant, dt: float = 1 / 30, loop_delay: float = 0.05, 
     """
     if kp is not None and ki is not None:
         return evaluate(plant, dt, loop_delay, kp, ki, kd, tf).check(pm_min, gm_min_db)
+    best = _search(plant, dt, loop_delay, kp, kd, tf, pm_target, gm_target_db)
+    return copy.copy(best).check(pm_min, gm_min_db)
+
+
+@functools.lru_cache(maxsize=64)
+def _search(plant: ServoPlant, dt: float, loop_delay: float, kp: float | None, kd: float, tf: float,
+            pm_target: float, gm_target_db: float) -> Design:
+    # Cached: a search is ~150 margin evaluations (a second or two); the same plant at the same
+    # rate gets the same gains.
     best: Design | None = None
+    best_pair: tuple[float, float] | None = None
+    Pz = plant.discrete(dt, loop_delay)
+
+    def ok(kp_, ki_):
+        if kd:  # the screen knows PI only; a PID is evaluated in full
+            return _ok(evaluate(plant, dt, loop_delay, kp_, ki_, kd, tf), pm_target, gm_target_db)
+        return _quick_ok(Pz, kp_, ki_, dt, pm_target, gm_target_db)
+
     for kp_try in ([kp] if kp is not None else [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6]):
         lo, hi = 0.0, 4.0 / dt  # beyond ki·dt ≈ 4 no sampled integrator loop is stable
-        if not _ok(evaluate(plant, dt, loop_delay, kp_try, 1e-3, kd, tf), pm_target, gm_target_db):
+        if not ok(kp_try, 1e-3):
             continue
-        for _ in range(22):
+        for _ in range(16):
             mid = 0.5 * (lo + hi)
-            if _ok(evaluate(plant, dt, loop_delay, kp_try, mid, kd, tf), pm_target, gm_target_db):
+            if ok(kp_try, mid):
                 lo = mid
             else:
                 hi = mid
-        if lo > 0 and (best is None or lo > best.ki):
-            best = evaluate(plant, dt, loop_delay, kp_try, lo, kd, tf)
+        if lo > 0 and (best_pair is None or lo > best_pair[1]):
+            best_pair = (kp_try, lo)
+    if best_pair is not None:
+        best = evaluate(plant, dt, loop_delay, best_pair[0], best_pair[1], kd, tf)
+        # the screen's grid may be a hair optimistic: step back until the exact margins hold
+        while not _ok(best, pm_target, gm_target_db) and best.ki > 1e-3:
+            best = evaluate(plant, dt, loop_delay, best_pair[0], 0.98 * best.ki, kd, tf)
     if best is None:
         raise DesignError(f"joint {plant.name!r}: no PI gains reach PM ≥ {pm_target}° and GM ≥ {gm_target_db} dB "
                           f"at dt = {dt * 1e3:.1f} ms with {(plant.dead_time + loop_delay) * 1e3:.0f} ms loop delay")
-    return best.check(pm_min, gm_min_db)
+    return best
