@@ -272,7 +272,8 @@ def kfold(ds, indices: Sequence[int], k: int, config, *, out_dir: Path | None = 
     mae = np.array([r["overall"]["mae"] for r in rows])
     mse = np.array([r["overall"]["mse"] for r in rows])
     stat = lambda a: {"mean": float(a.mean()), "std": float(a.std()), "min": float(a.min()), "max": float(a.max())}
-    out: dict[str, Any] = {"k": int(k), "shuffle": False, "config": config.to_dict(), "folds": rows,
+    out: dict[str, Any] = {"k": int(k), "shuffle": False, "range": [int(idx[0]), int(idx[-1]) + 1],
+                           "config": config.to_dict(), "folds": rows,
                            "mae": stat(mae), "mse": stat(mse)}
     if keep_errors:
         out["errors"] = errors
@@ -397,7 +398,7 @@ def _range(text: str | None, n: int, what: str) -> list[int] | None:
 
 def cli(args: argparse.Namespace) -> dict:
     """``i2j evaluate --model M --data DIR [--range A:B] [--perturb all|names] [--kfold K]
-    [--report DIR] [--compare-augmented] [--backbones all|names] [--train-range A:B]
+    [--report DIR] [--compare-augmented] [--backbones all|names] [--train-range A:B] [--kfold-range A:B]
     [--train-epochs N] [--truth label|true] [--batch N] [--seed S]``."""
     from rig.dataset import Dataset
 
@@ -423,7 +424,8 @@ def cli(args: argparse.Namespace) -> dict:
     config = base_config(sensor, epochs=epochs, seed=seed) if want_train else None
     models_dir = report_dir / "models" if report_dir is not None else None
     if args.kfold:
-        summary["kfold"] = kfold(ds, idx, int(args.kfold), config, out_dir=models_dir, batch=batch, truth=truth,
+        kidx = _range(getattr(args, "kfold_range", None), n, "--kfold-range") or idx
+        summary["kfold"] = kfold(ds, kidx, int(args.kfold), config, out_dir=models_dir, batch=batch, truth=truth,
                                  progress=progress)
     if getattr(args, "compare_augmented", False) or getattr(args, "backbones", None):
         train_idx = _range(getattr(args, "train_range", None), n, "--train-range")
@@ -447,7 +449,46 @@ def cli(args: argparse.Namespace) -> dict:
 
         summary["report"] = str(report_dir)
         summary["files"] = write_report(report_dir, summary, sensor, ds, idx, preds)
+    if not getattr(args, "json", False):
+        print_summary(summary)
+        summary["_printed"] = True
     return summary
+
+
+def print_summary(s: dict, file=None) -> None:
+    """The readable face of a summary: one line per joint and condition."""
+    f = file or sys.stdout
+
+    def line(label: str, m: dict) -> str:
+        cov = "" if m["cover_2s"] is None or (isinstance(m["cover_2s"], float) and math.isnan(m["cover_2s"])) \
+            else f"  1σ {100 * m['cover_1s']:5.1f} %  2σ {100 * m['cover_2s']:5.1f} %"
+        return (f"  {label:<14} MAE {m['mae']:.4f}  MSE {m['mse']:.4f}  max {m['max']:.3f}  "
+                f"<0.05 {100 * m['lt_0.05']:5.1f} %  >0.15 {100 * m['gt_0.15']:5.1f} %{cov}")
+
+    rng = s.get("range")
+    print(f"{s.get('model')} ({s.get('arch')}) on {s.get('data')}: {s['count']} samples"
+          f"{f' {rng[0]}:{rng[1]}' if rng else ''}, rad", file=f)
+    for j, m in s["joints"].items():
+        print(line(f"joint {j}", m), file=f)
+    if s.get("ms_per_image") is not None:
+        print(f"  {s['ms_per_image']:.2f} ms per image (batched)", file=f)
+    for c, r in (s.get("perturbed") or {}).items():
+        print(line(c, r["overall"]), file=f)
+    kf = s.get("kfold")
+    if kf:
+        print(f"  {kf['k']}-fold MAE {kf['mae']['mean']:.4f} ± {kf['mae']['std']:.4f} "
+              f"(folds {kf['mae']['min']:.4f}–{kf['mae']['max']:.4f})", file=f)
+    aug = s.get("augmentation")
+    if aug:
+        for key in ("without", "with"):
+            worst = max([aug[key]["overall"]["mae"]] + [r["overall"]["mae"] for r in aug[key].get("perturbed", {}).values()])
+            print(f"  trained {key} augmentation: clean MAE {aug[key]['overall']['mae']:.4f}, worst perturbed {worst:.4f}",
+                  file=f)
+    for a, r in ((s.get("backbones") or {}).get("rows") or {}).items():
+        print(f"  backbone {a:<16} " + (f"test MSE {r['test_mse']:.4f}" if r.get("available") else "not available here"),
+              file=f)
+    if s.get("report"):
+        print(f"  report: {s['report']}/report.md", file=f)
 
 
 def _backbone_list(spec: str) -> list[str]:

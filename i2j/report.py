@@ -428,9 +428,11 @@ def write_markdown(path: Path, summary: dict, files: dict, history_len: int) -> 
         L.append(f"| all | | {_f(kf['mae']['mean'])} ± {_f(kf['mae']['std'])} (range {_f(kf['mae']['min'])}–"
                  f"{_f(kf['mae']['max'])}) | {_f(kf['mse']['mean'])} | | | |")
         L.append("")
-        L.append(f"Each fold trains a fresh model ({kf['config'].get('arch')}, {kf['config'].get('epochs')} epochs) on "
-                 f"{kf['k'] - 2} folds, validates on the fold before the test fold in time, and tests on its fold "
-                 "(the paper's 8:1:1 at k = 10).")
+        r0, r1 = kf.get("range") or (kf["folds"][0]["test"][0], kf["folds"][-1]["test"][1])
+        L.append(f"Samples {r0}:{r1} in {kf['k']} contiguous folds. Each fold trains a fresh model "
+                 f"({kf['config'].get('arch')}, {kf['config'].get('epochs')} epochs) on the other {kf['k'] - 2} folds, "
+                 "validates on the fold before the test fold in time (σ is calibrated there), and tests on its "
+                 "fold: the paper's 8:1:1 at k = 10.")
         L.append("")
         L.append("![k-fold](kfold.png)")
         L.append("")
