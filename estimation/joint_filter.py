@@ -1,16 +1,22 @@
 """The joint filter: a joint estimate the controller can trust, from readings that are noisy,
 late, ambiguous and sometimes wrong, and the commanded motion.
 
-State, per joint (joints are independent blocks; one block is a 2-state Kalman filter)::
+State, per joint (joints are independent blocks; one block is a 3-state Kalman filter)::
 
-    x = [q, d]    q the joint angle (rad), d the unmodelled rate (rad/s)
+    x = [q, d, b]    q the joint angle (rad), d the unmodelled rate (rad/s),
+                     b the sensor's slowly varying error (rad)
 
 Process model, between events, with ``m`` the servo's commanded response
 (:class:`estimation.servo_model.ServoModel`: first order, rate limited, dead time)::
 
     q̇ = m(q, u(t − dead_time)) + d        ḋ = −d / tau_d + w
 
-``d`` absorbs what the servo model misses (a wrong time constant, backlash, a push). Before the
+``d`` absorbs what the servo model misses (a wrong time constant, backlash, a push). ``b`` is the
+part of the sensor's error that persists from frame to frame (the same scene gives the same error;
+an occlusion gives a steady wrong answer): a Gauss–Markov process of stationary σ ``bias_sigma``
+and correlation time ``bias_tau``, so that many readings of a still arm do not make the filter
+believe it knows the angle better than the sensor's persistent error allows (``bias_sigma = 0``
+removes it: a 2-state filter). Before the
 filter has seen a command for a joint, ``m ≡ 0`` and ``d`` is undamped: a constant-velocity model.
 The model is integrated exactly and linearised at the estimate (F = [[∂q'/∂q, dt], [0, φ]]);
 the noise is filterpy's ``Q_continuous_white_noise`` on (q, d) with spectral density
@@ -18,7 +24,7 @@ the noise is filterpy's ``Q_continuous_white_noise`` on (q, d) with spectral den
 (``walk²·dt``) and a model error proportional to the commanded displacement
 (``(model_error · Δq_model)²``): the faster the commanded motion, the less the model is trusted.
 
-Measurement: ``z = q + v``, ``v ~ N(0, σ²)`` with σ the reading's own per-joint σ. A reading
+Measurement: ``z = q + b + v``, ``v ~ N(0, σ²)`` with σ the reading's own per-joint σ. A reading
 whose normalised innovation ``y²/S`` exceeds the χ²(1) quantile ``gate`` is rejected and counted;
 after ``reset_after`` s of uninterrupted rejections the joint's variance is inflated to the
 innovation and the reading taken (the model, not the sensor, was wrong).
@@ -47,7 +53,7 @@ from estimation.errors import EstimationError
 from estimation.servo_model import ServoModel
 
 # Indices in a joint's state list (a flat list of floats, so a snapshot is a cheap copy).
-_Q, _D, _P00, _P01, _P11, _TACC, _RUN0, _RUNN = range(8)
+_Q, _D, _B, _P00, _P01, _P02, _P11, _P12, _P22, _TACC, _RUN0, _RUNN = range(12)
 
 ACCEPTED, REJECTED, RESET, NO_INFO = "accepted", "rejected", "reset", "no-info"
 
@@ -75,6 +81,8 @@ class JointFilter:
     accel : spectral density root of d's white noise while commanded (rad/s^1.5).
     free_accel : the same before any command (constant-velocity mode), rad/s^1.5.
     walk : random walk of q (rad/√s). model_error : relative error of the commanded displacement.
+    bias_sigma : stationary σ of the sensor's persistent error b (rad); 0 disables it.
+    bias_tau : its correlation time (s).
     tau_d : correlation time of the unmodelled rate d (s); the default ``inf`` makes d a random
         walk, so the angle's σ keeps growing while readings are missing.
     history : how far back (s) a late reading can still be applied at its image time.
@@ -84,8 +92,9 @@ class JointFilter:
 
     def __init__(self, joints: Iterable[str], params: dict | None = None, *, q0: dict | None = None,
                  sigma0: float = 5.0, rate_sigma0: float = 1.0, gate: float = 0.99,
-                 accel: float = 3.0, free_accel: float = 30.0, walk: float = 0.02,
-                 model_error: float = 0.1, tau_d: float = math.inf, history: float = 1.0,
+                 accel: float = 0.3, free_accel: float = 30.0, walk: float = 0.02,
+                 model_error: float = 0.2, bias_sigma: float = 0.03, bias_tau: float = 2.0,
+                 tau_d: float = math.inf, history: float = 1.0,
                  reset_after: float = 1.5, engine: str = "fast"):
         self.joints: list[str] = list(joints)
         if not self.joints:
@@ -93,10 +102,11 @@ class JointFilter:
         if len(set(self.joints)) != len(self.joints):
             raise EstimationError(f"joint names repeat: {self.joints}")
         for k, v in dict(sigma0=sigma0, rate_sigma0=rate_sigma0, accel=accel, free_accel=free_accel,
-                         walk=walk, model_error=model_error, tau_d=tau_d, history=history,
+                         walk=walk, model_error=model_error, bias_sigma=bias_sigma, bias_tau=bias_tau,
+                         tau_d=tau_d, history=history,
                          reset_after=reset_after).items():
             v = _num(v, k)
-            if math.isnan(v) or v < 0 or (k in ("sigma0", "tau_d") and v <= 0) or (
+            if math.isnan(v) or v < 0 or (k in ("sigma0", "tau_d", "bias_tau") and v <= 0) or (
                     math.isinf(v) and k != "tau_d"):
                 raise EstimationError(f"JointFilter: {k} = {v!r} must be a finite number ≥ 0"
                                       + (" (> 0; inf allowed)" if k == "tau_d" else ""))
@@ -119,19 +129,22 @@ class JointFilter:
         self._walk2 = float(walk) ** 2
         self._kappa2 = float(model_error) ** 2
         self.tau_d = float(tau_d)
+        self.bias_sigma = float(bias_sigma)
+        self.bias_tau = float(bias_tau)
         self.history = float(history)
         self.reset_after = float(reset_after)
         self.engine = engine
         self._kf = None
         if engine == "filterpy":
             from filterpy.kalman import KalmanFilter
-            self._kf = [KalmanFilter(dim_x=2, dim_z=1) for _ in self.joints]
+            self._kf = [KalmanFilter(dim_x=3, dim_z=1) for _ in self.joints]
             for kf in self._kf:
-                kf.H = np.array([[1.0, 0.0]])
+                kf.H = np.array([[1.0, 0.0, 1.0]])
 
         nan = math.nan
         self._s: list[list[float]] = [
-            [0.0, 0.0, sigma0 ** 2, 0.0, rate_sigma0 ** 2, nan, nan, 0.0] for _ in self.joints]
+            [0.0, 0.0, 0.0, sigma0 ** 2, 0.0, 0.0, rate_sigma0 ** 2, 0.0, bias_sigma ** 2, nan, nan, 0.0]
+            for _ in self.joints]
         if q0:
             for n, v in q0.items():
                 i = self._joint(n, "q0")
@@ -238,6 +251,11 @@ class JointFilter:
             c11 = dv * dv * p00 + 2 * dv * p01 + p11
             P[n] = np.array([[p00, c01], [c01, c11]])
         return q, qd, P
+
+    @property
+    def bias(self) -> dict[str, tuple[float, float]]:
+        """The sensor's persistent error b per joint: (estimate rad, σ rad)."""
+        return {n: (s[_B], math.sqrt(s[_P22])) for n, s in zip(self.joints, self._s)}
 
     @property
     def sigma(self) -> dict[str, float]:
@@ -358,33 +376,53 @@ class JointFilter:
         q00 = qc * dt2 * dt / 3.0 + self._walk2 * dt + self._kappa2 * disp * disp
         q01 = qc * dt2 / 2.0
         q11 = qc * dt
+        if self.bias_sigma > 0.0:
+            psi = math.exp(-dt / self.bias_tau)
+            q22 = self.bias_sigma * self.bias_sigma * (1.0 - psi * psi)
+        else:
+            psi, q22 = 1.0, 0.0
         if self._trace is not None:
-            f = self._trace[i]  # F_total ← F_step · F_total (both upper triangular)
-            f[0], f[1], f[2] = E * f[0], E * f[1] + dt * f[2], phi * f[2]
+            f = self._trace[i]  # F_total ← F_step · F_total ([f00, f01, f11, f22] of a block-triangular F)
+            f[0], f[1], f[2], f[3] = E * f[0], E * f[1] + dt * f[2], phi * f[2], psi * f[3]
         if self._kf is not None:
-            self._step_filterpy(i, qn, E, dt, phi, q00, q01, q11)
+            self._step_filterpy(i, qn, E, dt, phi, psi, q00, q01, q11, q22)
             return
         d = s[_D]
-        p00, p01, p11 = s[_P00], s[_P01], s[_P11]
-        # F = [[E, dt], [0, phi]];  P' = F P Fᵀ + Q
+        p00, p01, p02, p11, p12 = s[_P00], s[_P01], s[_P02], s[_P11], s[_P12]
+        # F = [[E, dt, 0], [0, phi, 0], [0, 0, psi]];  P' = F P Fᵀ + Q
         a00 = E * p00 + dt * p01
         a01 = E * p01 + dt * p11
         s[_Q] = qn + dt * d
         s[_D] = phi * d
+        s[_B] *= psi
         s[_P00] = a00 * E + a01 * dt + q00
         s[_P01] = a01 * phi + q01
+        s[_P02] = (E * p02 + dt * p12) * psi
         s[_P11] = phi * phi * p11 + q11
+        s[_P12] = phi * psi * p12
+        s[_P22] = psi * psi * s[_P22] + q22
 
-    def _step_filterpy(self, i, qn, E, dt, phi, q00, q01, q11) -> None:
+    def _load_kf(self, i: int):
         s, kf = self._s[i], self._kf[i]
-        kf.x = np.array([[s[_Q]], [s[_D]]])
-        kf.P = np.array([[s[_P00], s[_P01]], [s[_P01], s[_P11]]])
-        F = np.array([[E, dt], [0.0, phi]])
-        # The model's nonlinear part enters as a control term: F x + B·1 = [qn + dt·d, phi·d].
-        B = np.array([[qn - E * s[_Q]], [0.0]])
-        kf.predict(u=np.array([[1.0]]), B=B, F=F, Q=np.array([[q00, q01], [q01, q11]]))
-        s[_Q], s[_D] = float(kf.x[0, 0]), float(kf.x[1, 0])
-        s[_P00], s[_P01], s[_P11] = float(kf.P[0, 0]), float(kf.P[0, 1]), float(kf.P[1, 1])
+        kf.x = np.array([[s[_Q]], [s[_D]], [s[_B]]])
+        kf.P = np.array([[s[_P00], s[_P01], s[_P02]], [s[_P01], s[_P11], s[_P12]], [s[_P02], s[_P12], s[_P22]]])
+        return s, kf
+
+    @staticmethod
+    def _store_kf(s, kf) -> None:
+        x, P = kf.x, kf.P
+        s[_Q], s[_D], s[_B] = float(x[0, 0]), float(x[1, 0]), float(x[2, 0])
+        s[_P00], s[_P01], s[_P02] = float(P[0, 0]), float(P[0, 1]), float(P[0, 2])
+        s[_P11], s[_P12], s[_P22] = float(P[1, 1]), float(P[1, 2]), float(P[2, 2])
+
+    def _step_filterpy(self, i, qn, E, dt, phi, psi, q00, q01, q11, q22) -> None:
+        s, kf = self._load_kf(i)
+        F = np.array([[E, dt, 0.0], [0.0, phi, 0.0], [0.0, 0.0, psi]])
+        # The model's nonlinear part enters as a control term: F x + B·1 = [qn + dt·d, phi·d, psi·b].
+        B = np.array([[qn - E * s[_Q]], [0.0], [0.0]])
+        Q = np.array([[q00, q01, 0.0], [q01, q11, 0.0], [0.0, 0.0, q22]])
+        kf.predict(u=np.array([[1.0]]), B=B, F=F, Q=Q)
+        self._store_kf(s, kf)
 
     # ----------------------------------------------------------------------------------------
     # Update
@@ -394,8 +432,8 @@ class JointFilter:
         gate = self.gate_nis
         for i, (z, r) in readings.items():
             s = self._s[i]
-            y = z - s[_Q]
-            S = s[_P00] + r
+            y = z - s[_Q] - s[_B]
+            S = s[_P00] + 2.0 * s[_P02] + s[_P22] + r
             nis = y * y / S
             self.last_nis[self.joints[i]] = nis
             if nis > gate:
@@ -405,9 +443,12 @@ class JointFilter:
                 if t - s[_RUN0] < self.reset_after:
                     dec[i] = REJECTED
                     continue
-                # Rejected for too long: the model drifted, not the sensor. Inflate and take it.
+                # Rejected for too long: the model, not the sensor, is wrong (a stall, a push, a
+                # bad calibration). Inflate q, and d enough to hold the offset against the servo
+                # model's pull (q − q* = tau·d at rest), and take the reading.
                 s[_P00] = max(s[_P00], y * y)
-                s[_P01] = 0.0
+                s[_P11] = max(s[_P11], (y / self.models[i].tau) ** 2)
+                s[_P01] = s[_P02] = s[_P12] = 0.0
                 dec[i] = RESET
             else:
                 dec[i] = ACCEPTED
@@ -415,29 +456,27 @@ class JointFilter:
             s[_RUNN] = 0.0
             s[_TACC] = t if math.isnan(s[_TACC]) else max(s[_TACC], t)
             if self._kf is not None:
-                self._update_filterpy(i, z, r)
+                s, kf = self._load_kf(i)
+                kf.update(np.array([[z]]), R=np.array([[r]]))
+                self._store_kf(s, kf)
                 continue
-            p00, p01, p11 = s[_P00], s[_P01], s[_P11]
-            S = p00 + r
-            k0, k1 = p00 / S, p01 / S
+            p00, p01, p02, p11, p12, p22 = s[_P00], s[_P01], s[_P02], s[_P11], s[_P12], s[_P22]
+            h0, h1, h2 = p00 + p02, p01 + p12, p02 + p22  # P Hᵀ, H = [1, 0, 1]
+            S = h0 + h2 + r
+            k0, k1, k2 = h0 / S, h1 / S, h2 / S
             s[_Q] += k0 * y
             s[_D] += k1 * y
-            # Joseph form, as filterpy: P = (I − K H) P (I − K H)ᵀ + K R Kᵀ.
-            g = 1.0 - k0
-            s[_P00] = g * g * p00 + k0 * k0 * r
-            s[_P01] = g * (p01 - k1 * p00) + k0 * k1 * r
-            s[_P11] = k1 * k1 * p00 - 2.0 * k1 * p01 + p11 + k1 * k1 * r
+            s[_B] += k2 * y
+            # P − K S Kᵀ (filterpy's Joseph form gives the same to rounding; tests check).
+            s[_P00] = p00 - k0 * h0
+            s[_P01] = p01 - k0 * h1
+            s[_P02] = p02 - k0 * h2
+            s[_P11] = p11 - k1 * h1
+            s[_P12] = p12 - k1 * h2
+            s[_P22] = p22 - k2 * h2
         for i, n in enumerate(self.joints):
             self.last_decision[n] = dec.get(i, NO_INFO)
         return dec
-
-    def _update_filterpy(self, i: int, z: float, r: float) -> None:
-        s, kf = self._s[i], self._kf[i]
-        kf.x = np.array([[s[_Q]], [s[_D]]])
-        kf.P = np.array([[s[_P00], s[_P01]], [s[_P01], s[_P11]]])
-        kf.update(np.array([[z]]), R=np.array([[r]]))
-        s[_Q], s[_D] = float(kf.x[0, 0]), float(kf.x[1, 0])
-        s[_P00], s[_P01], s[_P11] = float(kf.P[0, 0]), float(kf.P[0, 1]), float(kf.P[1, 1])
 
     @staticmethod
     def _accepted(dec: dict[int, str]) -> bool:

@@ -85,13 +85,17 @@ class ServoModel:
         """Angle after ``dt`` s under a constant ``target`` (rad), and ∂q_new/∂q.
 
         Exact for the rate-limited first-order law: a saturated phase at ``max_speed`` until
-        ``|target − q| = max_speed · tau``, then an exponential approach.
+        ``|target − q| = max_speed · tau``, then an exponential approach. Inside the dead band
+        the angle does not change and the factor is ``exp(−dt/tau)`` (the servo holds).
         """
         e = target - q
         ae = abs(e)
         db = self.deadband
         if ae <= db:
-            return q, 1.0
+            # Inside the dead band the motor does not move, but it holds: the joint stays within
+            # the band rather than drifting (the returned factor is the holding servo's, not 1,
+            # so the filter's uncertainty stays anchored at rest).
+            return q, math.exp(-dt / self.tau)
         s = 1.0 if e > 0 else -1.0
         goal = target - s * db
         ae -= db

@@ -80,22 +80,22 @@ def smooth(joints: Iterable[str], measurements, commands: Iterable = (), params:
     for tc, u in sorted(commands, key=lambda c: float(c[0])):
         f.command(tc, u)
     J, N = len(joints), len(ms)
-    xs = np.zeros((J, N, 2)); Ps = np.zeros((J, N, 2, 2))
-    xp = np.zeros((J, N, 2)); Pp = np.zeros((J, N, 2, 2)); Fs = np.zeros((J, N, 2, 2))
+    xs = np.zeros((J, N, 3)); Ps = np.zeros((J, N, 3, 3))
+    xp = np.zeros((J, N, 3)); Pp = np.zeros((J, N, 3, 3)); Fs = np.zeros((J, N, 3, 3))
     targets = np.full((J, N), np.nan)
     acc = np.zeros((J, N), dtype=bool)
     ts = np.zeros(N)
 
     def grab(x, P, k):
-        for j, s in enumerate(f._s):
-            x[j, k] = (s[0], s[1])
-            P[j, k] = ((s[2], s[3]), (s[3], s[4]))
+        for j, s in enumerate(f._s):  # [q, d, b, p00, p01, p02, p11, p12, p22, ...]
+            x[j, k] = s[0:3]
+            P[j, k] = ((s[3], s[4], s[5]), (s[4], s[6], s[7]), (s[5], s[7], s[8]))
 
     for k, m in enumerate(ms):
-        f._trace = [[1.0, 0.0, 1.0] for _ in joints]
+        f._trace = [[1.0, 0.0, 1.0, 1.0] for _ in joints]
         f.predict(float(m.t))
         for j, tr in enumerate(f._trace):
-            Fs[j, k] = ((tr[0], tr[1]), (0.0, tr[2]))
+            Fs[j, k] = ((tr[0], tr[1], 0.0), (0.0, tr[2], 0.0), (0.0, 0.0, tr[3]))
         f._trace = None
         grab(xp, Pp, k)
         f.update(m)

@@ -38,21 +38,22 @@ def test_mean_bounds_and_nis_nees_helpers():
     assert s["inside"] and s["n"] == 3000
 
 
-def _consistency_run(commanded: bool, seed: int, n: int = 2500, nees_at=()):
+def _consistency_run(commanded: bool, seed: int, n: int = 2500, nees_at=(), bias: float = 0.0):
     rng = np.random.default_rng(seed)
-    walk, dt = 0.1, 1 / 30
+    walk, dt, bias_tau = 0.1, 1 / 30, 1.0
     m = ServoModel(tau=0.08, max_speed=3.0)
-    kw = dict(sigma0=1.0, rate_sigma0=0.0, accel=0.0, free_accel=0.0, walk=walk, model_error=0.0,
-              gate=1 - 1e-9)
+    kw = dict(sigma0=1.0, rate_sigma0=0.0, accel=0.0, free_accel=0.0, walk=walk, model_error=0.0, bias_sigma=bias,
+              bias_tau=bias_tau, gate=1 - 1e-9)
     f = JointFilter(["a"], {"a": {"tau": m.tau, "max_speed": m.max_speed}}, **kw)
     q, u = float(rng.normal()), 0.0  # truth drawn from the filter's prior N(0, 1)
+    b, psi = bias * float(rng.normal()), math.exp(-dt / bias_tau)  # the sensor's persistent error
     nis_v, nees_v = [], []
     for k in range(n):
         t = k * dt
         # u: the goal sent at the previous frame, in force since (the controller's loop)
         f.predict(t, {"a": u} if commanded else None)
         sig = float(rng.uniform(0.02, 0.2))
-        f.update(Reading(t=t, q={"a": q + rng.normal() * sig}, sigma={"a": sig}))
+        f.update(Reading(t=t, q={"a": q + b + rng.normal() * sig}, sigma={"a": sig}))
         nis_v.append(f.last_nis["a"])
         if k in nees_at:
             nees_v.append((f.state[0]["a"] - q) ** 2 / f.sigma["a"] ** 2)
@@ -62,13 +63,15 @@ def _consistency_run(commanded: bool, seed: int, n: int = 2500, nees_at=()):
         if commanded:
             q, _ = m.propagate(q, m.target(u), dt)
         q += rng.normal() * walk * math.sqrt(dt)
+        b = psi * b + bias * math.sqrt(1 - psi * psi) * rng.normal()
     return nis_v, nees_v
 
 
-@pytest.mark.parametrize("commanded", [False, True])
-def test_nis_inside_its_95_percent_bounds(commanded):
+@pytest.mark.parametrize("commanded,bias", [(False, 0.0), (True, 0.0), (True, 0.05)])
+def test_nis_inside_its_95_percent_bounds(commanded, bias):
     # Innovations of a consistent filter are white: the time average of one run is a valid test.
-    nis_v, _ = _consistency_run(commanded, seed=11)
+    # With bias > 0 the readings carry a persistent (Gauss–Markov) error the filter models.
+    nis_v, _ = _consistency_run(commanded, seed=11, bias=bias)
     s = summary(nis_v)
     assert s["inside"], s
 
@@ -87,7 +90,7 @@ def test_nees_inside_its_95_percent_bounds_over_independent_runs():
 def test_an_overconfident_sensor_shows_up_in_the_nis():
     # The same stream with σ reported 3× too small: the NIS mean must leave its bounds.
     rng = np.random.default_rng(4)
-    f = JointFilter(["a"], sigma0=1.0, rate_sigma0=0.0, free_accel=0.0, walk=0.02, gate=1 - 1e-9)
+    f = JointFilter(["a"], sigma0=1.0, rate_sigma0=0.0, free_accel=0.0, walk=0.02, bias_sigma=0.0, gate=1 - 1e-9)
     vals = []
     for k in range(1000):
         f.update(Reading(t=k / 30, q={"a": rng.normal() * 0.1}, sigma={"a": 0.1 / 3}))

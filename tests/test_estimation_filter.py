@@ -27,7 +27,8 @@ def test_static_state_matches_the_weighted_mean():
     # No process noise, no rate: the posterior is the inverse-variance weighted mean.
     rng = np.random.default_rng(1)
     s0 = 2.0
-    f = JointFilter(["a"], sigma0=s0, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0, gate=0.999999)
+    f = JointFilter(["a"], sigma0=s0, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0, bias_sigma=0.0,
+                    gate=0.999999)
     sig = rng.uniform(0.05, 0.5, 40)
     z = 0.3 + rng.normal(size=40) * sig
     for k in range(40):
@@ -66,7 +67,10 @@ def test_servo_model_is_the_exact_first_order_rate_limited_response(q0, target, 
     m = ServoModel(tau=0.05, max_speed=6.2, deadband=0.02)
     qn, E = m.propagate(q0, target, dt)
     assert qn == pytest.approx(_euler(m, q0, target, dt), abs=2e-4)
-    # E is ∂q_new/∂q0 (the filter's linearisation).
+    # E is ∂q_new/∂q0 (the filter's linearisation); inside the dead band the holding servo's factor.
+    if abs(target - q0) <= m.deadband:
+        assert qn == q0 and E == pytest.approx(math.exp(-dt / m.tau))
+        return
     h = 1e-6
     num = (m.propagate(q0 + h, target, dt)[0] - m.propagate(q0 - h, target, dt)[0]) / (2 * h)
     assert E == pytest.approx(num, abs=1e-5)
@@ -139,7 +143,7 @@ def test_outliers_rejected_and_consistent_readings_accepted_at_the_designed_rate
     # rejects ~1 % of good readings; 10σ outliers are all rejected.
     rng = np.random.default_rng(7)
     walk, dt, n = 0.05, 1 / 30, 4000
-    f = JointFilter(["a"], sigma0=1.0, rate_sigma0=0.0, free_accel=0.0, walk=walk, gate=0.99)
+    f = JointFilter(["a"], sigma0=1.0, rate_sigma0=0.0, free_accel=0.0, walk=walk, bias_sigma=0.0, gate=0.99)
     q, good_rej, outl_rej, outl = 0.0, 0, 0, 0
     for k in range(n):
         t = k * dt
@@ -200,20 +204,34 @@ def test_a_reading_older_than_the_history_is_dropped_and_counted():
 def test_missing_frames_grow_uncertainty_and_staleness():
     f = JointFilter(["a", "b"])
     assert f.staleness(0.0) == math.inf
-    f.predict(0.0, {"a": 0.5, "b": 0.0})
+    f.predict(0.0, {"a": 0.0, "b": 0.0})
     f.update(Reading(t=0.0, q={"a": 0.0, "b": 0.0}, sigma={"a": 0.05, "b": 0.05}))
     sig = [f.sigma["a"]]
-    for k in range(1, 20):
+    for k in range(1, 300):  # holding still, no readings
         f.predict(k / 30)
         sig.append(f.sigma["a"])
-    assert all(b > a for a, b in zip(sig, sig[1:]))
-    assert f.staleness(19 / 30) == pytest.approx(19 / 30)
+    # Once the holding servo's model has pulled q in (a few tau), σ grows at every frame.
+    assert all(b > a for a, b in zip(sig[5:], sig[6:]))
+    assert sig[-1] > 1.5 * sig[0]
+    # A commanded move without readings: σ rises with the move, never below the last posterior.
+    g = JointFilter(["a"])
+    g.predict(0.0)
+    g.update(Reading(t=0.0, q={"a": 0.0}, sigma={"a": 0.05}))
+    s0 = g.sigma["a"]
+    g.predict(1 / 30, {"a": 2.0})
+    peak = 0.0
+    for k in range(2, 30):
+        g.predict(k / 30)
+        assert g.sigma["a"] >= s0
+        peak = max(peak, g.sigma["a"])
+    assert peak > 2 * s0
+    assert f.staleness(299 / 30) == pytest.approx(299 / 30)
     # A reading that informs only b (a's σ = inf, or a missing): a stays stale.
-    f.update(Reading(t=19 / 30, q={"a": math.nan, "b": 0.0}, sigma={"a": math.inf, "b": 0.05}))
-    f.update(Reading(t=20 / 30, q={"b": 0.0}, sigma={"b": 0.05}))
-    assert f.staleness(20 / 30, "b") == pytest.approx(0.0)
-    assert f.staleness(20 / 30, "a") == pytest.approx(20 / 30)
-    assert f.staleness(20 / 30) == pytest.approx(20 / 30)
+    f.update(Reading(t=299 / 30, q={"a": math.nan, "b": 0.0}, sigma={"a": math.inf, "b": 0.05}))
+    f.update(Reading(t=10.0, q={"b": 0.0}, sigma={"b": 0.05}))
+    assert f.staleness(10.0, "b") == pytest.approx(0.0)
+    assert f.staleness(10.0, "a") == pytest.approx(10.0)
+    assert f.staleness(10.0) == pytest.approx(10.0)
     assert f.stats["joints"]["a"]["accepted"] == 1 and f.stats["joints"]["b"]["accepted"] == 3
 
 
