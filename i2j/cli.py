@@ -179,7 +179,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=32, help="images per forward pass (default 32)")
     p.add_argument("--seed", type=int, default=0, help="seed of the perturbations (and of trainings)")
     p.add_argument("--kfold-range", help="samples the k-fold cross-validation runs over, as START:STOP (default: --range)")
-    p.add_argument("--kfold-range", help="samples the k-fold cross-validation runs over, as START:STOP (default: --range)")
 
     p = _add(sub, "adapt", "i2j.adapt:cli", "session adaptation from a few labelled frames")
     p.add_argument("--model", required=True, help="checkpoint path or shipped name")
