@@ -257,9 +257,35 @@ def test_emulated_servo_can_follow_a_sim_servo():
         try:
             servo.command(0.4)
             deadline = time.monotonic() + 3.0
-            while abs(servo.read() - 0.5) > 0.01 and time.monotonic() < deadline:
+            while abs(servo.read() - 0.4) > 0.006 and time.monotonic() < deadline:
                 time.sleep(0.02)
-            # The encoder now reports the simulated truth: command 0.4 + hidden offset 0.1.
-            assert servo.read() == pytest.approx(0.5, abs=0.01)
+            # The encoder reports the simulated motor; the hidden truth carries the offset of 0.1.
+            assert servo.read() == pytest.approx(0.4, abs=0.006)
+            assert physics.true_q() == pytest.approx(0.5, abs=0.006)
+            with pytest.raises(ServoStatusError, match="angle limit"):
+                servo.command(2.5)  # inside the AX-12A's range, outside the simulated joint's limits
         finally:
             servo.close()
+
+
+def test_simulated_rig_behind_the_emulator():
+    from rig.sim import default_rig
+    from rig.sim.dynamixel_emulator import emulate_joints
+
+    emu, joints, physics = emulate_joints(default_rig().joints)
+    try:
+        servos = DynamixelServo.from_configs(joints)
+        try:
+            a, b = servos
+            assert a.read() == pytest.approx(physics["a"].sim.position, abs=0.006)  # a sits near 10.3 rad
+            b.command(1.0)
+            deadline = time.monotonic() + 3.0
+            while abs(b.read() - 1.0) > 0.01 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert b.read() == pytest.approx(1.0, abs=0.01)
+            assert physics["b"].true_q() == pytest.approx(0.03 + 0.98 * 1.0, abs=0.03)  # offset + gain, backlash
+        finally:
+            for s in servos:
+                s.close()
+    finally:
+        emu.close()

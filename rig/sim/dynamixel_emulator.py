@@ -96,11 +96,13 @@ class ServoPhysics(Protocol):
 
 
 class SimServoPhysics:
-    """Let an emulated servo follow a ``rig.sim.SimServo`` (backlash, dead band, lag...).
+    """Let an emulated servo follow a ``rig.sim.SimServo`` (dead time, lag, dead band, backlash...).
 
     ``rad_per_tick``/``zero_tick`` are the joint's, as in the rig file: goal ticks become a joint
-    command ``(ticks - zero_tick) * rad_per_tick`` rad, and the simulated true joint value becomes the
-    reported position. The SimServo's clock should run in real time (``SimClock(realtime=True)``).
+    command ``(ticks - zero_tick) * rad_per_tick`` rad, and the SimServo's motor position (what an
+    encoder sees, not the hidden truth) becomes the reported position. :meth:`true_q` gives the truth
+    (for the simulated camera). The SimServo's clock should run in real time
+    (``SimClock(realtime=True)``): the emulator lives in real time.
     """
 
     def __init__(self, sim_servo: Any, rad_per_tick: float, zero_tick: float):
@@ -110,7 +112,10 @@ class SimServoPhysics:
         self.sim.command((ticks - self.zero_tick) * self.rad_per_tick)
 
     def position(self, now: float) -> float:
-        return self.zero_tick + float(self.sim.true_q) / self.rad_per_tick
+        return self.zero_tick + float(self.sim.position) / self.rad_per_tick
+
+    def true_q(self) -> float:
+        return float(self.sim.true_q)
 
 
 class EmulatedServo:
@@ -273,14 +278,18 @@ class EmulatedServo:
         if self.protocol == 1.0 and any(v > 1023 for n, v in values.items()
                                         if n in ("goal_position", "torque_limit", "cw_angle_limit", "ccw_angle_limit")):
             return P1_RANGE
+        if "goal_position" in values and self.physics is not None:
+            try:
+                self.physics.goal(values["goal_position"], time.monotonic())
+            except Exception as e:  # the simulated joint refuses (its limits): the servo's limit error
+                log.debug("servo %d: physics refused goal %d: %s", self.id, values["goal_position"], e)
+                return P1_ANGLE if self.protocol == 1.0 else P2_DATA_LIMIT
         self.mem[:] = new
         for name, v in values.items():
             self.writes.append((name, v))
         if "goal_position" in values:
             if self.protocol == 1.0:
                 self.set("torque_enable", 1)  # an AX-12A enables torque when it gets a goal
-            if self.physics is not None:
-                self.physics.goal(values["goal_position"], time.monotonic())
         if "torque_enable" in values and values["torque_enable"] == 0:
             self.set("goal_position", int(round(self.pos)))
         return 0
@@ -386,7 +395,11 @@ class DynamixelEmulator:
                     since = time.monotonic()
                 buf.extend(chunk)
             while buf:
-                used = self._parse(buf)
+                try:
+                    used = self._parse(buf)
+                except Exception:  # a bug in one packet's handling must not silence the whole bus
+                    log.exception("dynamixel emulator %s: packet handling failed; dropping it", self.port)
+                    used = len(buf)
                 if used == 0:
                     # An incomplete packet that never completes is line noise: drop a byte after 0.1 s.
                     if time.monotonic() - since > 0.1:
@@ -565,4 +578,47 @@ class DynamixelEmulator:
         return f"DynamixelEmulator(port={self.port!r}, servos={ids})"
 
 
-__all__ = ["DynamixelEmulator", "EmulatedServo", "SimServoPhysics", "ServoPhysics", "FAULT_KINDS", "crc16", "MODELS"]
+def emulate_joints(joints: list, clock: Any = None, *, model: str = "xm430", seed: int = 0):
+    """Put simulated joints behind one emulated Dynamixel bus, so the real driver and SDK drive them.
+
+    Args:
+        joints: ``rig.rigfile.JointConfig`` s with ``servo = "sim"`` (their hidden imperfections are kept).
+        clock: a real-time ``rig.sim.SimClock`` (default: a new one).
+        model: the emulated model. ``"xm430"`` (extended position: any joint range) by default; an
+            ``"ax-12a"`` covers only ±512 ticks around ``zero_tick``.
+
+    Returns ``(emulator, dynamixel_joints, physics)``: the running :class:`DynamixelEmulator` (close it),
+    the joints rewritten as ``servo = "dynamixel"`` on ``emulator.port`` (same names, ids, ticks and
+    limits) for ``DynamixelServo.from_configs``, and ``{name: SimServoPhysics}`` whose ``true_q()``
+    feeds a simulated camera.
+    """
+    import dataclasses
+
+    from rig.sim.clock import SimClock
+    from rig.sim.servo import SimServo
+
+    clock = clock if clock is not None else SimClock(realtime=True)
+    spec = model_spec(model)
+    emu = DynamixelEmulator()
+    out, physics = [], {}
+    try:
+        for j in joints:
+            sim = SimServo(j, clock, seed=seed)
+            ph = SimServoPhysics(sim, j.rad_per_tick, j.zero_tick)
+            emu.add(EmulatedServo(j.id, model, position=ph.position(time.monotonic()), physics=ph))
+            physics[j.name] = ph
+            out.append(dataclasses.replace(j, servo="dynamixel", port=emu.port, model=model,
+                                           baudrate=1_000_000, sim={}))
+        if spec.protocol == 1.0:
+            for s in emu.servos.values():
+                lo = s.get("cw_angle_limit")
+                if not lo <= s.pos <= s.get("ccw_angle_limit"):
+                    raise ValueError(f"servo {s.id}: start tick {s.pos:.0f} is outside the AX-12A's 0..1023; "
+                                     "use model xm430")
+    except BaseException:
+        emu.close()
+        raise
+    return emu, out, physics
+
+
+__all__ = ["emulate_joints", "DynamixelEmulator", "EmulatedServo", "SimServoPhysics", "ServoPhysics", "FAULT_KINDS", "crc16", "MODELS"]
