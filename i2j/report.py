@@ -6,6 +6,7 @@
     summary.json          everything measured (rad, rad², s; NaN written as null)
     report.md             the paper's figures beside ours, table by table
     error_histogram.png   signed errors per joint, the paper's 0.05 / 0.15 rad thresholds marked
+    thresholds.png        share of |error| below x, the paper's 40 % < 0.05 and 10 % > 0.15 rad marked
     predictions.png       predicted (±2σ) and reference value per sample (the paper's test plot)
     errors.png            error per sample with its max and mean (the paper's error plot)
     calibration.png       share of errors inside kσ against a Gaussian's
@@ -29,7 +30,7 @@ import numpy as np
 
 from i2j.metrics import LT, GT, coverage_curve, error_histogram
 
-FILES = ("summary.json", "report.md", "error_histogram.png", "predictions.png", "errors.png",
+FILES = ("summary.json", "report.md", "error_histogram.png", "thresholds.png", "predictions.png", "errors.png",
          "calibration.png", "robustness.png", "feature_maps.png", "learning_curves.png")
 
 
@@ -84,7 +85,9 @@ def fig_histogram(path: Path, pred: np.ndarray, truth: np.ndarray, joints: Seque
     data = {}
     for j, name in enumerate(joints):
         e = pred[:, j] - truth[:, j]
-        h = error_histogram(e, bins=41)
+        a_fin = np.abs(e[np.isfinite(e)])
+        lim = max(0.2, float(np.percentile(a_fin, 98))) if a_fin.size else 0.2
+        h = error_histogram(e, bins=41, limit=lim)
         data[name] = h
         ax = axes[0, j]
         edges = np.asarray(h["edges"])
@@ -101,6 +104,32 @@ def fig_histogram(path: Path, pred: np.ndarray, truth: np.ndarray, joints: Seque
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return data
+
+
+def fig_thresholds(path: Path, pred: np.ndarray, truth: np.ndarray, joints: Sequence[str]) -> None:
+    """Cumulative share of |error| below x, with the paper's two points: 40 % < 0.05, 90 % ≤ 0.15 rad."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    top = 0.3
+    for j, name in enumerate(joints):
+        a = np.sort(np.abs(pred[:, j] - truth[:, j]))
+        a = a[np.isfinite(a)]
+        if not a.size:
+            continue
+        top = max(top, min(float(a[-1]), 3.0))
+        ax.step(np.r_[0.0, a], np.r_[0.0, np.arange(1, a.size + 1) / a.size], where="post", label=f"joint {name}")
+    ax.plot([LT, GT], [0.40, 0.90], "k*", ms=10, label="paper: 40 % < 0.05, 10 % > 0.15 rad")
+    for t in (LT, GT):
+        ax.axvline(t, color="gray", ls=":", lw=1)
+    ax.set_xscale("log")
+    ax.set_xlim(1e-3, top)
+    ax.set_ylim(0, 1.01)
+    ax.set_xlabel("|error| (rad, log)")
+    ax.set_ylabel("share of errors below")
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def fig_predictions(path: Path, pred, sigma, truth, joints, x=None) -> None:
@@ -389,6 +418,8 @@ def write_markdown(path: Path, summary: dict, files: dict, history_len: int) -> 
         L.append("")
     L.append("![error histogram](error_histogram.png)")
     L.append("")
+    L.append("![thresholds](thresholds.png)")
+    L.append("")
     L.append("![predictions](predictions.png)")
     L.append("")
     L.append("![errors](errors.png)")
@@ -486,6 +517,8 @@ def write_report(out: str | Path, summary: dict, sensor, ds, indices: Sequence[i
     x = np.asarray(list(indices))
     summary["histogram"] = fig_histogram(out / "error_histogram.png", pred, truth, joints)
     files["error_histogram.png"] = "signed errors per joint with the 0.05 / 0.15 rad thresholds"
+    fig_thresholds(out / "thresholds.png", pred, truth, joints)
+    files["thresholds.png"] = "cumulative share of |error| with the paper's two thresholds"
     fig_predictions(out / "predictions.png", pred, sigma, truth, joints, x)
     files["predictions.png"] = "predicted (±2σ) and reference value per sample"
     fig_errors(out / "errors.png", pred, truth, joints, x)
