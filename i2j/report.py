@@ -337,18 +337,23 @@ def fig_learning_curves(path: Path, history: list[dict]) -> bool:
     ax.set_xlabel("epoch")
     ax.set_ylabel("train loss")
     vm = np.array([h.get("val_mae", np.nan) for h in history], dtype=float)
+    handles, labels = ax.get_legend_handles_labels()
     if np.isfinite(vm).any():
         ax2 = ax.twinx()
         ax2.plot(ep, vm, "-", color="tab:orange", label="validation MAE (rad)")
         ax2.set_ylabel("validation MAE (rad)")
-        ax2.legend(fontsize=7, loc="upper center")
+        h2, l2 = ax2.get_legend_handles_labels()
+        handles, labels = handles + h2, labels + l2
     stages = [h.get("stage") for h in history]
+    trans = ax.get_xaxis_transform()  # x in data, y in axes fraction
+    if stages:
+        ax.text(ep[0], 0.97, f" {stages[0]}", transform=trans, fontsize=7, va="top", color="gray")
     for i in range(1, len(stages)):
         if stages[i] != stages[i - 1]:
             ax.axvline(ep[i] - 0.5, color="gray", ls=":", lw=1)
-            ax.text(ep[i], ax.get_ylim()[1], f" {stages[i]}", fontsize=7, va="top", color="gray")
-    ax.legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
+            ax.text(ep[i] - 0.5, 0.97, f" {stages[i]}", transform=trans, fontsize=7, va="top", color="gray")
+    fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=2, frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return True
