@@ -78,6 +78,9 @@ class JointFilter:
         (the prior σ is ``sigma0``).
     sigma0 : prior σ of q (rad). rate_sigma0 : prior σ of d (rad/s).
     gate : probability of the χ²(1) gate (0.99 rejects ~1 % of consistent readings).
+    gate_after_reject : the stricter gate for a reading that follows two or more rejected ones
+        of its joint (an occlusion's wrong answers must not slip in as the arm moves through
+        them; a reading that agrees well is taken at once).
     accel : spectral density root of d's white noise while commanded (rad/s^1.5).
     free_accel : the same before any command (constant-velocity mode), rad/s^1.5.
     walk : random walk of q (rad/√s). model_error : relative error of the commanded displacement.
@@ -87,6 +90,8 @@ class JointFilter:
         walk, so the angle's σ keeps growing while readings are missing.
     history : how far back (s) a late reading can still be applied at its image time.
     reset_after : rejections lasting this long (s) make the filter trust the sensor again.
+    init_sigma : the σ (rad) a joint's first accepted reading leaves at least: one reading is not
+        yet confirmed, and an outlier at start must not lock the good readings out.
     engine : ``"fast"`` or ``"filterpy"`` (same equations; see the module docstring).
     """
 
@@ -95,7 +100,8 @@ class JointFilter:
                  accel: float = 0.3, free_accel: float = 30.0, walk: float = 0.02,
                  model_error: float = 0.2, bias_sigma: float = 0.03, bias_tau: float = 2.0,
                  tau_d: float = math.inf, history: float = 1.0,
-                 reset_after: float = 1.5, engine: str = "fast"):
+                 reset_after: float = 1.5, gate_after_reject: float = 0.9, init_sigma: float = 1.0,
+                 engine: str = "fast"):
         self.joints: list[str] = list(joints)
         if not self.joints:
             raise EstimationError("JointFilter needs at least one joint name")
@@ -104,14 +110,15 @@ class JointFilter:
         for k, v in dict(sigma0=sigma0, rate_sigma0=rate_sigma0, accel=accel, free_accel=free_accel,
                          walk=walk, model_error=model_error, bias_sigma=bias_sigma, bias_tau=bias_tau,
                          tau_d=tau_d, history=history,
-                         reset_after=reset_after).items():
+                         reset_after=reset_after, init_sigma=init_sigma).items():
             v = _num(v, k)
             if math.isnan(v) or v < 0 or (k in ("sigma0", "tau_d", "bias_tau") and v <= 0) or (
                     math.isinf(v) and k != "tau_d"):
                 raise EstimationError(f"JointFilter: {k} = {v!r} must be a finite number ≥ 0"
                                       + (" (> 0; inf allowed)" if k == "tau_d" else ""))
-        if not 0.0 < gate < 1.0:
-            raise EstimationError(f"JointFilter: gate = {gate} is a probability, 0 < gate < 1")
+        for k, v in (("gate", gate), ("gate_after_reject", gate_after_reject)):
+            if not 0.0 < v < 1.0:
+                raise EstimationError(f"JointFilter: {k} = {v} is a probability, 0 < {k} < 1")
         if engine not in ("fast", "filterpy"):
             raise EstimationError(f"JointFilter: engine {engine!r}; use 'fast' or 'filterpy'")
         self._index = {n: i for i, n in enumerate(self.joints)}
@@ -124,6 +131,8 @@ class JointFilter:
             ServoModel.from_dict(params.get(n), where=f"servo model of joint {n!r}") for n in self.joints]
         self.gate = float(gate)
         self.gate_nis = chi2_ppf(self.gate, 1)
+        self.gate_after_reject = float(gate_after_reject)
+        self.gate_nis_after_reject = chi2_ppf(min(self.gate, self.gate_after_reject), 1)
         self._qc = float(accel) ** 2
         self._qc_free = float(free_accel) ** 2
         self._walk2 = float(walk) ** 2
@@ -133,6 +142,7 @@ class JointFilter:
         self.bias_tau = float(bias_tau)
         self.history = float(history)
         self.reset_after = float(reset_after)
+        self._init_var = float(init_sigma) ** 2
         self.engine = engine
         self._kf = None
         if engine == "filterpy":
@@ -366,7 +376,12 @@ class JointFilter:
         s = self._s[i]
         q = s[_Q]
         if target is None:
-            qn, E, phi, qc, disp = q, 1.0, 1.0, self._qc_free, 0.0
+            # No goal in force: free (constant velocity) before any command; after the first
+            # command but inside its dead time, the servo still holds where it was.
+            free = not self._cmd_t[i]
+            qn, E, disp = q, 1.0, 0.0
+            phi = 1.0 if free or self.tau_d == math.inf else math.exp(-dt / self.tau_d)
+            qc = self._qc_free if free else self._qc
         else:
             qn, E = self.models[i].propagate(q, target, dt)
             phi, qc = (math.exp(-dt / self.tau_d) if self.tau_d != math.inf else 1.0), self._qc
@@ -436,7 +451,7 @@ class JointFilter:
             S = s[_P00] + 2.0 * s[_P02] + s[_P22] + r
             nis = y * y / S
             self.last_nis[self.joints[i]] = nis
-            if nis > gate:
+            if nis > (gate if s[_RUNN] < 2 else self.gate_nis_after_reject):
                 if math.isnan(s[_RUN0]):
                     s[_RUN0] = t
                 s[_RUNN] += 1
@@ -454,11 +469,14 @@ class JointFilter:
                 dec[i] = ACCEPTED
             s[_RUN0] = math.nan
             s[_RUNN] = 0.0
-            s[_TACC] = t if math.isnan(s[_TACC]) else max(s[_TACC], t)
+            first = math.isnan(s[_TACC])
+            s[_TACC] = t if first else max(s[_TACC], t)
             if self._kf is not None:
                 s, kf = self._load_kf(i)
                 kf.update(np.array([[z]]), R=np.array([[r]]))
                 self._store_kf(s, kf)
+                if first:
+                    s[_P00] = max(s[_P00], self._init_var)
                 continue
             p00, p01, p02, p11, p12, p22 = s[_P00], s[_P01], s[_P02], s[_P11], s[_P12], s[_P22]
             h0, h1, h2 = p00 + p02, p01 + p12, p02 + p22  # P Hᵀ, H = [1, 0, 1]
@@ -474,6 +492,8 @@ class JointFilter:
             s[_P11] = p11 - k1 * h1
             s[_P12] = p12 - k1 * h2
             s[_P22] = p22 - k2 * h2
+            if first:
+                s[_P00] = max(s[_P00], self._init_var)
         for i, n in enumerate(self.joints):
             self.last_decision[n] = dec.get(i, NO_INFO)
         return dec

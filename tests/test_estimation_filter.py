@@ -27,7 +27,7 @@ def test_static_state_matches_the_weighted_mean():
     # No process noise, no rate: the posterior is the inverse-variance weighted mean.
     rng = np.random.default_rng(1)
     s0 = 2.0
-    f = JointFilter(["a"], sigma0=s0, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0, bias_sigma=0.0,
+    f = JointFilter(["a"], sigma0=s0, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0, bias_sigma=0.0, init_sigma=0.0,
                     gate=0.999999)
     sig = rng.uniform(0.05, 0.5, 40)
     z = 0.3 + rng.normal(size=40) * sig
@@ -202,7 +202,7 @@ def test_a_reading_older_than_the_history_is_dropped_and_counted():
 
 
 def test_missing_frames_grow_uncertainty_and_staleness():
-    f = JointFilter(["a", "b"])
+    f = JointFilter(["a", "b"], init_sigma=0.0)  # the first reading's σ as it is (see below)
     assert f.staleness(0.0) == math.inf
     f.predict(0.0, {"a": 0.0, "b": 0.0})
     f.update(Reading(t=0.0, q={"a": 0.0, "b": 0.0}, sigma={"a": 0.05, "b": 0.05}))
@@ -233,6 +233,17 @@ def test_missing_frames_grow_uncertainty_and_staleness():
     assert f.staleness(10.0, "a") == pytest.approx(10.0)
     assert f.staleness(10.0) == pytest.approx(10.0)
     assert f.stats["joints"]["a"]["accepted"] == 1 and f.stats["joints"]["b"]["accepted"] == 3
+
+
+def test_an_outlier_as_first_reading_does_not_lock_the_filter_out():
+    f = JointFilter(["a"], {"a": {"tau": 0.05}})
+    f.predict(0.0, {"a": 0.0})
+    assert f.update(Reading(t=0.0, q={"a": 1.5}, sigma={"a": 0.03}))  # wrong, and confident
+    assert f.sigma["a"] >= 1.0  # one reading is not confirmed
+    for k in range(1, 6):
+        f.predict(k / 30)
+        assert f.update(Reading(t=k / 30, q={"a": 0.0}, sigma={"a": 0.03}))
+    assert abs(f.state[0]["a"]) < 0.05 and f.stats["rejected"] == 0
 
 
 def test_occlusion_burst_rejected_then_recovers_and_a_wrong_model_is_given_up():
