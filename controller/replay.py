@@ -1,0 +1,479 @@
+"""Offline replay of a logged run: re-estimate, smooth, and re-run the loop on the recorded images.
+
+``i2j replay RUN.rrd [--model MODEL] [--calib CALIB.toml] [--report DIR] [--json]``
+
+A recording (``rig.telemetry``, one Rerun ``.rrd`` per run) holds the camera images, the sensor's
+readings, the filter's estimates, the targets, the commands and, on the simulated rig, the truth.
+Replay reads it back (``rig.telemetry.read_recording``) and does three things:
+
+1. **Sensor.** With ``--model`` the sensor is re-run on every recorded image (the same model or
+   another), batched; without it the recorded readings are used as they are.
+2. **Filter and smoother.** The readings go through a fresh ``estimation.JointFilter`` (default
+   settings, or the process model of ``--calib``) driven by the *recorded* commands (those moved
+   the arm the images show), then through the RTS smoother (``estimation.smoother.smooth``).
+3. **Loop.** The image stream is replayed through the same :class:`controller.servo_loop.ServoLoop`
+   code as the live run, its servos replaced by :class:`RecordingServo` (which logs every command
+   and drives nothing), its camera by ``rig.replay_camera.ReplayCamera`` on a simulated clock that
+   follows the recorded image times. Its commands are compared with the recorded ones: with the
+   recorded readings and the same settings they agree, so a change of model or settings shows as
+   a change of command.
+
+Summary: ``{"frames", "truncated", "joints": {joint: {"rmse_old", "rmse_new", "rmse_smoothed",
+...}}, "speedup", ...}``: ``rmse_*`` against the recorded truth where there is one (simulated
+runs), else null (and the RMS difference new − old instead). A recording cut short (a killed run)
+is read as far as it goes and says so (``truncated: true``); one from another Rerun version is
+refused by ``read_recording`` with what to do.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rig.servo import Servo
+
+__all__ = ["RecordingServo", "RecordedSensor", "ClockedCamera", "MemoryRecorder", "replay", "cli", "ReplayResult"]
+
+
+class RecordingServo(Servo):
+    """A servo that drives nothing and remembers every command: ``commands`` is a list of
+    ``(t, q)`` (s on ``clock``, rad). ``read()`` returns None (no encoder), as a sensorless rig."""
+
+    def __init__(self, name: str, clock) -> None:
+        self.name, self.clock = name, clock
+        self.commands: list[tuple[float, float]] = []
+        self.torque_on = True
+        self.closed = False
+
+    def command(self, q: float) -> None:
+        self.commands.append((float(self.clock.now()), float(q)))
+
+    def read(self) -> float | None:
+        return None
+
+    def torque(self, on: bool) -> None:
+        self.torque_on = bool(on)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+@dataclass(frozen=True)
+class _Reading:
+    """A sensor reading as ``JointFilter.update`` takes it (rad, s)."""
+
+    t: float
+    q: dict
+    sigma: dict
+    frame_index: int
+    latency: float = 0.0
+
+
+class RecordedSensor:
+    """Readings looked up by frame number: ``measure(frame)`` returns the reading logged (or
+    computed beforehand) for ``frame.index``. Used to replay the recorded sensor, or a re-run
+    one whose readings were computed in batches."""
+
+    def __init__(self, joints: list[str], readings: dict[int, _Reading]) -> None:
+        self.joints = list(joints)
+        self.readings = readings
+
+    def measure(self, frame) -> _Reading:
+        r = self.readings.get(int(frame.index))
+        if r is None:
+            nan = {n: math.nan for n in self.joints}
+            return _Reading(float(frame.t), dict(nan), {n: math.inf for n in self.joints}, int(frame.index))
+        return r
+
+
+class ClockedCamera:
+    """A camera on a simulated clock: each ``read()`` first lets the clock run to the frame's
+    time, so the loop's ``now()`` follows the recorded image times as it did live."""
+
+    def __init__(self, camera, clock, fps: float = 30.0, latency: float | None = None) -> None:
+        self.camera, self.clock = camera, clock
+        self.fps = float(getattr(camera, "fps", None) or fps)
+        self.latency = latency  # s, the live camera's (for the loop's design); None: unknown
+        self.count = 0  # frames read
+
+    def read(self):
+        frame = self.camera.read()
+        self.count += 1
+        if frame.t > self.clock.now():
+            self.clock.sleep_until(frame.t)
+        return frame
+
+    def close(self) -> None:
+        self.camera.close()
+
+
+class MemoryRecorder:
+    """A ``rig.telemetry.Recorder``-shaped sink that keeps every logged frame in memory."""
+
+    def __init__(self) -> None:
+        self.frames: list[dict] = []
+        self.events: list[tuple[str, str]] = []
+
+    def log_frame(self, frame_index: int, t: float, image=None, **kw) -> None:
+        self.frames.append({"frame": int(frame_index), "t": float(t), **{k: v for k, v in kw.items() if v is not None}})
+
+    def event(self, text: str, level: str = "info", **_kw) -> None:
+        self.events.append((level, text))
+
+    def close(self) -> None:
+        pass
+
+
+def _col(stream, joints: list[str]) -> dict[str, np.ndarray]:
+    return {n: (stream.joint(n) if n in stream.names else np.full(len(stream), np.nan)) for n in joints}
+
+
+def _at_frames(stream, joints: list[str], frames: np.ndarray) -> dict[str, np.ndarray]:
+    """A stream's values at the given frame numbers (NaN where it has none)."""
+    idx = {int(f): i for i, f in enumerate(stream.frames)}
+    cols = _col(stream, joints)
+    rows = np.array([idx.get(int(f), -1) for f in frames])
+    return {n: np.where(rows >= 0, c[np.clip(rows, 0, None)] if len(c) else np.nan, np.nan) for n, c in cols.items()}
+
+
+def _rmse(a: np.ndarray, b: np.ndarray) -> float | None:
+    ok = np.isfinite(a) & np.isfinite(b)
+    return float(np.sqrt(np.mean((a[ok] - b[ok]) ** 2))) if ok.any() else None
+
+
+@dataclass
+class ReplayResult:
+    """What a replay found (rad, s); ``summary()`` is the JSON of ``i2j replay``."""
+
+    path: str
+    truncated: bool
+    joints: list[str]
+    frames: np.ndarray              # [N] recorded frame numbers with an image
+    t: np.ndarray                   # [N] image times, s
+    old: dict                       # recorded streams at those frames: sensor, sigma, estimate, command, truth
+    new: dict                       # sensor, sigma, estimate (filter), smoothed, smoothed_sigma
+    loop_commands: dict             # {joint: (t [M], q [M])} from the RecordingServo
+    model: str | None
+    timing: dict = field(default_factory=dict)
+    events: list = field(default_factory=list)
+
+    def summary(self) -> dict:
+        truth = self.old.get("truth")
+        joints = {}
+        for n in self.joints:
+            d: dict = {}
+            tr = truth[n] if truth is not None else None
+            if tr is not None and np.isfinite(tr).any():
+                d["rmse_old"] = _rmse(self.old["estimate"][n], tr)
+                d["rmse_new"] = _rmse(self.new["estimate"][n], tr)
+                d["rmse_smoothed"] = _rmse(self.new["smoothed"][n], tr)
+                d["rmse_sensor_old"] = _rmse(self.old["sensor"][n], tr)
+                d["rmse_sensor_new"] = _rmse(self.new["sensor"][n], tr)
+                d["against"] = "truth"
+            else:
+                d.update(rmse_old=None, rmse_new=None, rmse_smoothed=None, against="none (no truth recorded)")
+                d["rms_new_minus_old"] = _rmse(self.new["estimate"][n], self.old["estimate"][n])
+            tc, qc = self.loop_commands.get(n, (np.zeros(0), np.zeros(0)))
+            rec_cmd = self.old["command"][n]
+            if len(tc) and np.isfinite(rec_cmd).any():
+                # the loop's command at each recorded frame time vs the recorded command
+                k = np.searchsorted(tc, self.t + 1e-3, side="right") - 1
+                mine = np.where(k >= 0, qc[np.clip(k, 0, None)], np.nan)
+                d["command_rms_diff"] = _rmse(mine, rec_cmd)
+            joints[n] = d
+        out = {"frames": int(len(self.frames)), "truncated": bool(self.truncated), "joints": joints,
+               "model": self.model or "recorded readings", "recording": self.path}
+        out.update(self.timing)
+        if self.truncated:
+            out["note"] = (f"the recording was cut short (no footer: the run was killed); read as far as it goes, "
+                           f"{len(self.frames)} frames up to t = {float(self.t[-1]) if len(self.t) else 0.0:.3f} s")
+        return out
+
+
+class ReplayRig:
+    """What ``controller.servo_loop.build_loop`` needs of an open rig, for a replay: the rig
+    file's configuration, :class:`RecordingServo` s, a simulated clock that follows the recorded
+    image times, the replayed camera, and no truth (the recorded truth is compared afterwards)."""
+
+    def __init__(self, cfg, joints: list[str], camera, clock) -> None:
+        from rig.rigfile import RigConfig
+
+        self.cfg = RigConfig(camera=cfg.camera, joints=[cfg.joint(n) for n in joints], gripper=None, path=cfg.path)
+        self.clock = clock
+        self.camera = camera
+        self.servos = {n: RecordingServo(n, clock) for n in joints}
+
+    def truth(self) -> None:
+        return None
+
+    def close(self) -> None:
+        for s in self.servos.values():
+            s.close()
+
+
+def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dict | None = None,
+           batch: int = 16, camera_latency: float | None = None, progress=None) -> ReplayResult:
+    """Replay the recording at ``path`` (see the module docstring).
+
+    Args:
+        model: a checkpoint path or shipped name to re-run the sensor with; None: the recorded readings.
+        rig: the rig file (or ``"sim"``) the run was made on: joint limits and nominal plants of the loop.
+        calib: a ``CALIB.toml`` path or loaded dict: the filter's and the loop's process model.
+        batch: images per sensor batch.
+        camera_latency: s, the live camera's latency the loop was designed for (default: 0 for
+            the simulated rig's camera, else unknown: one frame period, as ``build_loop`` assumes).
+    """
+    from controller.calibration import load_calibration
+    from controller.servo_loop import LoopStopped, build_loop
+    from estimation.smoother import smooth
+    from rig.errors import CameraError, RecordingError
+    from rig.replay_camera import ReplayCamera
+    from rig.rigfile import load_rig
+    from rig.sim.clock import SimClock
+    from rig.telemetry import IMAGE_PATH, read_recording
+
+    say = progress or (lambda s: None)
+    t_wall0 = time.perf_counter()
+    rec = read_recording(path)
+    t_read = time.perf_counter() - t_wall0
+    if IMAGE_PATH not in rec or not len(rec[IMAGE_PATH]):
+        raise RecordingError(f"recording {path} has no camera images ({IMAGE_PATH}): nothing to replay; "
+                             "record with images on (the loop's log_images)")
+    img = rec[IMAGE_PATH]
+    frames = np.asarray(img.frames)
+    t = np.asarray(img.times, float)
+    base = "sensor/q" if "sensor/q" in rec else "estimate/q"
+    joints = list(rec[base].names) if base in rec else []
+    cfg = load_rig(rig)
+    if camera_latency is None and cfg.camera.source == "sim":
+        camera_latency = 0.0
+    if isinstance(calib, (str, Path)):
+        calib = load_calibration(calib)
+
+    # 1. the sensor
+    t0 = time.perf_counter()
+    if model is not None:
+        from i2j.sensor import JointSensor
+
+        sensor = JointSensor.load(model)
+        joints = [n for n in (joints or sensor.joints) if n in sensor.joints]
+        values = np.zeros((len(frames), len(sensor.joints)))
+        sigmas = np.zeros_like(values)
+        for s in range(0, len(frames), batch):
+            ims = [img.image(i) for i in range(s, min(len(frames), s + batch))]
+            v, sg = sensor.predict(ims)
+            values[s:s + len(ims)], sigmas[s:s + len(ims)] = v, sg
+            say(f"sensor: {s + len(ims)}/{len(frames)} frames")
+        col = {n: sensor.joints.index(n) for n in joints}
+        new_sensor = {n: values[:, col[n]] for n in joints}
+        new_sigma = {n: sigmas[:, col[n]] for n in joints}
+        model_name = str(model)
+    else:
+        if "sensor/q" not in rec:
+            raise RecordingError(f"recording {path} has no sensor readings (sensor/q); pass --model to compute them")
+        new_sensor = _at_frames(rec["sensor/q"], joints, frames)
+        new_sigma = (_at_frames(rec["sensor/sigma"], joints, frames) if "sensor/sigma" in rec
+                     else {n: np.full(len(frames), 0.05) for n in joints})
+        model_name = None
+    t_sensor = time.perf_counter() - t0
+    if not joints:
+        raise RecordingError(f"recording {path} names no joints (no sensor/q or estimate/q)")
+    readings = {int(f): _Reading(float(t[i]), {n: float(new_sensor[n][i]) for n in joints},
+                                 {n: float(new_sigma[n][i]) for n in joints}, int(f))
+                for i, f in enumerate(frames)}
+    old = {k: (_at_frames(rec[p], joints, frames) if p in rec else None)
+           for k, p in (("sensor", "sensor/q"), ("sigma", "sensor/sigma"), ("estimate", "estimate/q"),
+                        ("command", "command/q"), ("target", "target/q"), ("truth", "truth/q"))}
+    for k in ("sensor", "estimate", "command", "target"):
+        if old[k] is None:
+            old[k] = {n: np.full(len(frames), np.nan) for n in joints}
+
+    # 2. filter and smoother, driven by the recorded commands
+    t0 = time.perf_counter()
+    commands = []
+    if "command/q" in rec:
+        cs = rec["command/q"]
+        cols = _col(cs, joints)
+        # a command is sent after its frame's image: place it just after the image time
+        for i in range(len(cs)):
+            u = {n: float(cols[n][i]) for n in joints if math.isfinite(cols[n][i])}
+            if u and math.isfinite(cs.times[i]):
+                commands.append((float(cs.times[i]) + 1e-3, u))
+    from estimation import JointFilter
+
+    # the filter's process model as build_loop gives the live loop; told the recorded commands
+    params = _filter_params_like_loop(cfg, joints, calib)
+    f = JointFilter(joints, params)
+    est = {n: np.full(len(frames), np.nan) for n in joints}
+    ci = 0
+    ms = [readings[int(fr)] for fr in frames]
+    for i, m in enumerate(ms):
+        while ci < len(commands) and commands[ci][0] <= m.t:
+            f.command(*commands[ci])
+            ci += 1
+        f.update(m)
+        if f.time is None or m.t > f.time:
+            f.predict(m.t)
+        q, _qd, _P = f.state
+        for n in joints:
+            est[n][i] = q[n]
+    usable = [m for m in ms if all(math.isfinite(v) for v in m.q.values())]
+    sm = smooth(joints, usable, commands, params) if usable else None
+    smoothed = {n: np.full(len(frames), np.nan) for n in joints}
+    smoothed_sigma = {n: np.full(len(frames), np.nan) for n in joints}
+    if sm is not None:
+        pos = {float(m.t): i for i, m in enumerate(ms)}
+        idx = np.array([pos[float(x)] for x in sm.t if float(x) in pos])
+        if len(idx) == len(sm.t):
+            for n in joints:
+                smoothed[n][idx] = sm.q[n]
+                smoothed_sigma[n][idx] = sm.sigma[n]
+    t_filter = time.perf_counter() - t0
+
+    # 3. the same images through the same ServoLoop, servos replaced by recorders
+    t0 = time.perf_counter()
+    clock = SimClock(realtime=False)
+    if len(t):
+        clock.sleep_until(float(t[0]) - 1e-6)
+    mem = MemoryRecorder()
+    cam = ClockedCamera(ReplayCamera(rec), clock, latency=camera_latency)
+    rrig = ReplayRig(cfg, joints, cam, clock)
+    servos = rrig.servos
+    loop = build_loop(rrig, RecordedSensor(joints, readings), calib=calib, recorder=mem, log_images=False)
+    limits = loop.limits
+    tg = old["target"]
+    events = []
+    try:
+        loop.start()
+        while True:
+            try:
+                # the target in force at the next frame: the recorded one (held where missing)
+                i = min(len(frames) - 1, cam.count)
+                targets = {}
+                for n in joints:
+                    v = tg[n][: i + 1]
+                    v = v[np.isfinite(v)]
+                    targets[n] = float(v[-1]) if len(v) else float(loop.filter.state[0][n])
+                targets = {n: limits[n].clip(v) for n, v in targets.items()}
+                loop.step(targets)
+            except LoopStopped as e:
+                if e.reason == "camera":
+                    break
+                events.append(f"frame {loop.frames}: {e}")  # a stale estimate live would have stopped the run
+    except (LoopStopped, CameraError) as e:
+        events.append(f"loop replay ended early: {e}")
+    t_loop = time.perf_counter() - t0
+    loop_commands = {n: (np.array([c[0] for c in s.commands]), np.array([c[1] for c in s.commands]))
+                     for n, s in servos.items()}
+    wall = time.perf_counter() - t_wall0
+    duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
+    timing = {"wall_s": wall, "recording_s": duration, "speedup": duration / wall if wall > 0 else math.inf,
+              "read_s": t_read, "sensor_s": t_sensor, "filter_s": t_filter, "loop_s": t_loop,
+              "loop_compute_p50_ms": loop.timing().get("compute", {}).get("p50_ms")}
+    new = {"sensor": new_sensor, "sigma": new_sigma, "estimate": est, "smoothed": smoothed,
+           "smoothed_sigma": smoothed_sigma}
+    return ReplayResult(str(path), rec.truncated, joints, frames, t, old, new, loop_commands, model_name, timing,
+                        events + [txt for _lvl, txt in mem.events])
+
+
+def _filter_params_like_loop(cfg, joints, calib) -> dict:
+    """``estimation.JointFilter`` parameters per joint as ``build_loop`` gives the live loop."""
+    from controller.calibration import plant_figures
+    from controller.plant import ServoPlant
+
+    params = {}
+    for n in joints:
+        p = ServoPlant.nominal(cfg.joint(n))
+        if calib and n in calib["joint"]:
+            p = p.calibrated(plant_figures(calib, n))
+        params[n] = {"tau": p.tau, "dead_time": p.dead_time, "max_speed": abs(p.gain) * p.max_speed,
+                     "deadband": abs(p.gain) * p.deadband}
+    return params
+
+
+def write_report(res: ReplayResult, out) -> list[Path]:
+    """Plots per joint (old and new estimates, smoothed, sensor, truth; commands recorded and
+    replayed), ``summary.json`` and ``README.md`` into the folder ``out``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    summ = res.summary()
+    written = []
+    t = res.t - (res.t[0] if len(res.t) else 0.0)
+    for n in res.joints:
+        fig, ax = plt.subplots(3, 1, figsize=(11, 9), sharex=True)
+        a = ax[0]
+        a.plot(t, res.new["sensor"][n], ".", ms=2, alpha=0.5, label="sensor (new)")
+        a.plot(t, res.old["estimate"][n], "-", lw=1, label="estimate (recorded)")
+        a.plot(t, res.new["estimate"][n], "-", lw=1, label="estimate (replayed filter)")
+        a.plot(t, res.new["smoothed"][n], "-", lw=1, label="RTS smoothed")
+        if res.old.get("truth") is not None:
+            a.plot(t, res.old["truth"][n], "k-", lw=0.7, label="truth")
+        a.set_ylabel(f"{n} (rad)")
+        a.legend(fontsize=7, ncol=3)
+        js = summ["joints"][n]
+        a.set_title(f"joint {n}: rmse old {js.get('rmse_old')}, new {js.get('rmse_new')}, smoothed {js.get('rmse_smoothed')}"
+                    if js.get("rmse_old") is not None else f"joint {n} (no truth recorded)", fontsize=9)
+        a = ax[1]
+        if res.old.get("truth") is not None:
+            tr = res.old["truth"][n]
+            for k, lab in (("estimate", "recorded"),):
+                a.plot(t, res.old[k][n] - tr, lw=0.8, label=f"estimate − truth ({lab})")
+            a.plot(t, res.new["estimate"][n] - tr, lw=0.8, label="estimate − truth (replayed)")
+            a.plot(t, res.new["smoothed"][n] - tr, lw=0.8, label="smoothed − truth")
+            a.fill_between(t, -2 * res.new["smoothed_sigma"][n], 2 * res.new["smoothed_sigma"][n], alpha=0.2,
+                           label="±2σ smoothed")
+            a.legend(fontsize=7, ncol=2)
+        a.set_ylabel("error (rad)")
+        a = ax[2]
+        a.step(t, res.old["command"][n], where="post", lw=1, label="command (recorded)")
+        tc, qc = res.loop_commands.get(n, (np.zeros(0), np.zeros(0)))
+        if len(tc):
+            a.step(tc - (res.t[0] if len(res.t) else 0.0), qc, where="post", lw=1, ls="--", label="command (replayed loop)")
+        a.plot(t, res.old["target"][n], "k:", lw=1, label="target")
+        a.set_ylabel("rad")
+        a.set_xlabel("t (s)")
+        a.legend(fontsize=7)
+        fig.tight_layout()
+        p = out / f"replay_{n}.png"
+        fig.savefig(p, dpi=90)
+        plt.close(fig)
+        written.append(p)
+    (out / "summary.json").write_text(json.dumps(summ, indent=1, default=lambda x: None))
+    written.append(out / "summary.json")
+    lines = [f"# Replay of {Path(res.path).name}", "",
+             f"{summ['frames']} frames, model: {summ['model']}, {summ['speedup']:.1f}× real time "
+             f"({summ['wall_s']:.2f} s for {summ['recording_s']:.2f} s of recording)."]
+    if res.truncated:
+        lines += ["", f"**Truncated:** {summ['note']}."]
+    lines += ["", "| joint | rmse old | rmse new | rmse smoothed | command rms diff |", "|---|---|---|---|---|"]
+    fmt = lambda v: "–" if v is None else f"{v:.4f}"
+    for n, js in summ["joints"].items():
+        lines.append(f"| {n} | {fmt(js.get('rmse_old'))} | {fmt(js.get('rmse_new'))} | {fmt(js.get('rmse_smoothed'))} "
+                     f"| {fmt(js.get('command_rms_diff'))} |")
+    if res.events:
+        lines += ["", "Events of the replayed loop:", ""] + [f"- {e}" for e in res.events[:20]]
+    (out / "README.md").write_text("\n".join(lines) + "\n")
+    written.append(out / "README.md")
+    return written
+
+
+def cli(args) -> dict:
+    """``i2j replay RUN.rrd [--model MODEL] [--rig RIG] [--calib CALIB.toml] [--report DIR] [--json]``."""
+    quiet = getattr(args, "json", False)
+    res = replay(args.recording, model=getattr(args, "model", None), rig=getattr(args, "rig", None) or "sim",
+                 calib=getattr(args, "calib", None), progress=None if quiet else None)
+    summ = res.summary()
+    if getattr(args, "report", None):
+        write_report(res, args.report)
+        summ["report"] = str(args.report)
+    return summ

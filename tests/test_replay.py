@@ -1,0 +1,118 @@
+"""Offline replay of recordings made by the real loop: re-estimation, smoothing, the loop re-run
+with recording servos, a run killed with SIGKILL, and a recording of another Rerun version."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from replay_helpers import record_run
+
+from controller.replay import RecordingServo, replay, write_report
+from rig.errors import RecordingError
+
+
+@pytest.fixture(scope="module")
+def run_rrd(tmp_path_factory):
+    path = tmp_path_factory.mktemp("replay") / "run.rrd"
+    info = record_run(path, targets=3)
+    return path, info
+
+
+def test_replay_of_a_loop_recording(run_rrd, tmp_path):
+    path, info = run_rrd
+    res = replay(path)
+    s = res.summary()
+    assert s["truncated"] is False
+    assert s["frames"] == info["frames"]
+    for n in ("a", "b"):
+        j = s["joints"][n]
+        assert j["against"] == "truth"
+        # the recorded readings through a fresh filter: as good as the live filter (same readings)
+        assert j["rmse_new"] < 0.1 and j["rmse_old"] < 0.1
+        assert j["rmse_smoothed"] < 0.1
+    # the same ServoLoop re-ran on the images: one command per loop step, inside the limits
+    tc, qc = res.loop_commands["b"]
+    assert len(tc) == s["frames"] - 1  # the first image starts the loop, as live
+    assert np.all((qc >= -5.24) & (qc <= 5.24))
+    rec = res.old["command"]["b"]
+    k = np.searchsorted(tc, res.t + 1e-3, side="right") - 1
+    ok = k >= 0
+    assert np.corrcoef(qc[k[ok]], rec[ok])[0, 1] > 0.9  # it commands what the live loop did, nearly
+    assert s["speedup"] > 1.0
+    files = write_report(res, tmp_path / "rep")
+    assert (tmp_path / "rep" / "replay_b.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "rep" / "summary.json").read_text())["frames"] == s["frames"]
+    assert len(files) == 4
+
+
+def test_recording_servo_logs_commands():
+    from rig.sim.clock import SimClock
+
+    c = SimClock()
+    s = RecordingServo("b", c)
+    s.command(0.5)
+    c.sleep(0.1)
+    s.command(-0.25)
+    assert s.commands == [(0.0, 0.5), (pytest.approx(0.1), -0.25)]
+    assert s.read() is None
+
+
+def test_replay_of_a_run_killed_with_sigkill(tmp_path):
+    path = tmp_path / "killed.rrd"
+    env = dict(os.environ, PYTHONPATH=f"{ROOT}{os.pathsep}{ROOT / 'tests'}")
+    p = subprocess.Popen([sys.executable, str(ROOT / "tests" / "replay_helpers.py"), str(path), "0", "--forever", "--mock",
+                          "--realtime"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env, cwd=ROOT)
+    try:
+        # wait until it has run a few targets (the file then holds flushed frames), then kill it hard
+        lines = 0
+        t0 = time.monotonic()
+        while lines < 2 and time.monotonic() - t0 < 60:
+            if p.stdout.readline():
+                lines += 1
+        assert lines >= 2 and p.poll() is None, "the recording run did not get going"
+        time.sleep(0.5)
+    finally:
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+    assert p.returncode == -signal.SIGKILL
+    res = replay(path)
+    s = res.summary()
+    assert s["truncated"] is True
+    assert "cut short" in s["note"]
+    assert s["frames"] > 20
+    assert s["joints"]["b"]["rmse_new"] < 0.2
+    # the command line says so too, and still exits 0
+    out = subprocess.run([sys.executable, "-m", "i2j", "replay", str(path), "--json"], capture_output=True, text=True,
+                         cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stderr
+    js = json.loads(out.stdout)
+    assert js["truncated"] is True and js["frames"] == s["frames"]
+
+
+def test_recording_of_another_rerun_version_is_refused_clearly(run_rrd, tmp_path):
+    path, _ = run_rrd
+    data = bytearray(path.read_bytes())
+    data[5] = (data[5] + 1) % 256  # the minor version in the header
+    other = tmp_path / "other.rrd"
+    other.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match="Rerun"):
+        replay(other)
+    out = subprocess.run([sys.executable, "-m", "i2j", "replay", str(other)], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 2
+    assert "rerun-sdk==" in out.stderr or "migrate" in out.stderr
+
+
+def test_not_a_recording_is_refused(tmp_path):
+    bad = tmp_path / "x.rrd"
+    bad.write_text("hello")
+    with pytest.raises(RecordingError, match="not a Rerun recording"):
+        replay(bad)
