@@ -214,7 +214,7 @@ def test_missing_frames_grow_uncertainty_and_staleness():
     assert all(b > a for a, b in zip(sig[5:], sig[6:]))
     assert sig[-1] > 1.5 * sig[0]
     # A commanded move without readings: σ rises with the move, never below the last posterior.
-    g = JointFilter(["a"])
+    g = JointFilter(["a"], init_sigma=0.0)
     g.predict(0.0)
     g.update(Reading(t=0.0, q={"a": 0.0}, sigma={"a": 0.05}))
     s0 = g.sigma["a"]
