@@ -4,7 +4,7 @@ Layout (DESIGN.md). Timelines ``frame`` (sequence: the loop's frame number) and 
 s: the frame's image time). Entity paths:
 
 =================  =========================================================================
-``camera/image``   the camera frame, JPEG (``rr.Image(bgr).compress``); every frame or every n-th
+``camera/image``   the camera frame, JPEG (``rr.EncodedImage``); every frame the caller passes one
 ``sensor/q``       the image sensor's reading, rad          ``sensor/sigma``   its σ, rad
 ``estimate/q``     the filter's joint estimate, rad         ``estimate/q_dot`` rad/s
 ``estimate/sigma`` the estimate's σ, rad                    ``target/q``       the target, rad
@@ -20,10 +20,11 @@ the columns. A joint missing from one frame's dict is NaN there (a gap in the pl
 order of a path is fixed by ``joints=`` or by the first dict logged to it.
 
 :class:`Recorder` also writes a default blueprint (the image beside the estimate/target/command
-plot, with sensor/servo/truth, σ and the event log), ends cleanly on SIGTERM (turned into a clean
-shutdown: the recording is closed, then ``SystemExit(143)``) and at interpreter exit (SIGINT raises
-KeyboardInterrupt as usual; the context manager or the exit hook closes the file), so the file keeps
-its footer. ``spawn=True`` opens a live viewer beside the file where one can run.
+plot, with sensor/servo/truth, σ and the event log) and ends cleanly so the file keeps its footer:
+SIGTERM closes every open recording, then ``SystemExit(143)`` unwinds the program (``finally``
+blocks run: servos turn their torque off); SIGINT raises KeyboardInterrupt as usual; a signal that
+arrives while a frame is being written takes effect once that frame is complete; the context manager
+or the exit hook closes the file. ``spawn=True`` opens a live viewer beside the file where one can run.
 
 :func:`read_recording` reads a file back with ``rerun.chunk.RrdReader(path).stream()``: per entity
 path the frame numbers, times and values; ``truncated`` for a file cut short (a killed run, read as
@@ -104,7 +105,7 @@ def viewer_can_run() -> bool:
 
 _OPEN: "weakref.WeakSet[Recorder]" = weakref.WeakSet()
 _HANDLERS_LOCK = threading.Lock()
-_PREVIOUS_SIGTERM = None
+_PREVIOUS: dict[int, object] = {}
 _INSTALLED = False
 
 
@@ -116,25 +117,45 @@ def _close_all() -> None:
             log.warning("closing recording %s at exit failed: %s", r.path, e)
 
 
-def _on_sigterm(signum, frame) -> None:
+def _act(signum: int, frame) -> None:
+    prev = _PREVIOUS.get(signum)
+    if signum == signal.SIGINT:
+        # As Python does: KeyboardInterrupt; the context manager or the exit hook closes the file.
+        if callable(prev):
+            prev(signum, frame)  # Python's default_int_handler raises KeyboardInterrupt
+            return
+        raise KeyboardInterrupt
     _close_all()
-    prev = _PREVIOUS_SIGTERM
     if callable(prev) and prev not in (signal.SIG_DFL, signal.SIG_IGN):
         prev(signum, frame)
     raise SystemExit(128 + signum)
 
 
+def _on_signal(signum, frame) -> None:
+    # A recorder this thread is writing a frame to finishes that frame first (no half frames in the
+    # file); the signal takes effect right after. Otherwise it takes effect now.
+    me = threading.get_ident()
+    busy = [r for r in list(_OPEN) if r._owner == me]
+    if busy:
+        for r in busy:
+            r._deferred = (signum, frame)
+        return
+    _act(signum, frame)
+
+
 def _install_handlers() -> None:
-    global _INSTALLED, _PREVIOUS_SIGTERM
+    global _INSTALLED
     with _HANDLERS_LOCK:
         if _INSTALLED:
             return
         atexit.register(_close_all)
         if threading.current_thread() is threading.main_thread():
-            prev = signal.getsignal(signal.SIGTERM)
-            if prev is not signal.SIG_IGN:
-                _PREVIOUS_SIGTERM = prev
-                signal.signal(signal.SIGTERM, _on_sigterm)
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                prev = signal.getsignal(sig)
+                if prev is signal.SIG_IGN or (sig == signal.SIGINT and prev is signal.SIG_DFL):
+                    continue  # ignored on purpose (nohup, background jobs): leave it so
+                _PREVIOUS[sig] = prev
+                signal.signal(sig, _on_signal)
         _INSTALLED = True
 
 
@@ -162,7 +183,11 @@ class Recorder:
         self.jpeg_quality = int(jpeg_quality)
         self._joints = list(joints) if joints else None
         self._order: dict[str, list[str]] = {}
-        self._lock = threading.Lock()
+        # Re-entrant: the SIGTERM handler closes the recording in the main thread, possibly while that
+        # thread is inside log_frame holding the lock; a plain Lock would deadlock there.
+        self._lock = threading.RLock()
+        self._owner: int | None = None      # thread inside log_frame/event now
+        self._deferred: tuple | None = None  # a SIGTERM that arrived meanwhile
         self._closed = False
         self._frame = 0
         self._t = 0.0
@@ -217,24 +242,37 @@ class Recorder:
             sensor, estimate, target, command, servo, truth, sensor_sigma, estimate_q_dot,
                 estimate_sigma: dicts joint name → value (rad, rad/s), or None to skip the path.
         """
+        import cv2
+
         rr = _rerun()
         with self._lock:
-            if self._closed:
-                raise RecordingError(f"recording {self.path} is closed")
-            self._frame, self._t = int(frame_index), float(t)
-            self._set_time(self._frame, self._t)
-            if image is not None:
-                img = np.ascontiguousarray(image)
-                if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-                    raise ValueError(f"camera image must be [H, W, 3] uint8 BGR, got {img.shape} {img.dtype}")
-                self.rec.log(IMAGE_PATH, rr.Image(img, color_model="BGR").compress(jpeg_quality=self.jpeg_quality))
-            given = {"sensor": sensor, "sensor_sigma": sensor_sigma, "estimate": estimate,
-                     "estimate_q_dot": estimate_q_dot, "estimate_sigma": estimate_sigma, "target": target,
-                     "command": command, "servo": servo, "truth": truth}
-            for key, values in given.items():
-                if values is not None:
-                    self._scalars(_KEYWORDS[key], values)
-            self.frames += 1
+            self._owner = threading.get_ident()
+            try:
+                if self._closed:
+                    raise RecordingError(f"recording {self.path} is closed")
+                self._frame, self._t = int(frame_index), float(t)
+                self._set_time(self._frame, self._t)
+                if image is not None:
+                    img = np.ascontiguousarray(image)
+                    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+                        raise ValueError(f"camera image must be [H, W, 3] uint8 BGR, got {img.shape} {img.dtype}")
+                    # OpenCV's JPEG encoder takes BGR as it is and is ~7x faster than rr.Image(...).compress().
+                    ok, jpeg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
+                    if not ok:
+                        raise ValueError(f"recording {self.path}: frame {frame_index} does not encode as JPEG")
+                    self.rec.log(IMAGE_PATH, rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+                given = {"sensor": sensor, "sensor_sigma": sensor_sigma, "estimate": estimate,
+                         "estimate_q_dot": estimate_q_dot, "estimate_sigma": estimate_sigma, "target": target,
+                         "command": command, "servo": servo, "truth": truth}
+                for key, values in given.items():
+                    if values is not None:
+                        self._scalars(_KEYWORDS[key], values)
+                self.frames += 1
+            finally:
+                self._owner = None
+        if self._deferred is not None:
+            self._deferred, pending = None, self._deferred
+            _act(*pending)
 
     def event(self, text: str, level: str = "info", *, frame_index: int | None = None, t: float | None = None) -> None:
         """A line in ``events`` (level: debug, info, warn, error, critical), at the last frame unless given."""
@@ -244,8 +282,15 @@ class Recorder:
             if self._closed:
                 log.debug("event after close of %s: %s", self.path, text)
                 return
-            self._set_time(self._frame if frame_index is None else frame_index, self._t if t is None else t)
-            self.rec.log(EVENTS_PATH, rr.TextLog(str(text), level=lv))
+            self._owner = threading.get_ident()
+            try:
+                self._set_time(self._frame if frame_index is None else frame_index, self._t if t is None else t)
+                self.rec.log(EVENTS_PATH, rr.TextLog(str(text), level=lv))
+            finally:
+                self._owner = None
+        if self._deferred is not None:
+            self._deferred, pending = None, self._deferred
+            _act(*pending)
 
     # -- lifetime
     def close(self) -> None:

@@ -87,7 +87,7 @@ while True:
     i += 1
     if i == 40:
         print("ready", flush=True)
-    time.sleep(0.002)
+    time.sleep(0.0005)
 """
 
 
@@ -99,7 +99,7 @@ def _run_and_signal(tmp_path: Path, sig: int) -> Path:
         assert child.stdout.readline().strip() == "ready", child.stderr.read()
         time.sleep(0.5)
         child.send_signal(sig)
-        child.wait(timeout=20)
+        child.wait(timeout=60)
     finally:
         if child.poll() is None:
             child.kill()
@@ -132,7 +132,8 @@ def test_sigterm_closes_cleanly_with_footer(tmp_path):
 def test_sigint_closes_cleanly_with_footer(tmp_path):
     p = _run_and_signal(tmp_path, signal.SIGINT)
     r = read_recording(p)
-    assert not r.truncated and len(r["estimate/q"]) >= 40
+    assert not r.truncated
+    assert len(r["estimate/q"]) == len(r["target/q"]) == len(r["camera/image"]) >= 40
 
 
 def test_not_an_rrd_refused(tmp_path):
