@@ -289,3 +289,27 @@ def test_simulated_rig_behind_the_emulator():
                 s.close()
     finally:
         emu.close()
+
+
+def test_protocol2_byte_stuffing_both_ways(x_bus):
+    with DynamixelBus(x_bus.port, protocol=2.0) as bus:
+        bus.handshake({1: "xl430"})
+        value = 0x00FDFFFF  # little-endian FF FF FD 00: the header pattern, stuffed on the wire
+        bus.write(1, "profile_velocity", value)
+        assert x_bus.servo(1).get("profile_velocity") == value
+        assert bus.read(1, "profile_velocity") == value
+
+
+def test_close_survives_a_silent_servo(ax_bus):
+    cfg = JointConfig(name="b", servo="dynamixel", port=ax_bus.port, id=1, model="ax-12a")
+    servo = DynamixelServo.from_configs([cfg], retries=1)[0]
+    servo.command(0.2)
+    ax_bus.inject(1, "no_reply", count=2)  # the first two torque-off tries get no answer, the third does
+    servo.close()
+    assert ax_bus.servo(1).get("torque_enable") == 0
+    assert not servo.bus.is_open
+    servo2 = DynamixelServo.from_configs([cfg], retries=1)[0]
+    servo2.command(0.1)
+    ax_bus.inject(1, "no_reply")  # gone for good: close still releases the port, and does not raise
+    servo2.close()
+    assert not servo2.bus.is_open
