@@ -18,7 +18,9 @@ given the servo model a calibration would give (the simulated joint's parameters
 comparison, the uncalibrated defaults.
 
 Summary keys: ``rmse_raw``, ``rmse_filtered``, ``ratio`` (during motion, pooled over joints),
-``us_per_step`` (one predict + update of one joint, this process, one core), the occlusion-burst
+``us_per_step`` (CPU time of one predict + update of one joint, late readings' replays
+included, in this one-threaded process; ``us_per_step_wall`` is the wall time, which a loaded
+shared machine inflates), the occlusion-burst
 figures (longest run of frames with |error| > 3σ) and more; ``targets`` says which of issue 5's
 targets hold. ``--quick`` runs 20 s of simulated time instead of 300 s (a smoke run).
 """
@@ -26,6 +28,7 @@ targets hold. ``--quick`` runs 20 s of simulated time instead of 300 s (a smoke 
 from __future__ import annotations
 
 import math
+import os
 import platform
 import time
 from dataclasses import dataclass, field
@@ -180,17 +183,20 @@ def run_filter(st: Stream, params: dict | None, engine: str = "fast", frames: in
     nis_moving: list[bool] = []
     decisions = []  # (kind, accepted) per joint reading
     last = {nm: math.nan for nm in names}
-    spent = 0.0
-    perf = time.perf_counter
+    spent = cpu = 0.0
+    perf, proc = time.perf_counter, time.process_time
     for k in range(n):
         u_prev = None if k == 0 else {nm: float(st.u[k - 1, j]) for j, nm in enumerate(names)}
-        t0 = perf()
+        # Timed per call (the clock reads count against the filter: a conservative figure).
+        c0, t0 = proc(), perf()
         f.predict(float(st.t[k]), u_prev)
         spent += perf() - t0
+        cpu += proc() - c0
         for r in st.arrival[k]:
-            t0 = perf()
+            c0, t0 = proc(), perf()
             f.update(r)
             spent += perf() - t0
+            cpu += proc() - c0
             for nm in names:
                 d = f.last_decision.get(nm)
                 decisions.append((r.kind[nm], d in ("accepted", "reset")))
@@ -205,7 +211,7 @@ def run_filter(st: Stream, params: dict | None, engine: str = "fast", frames: in
         for j, nm in enumerate(names):
             est[k, j], sig[k, j], raw_use[k, j] = q[nm], s[nm], last[nm]
     return dict(est=est, sigma=sig, raw_use=raw_use, nis_clean=nis_clean, nis_moving=nis_moving, decisions=decisions,
-                spent=spent, frames=n, stats=f.stats)
+                spent=spent, cpu=cpu, frames=n, stats=f.stats)
 
 
 def _longest_run(mask: np.ndarray) -> int:
@@ -295,17 +301,17 @@ def evaluate(st: Stream, res: dict) -> dict:
 
 
 def in_order_us(st: Stream, params: dict, engine: str, frames: int) -> float:
-    """µs per predict + update per joint with every reading in order (no replays)."""
+    """CPU µs per predict + update per joint with every reading in order (no replays)."""
     names = st.joints
     f = JointFilter(names, params, engine=engine)
     reps = [r if r is not None else None for r in st.readings[:frames]]
     us = [{nm: float(st.u[k, j]) for j, nm in enumerate(names)} for k in range(frames)]
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for k in range(frames):
         f.predict(float(st.t[k]), us[k - 1] if k else None)
         if reps[k] is not None:
             f.update(reps[k])
-    return (time.perf_counter() - t0) / (frames * len(names)) * 1e6
+    return (time.process_time() - t0) / (frames * len(names)) * 1e6
 
 
 def smoothed_rmse(st: Stream, params: dict) -> dict:
@@ -323,7 +329,9 @@ def run(duration: float, seed: int = 0) -> dict:
     params = {nm: calibrated_params(JOINTS[nm]) for nm in st.joints}
     res = run_filter(st, params)
     out = evaluate(st, res)
-    out["us_per_step"] = res["spent"] / (res["frames"] * len(st.joints)) * 1e6
+    # CPU time of this process (the shared machine's load does not count), and wall time.
+    out["us_per_step"] = res["cpu"] / (res["frames"] * len(st.joints)) * 1e6
+    out["us_per_step_wall"] = res["spent"] / (res["frames"] * len(st.joints)) * 1e6
     frames = min(len(st.t), 3000)
     out["us_per_step_in_order"] = min(in_order_us(st, params, "fast", frames) for _ in range(3))
     fp_frames = min(len(st.t), 600)
@@ -331,6 +339,13 @@ def run(duration: float, seed: int = 0) -> dict:
     unc = evaluate(st, run_filter(st, None))
     out["uncalibrated"] = {k: unc[k] for k in ("rmse_filtered", "ratio", "burst_longest_beyond_3sigma_filtered",
                                                "reject_rate_clean", "resets")}
+    # What each safeguard is worth: the same stream without the sensor-bias state, and with the
+    # plain gate after rejections.
+    out["ablation"] = {}
+    for name, kw in (("no_bias_state", dict(bias_sigma=0.0)), ("no_strict_gate", dict(gate_after_reject=0.99))):
+        a = evaluate(st, run_filter(st, params, **kw))
+        out["ablation"][name] = {k: a[k] for k in ("ratio", "burst_longest_beyond_3sigma_filtered",
+                                                   "longest_beyond_3sigma_filtered", "reject_rate_clean")}
     out["offline"] = smoothed_rmse(st, params)
     out["targets"] = {
         "ratio_le_0.5": bool(out["ratio"] <= 0.5),
@@ -338,7 +353,8 @@ def run(duration: float, seed: int = 0) -> dict:
         "us_per_step_le_50": bool(out["us_per_step"] <= 50.0),
     }
     out.update(seconds_simulated=duration, frames=len(st.t), seed=seed, fps=FPS,
-               machine=f"{platform.machine()} {platform.processor() or ''} python {platform.python_version()}".strip())
+               machine=f"{platform.machine()}, {os.cpu_count()} CPUs, python {platform.python_version()}",
+               load_average_1min=os.getloadavg()[0])
     return out
 
 

@@ -42,6 +42,7 @@ per joint); ``"filterpy"`` runs them through ``filterpy.kalman.KalmanFilter`` fo
 from __future__ import annotations
 
 import bisect
+import itertools
 import math
 from collections import deque
 from typing import Iterable
@@ -391,9 +392,10 @@ class JointFilter:
         q00 = qc * dt2 * dt / 3.0 + self._walk2 * dt + self._kappa2 * disp * disp
         q01 = qc * dt2 / 2.0
         q11 = qc * dt
-        if self.bias_sigma > 0.0:
+        bs = self.bias_sigma
+        if bs > 0.0:
             psi = math.exp(-dt / self.bias_tau)
-            q22 = self.bias_sigma * self.bias_sigma * (1.0 - psi * psi)
+            q22 = bs * bs * (1.0 - psi * psi)
         else:
             psi, q22 = 1.0, 0.0
         if self._trace is not None:
@@ -551,9 +553,9 @@ class JointFilter:
     def _late(self, t: float, readings) -> bool:
         h = self._hist
         # Insert after every event at or before t (same order as if it had come in time).
-        k = 0
-        while k < len(h) and h[k][0] <= t:
-            k += 1
+        k = len(h)
+        while k > 0 and h[k - 1][0] > t:  # late readings are usually only a frame or two late
+            k -= 1
         if k == 0:
             if self._base is None or t < self._base[0]:
                 self.stats["too_late"] += 1
@@ -569,8 +571,7 @@ class JointFilter:
         self._count(dec, None)
         last = dict(self.last_decision), dict(self.last_nis)
         entry = [t, "m", readings, dec, self._snapshot()]
-        later = list(h)[k:]
-        for e in later:
+        for e in itertools.islice(h, k, None):
             self._advance(e[0])
             if e[1] == "m":
                 nd = self._apply(e[0], e[2])
