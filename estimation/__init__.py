@@ -10,5 +10,6 @@
 from estimation.errors import EstimationError
 from estimation.joint_filter import JointFilter
 from estimation.servo_model import ServoModel
+from estimation.smoother import Smoothed, rts_smooth, smooth
 
-__all__ = ["EstimationError", "JointFilter", "ServoModel"]
+__all__ = ["EstimationError", "JointFilter", "ServoModel", "Smoothed", "rts_smooth", "smooth"]

@@ -9,24 +9,24 @@ State, per joint (joints are independent blocks; one block is a 3-state Kalman f
 Process model, between events, with ``m`` the servo's commanded response
 (:class:`estimation.servo_model.ServoModel`: first order, rate limited, dead time)::
 
-    q̇ = m(q, u(t − dead_time)) + d        ḋ = −d / tau_d + w
+    q̇ = m(q, u(t − dead_time)) + d        ḋ = −d / tau_d + w_d        ḃ = −b / bias_tau + w_b
 
 ``d`` absorbs what the servo model misses (a wrong time constant, backlash, a push). ``b`` is the
 part of the sensor's error that persists from frame to frame (the same scene gives the same error;
 an occlusion gives a steady wrong answer): a Gauss–Markov process of stationary σ ``bias_sigma``
 and correlation time ``bias_tau``, so that many readings of a still arm do not make the filter
 believe it knows the angle better than the sensor's persistent error allows (``bias_sigma = 0``
-removes it: a 2-state filter). Before the
-filter has seen a command for a joint, ``m ≡ 0`` and ``d`` is undamped: a constant-velocity model.
-The model is integrated exactly and linearised at the estimate (F = [[∂q'/∂q, dt], [0, φ]]);
+removes it: a 2-state filter). Before the filter has seen a command for a joint, ``m ≡ 0`` and
+``d`` is the whole rate: a constant-velocity model. The model is integrated exactly and linearised
+at the estimate (F = [[∂q'/∂q, dt, 0], [0, φ, 0], [0, 0, ψ]]);
 the noise is filterpy's ``Q_continuous_white_noise`` on (q, d) with spectral density
 ``accel²`` (it composes when a step is split at a command change), plus a random walk on q
 (``walk²·dt``) and a model error proportional to the commanded displacement
 (``(model_error · Δq_model)²``): the faster the commanded motion, the less the model is trusted.
 
 Measurement: ``z = q + b + v``, ``v ~ N(0, σ²)`` with σ the reading's own per-joint σ. A reading
-whose normalised innovation ``y²/S`` exceeds the χ²(1) quantile ``gate`` is rejected and counted;
-after ``reset_after`` s of uninterrupted rejections the joint's variance is inflated to the
+whose normalised innovation ``y²/S`` exceeds the χ²(1) quantile ``gate`` is rejected and counted
+(after two rejections in a row, the stricter ``gate_after_reject``); after ``reset_after`` s of uninterrupted rejections the joint's variance is inflated to the
 innovation and the reading taken (the model, not the sensor, was wrong).
 
 Time: every reading carries its *image* time. A reading older than the filter's time is applied
