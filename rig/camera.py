@@ -48,11 +48,13 @@ class OpenCVCamera(Camera):
         autofocus: False turns autofocus off where the driver supports it (the paper's C615: off).
         pace: for a file, deliver at its fps (True) or as fast as read (False).
         timeout: s without a new frame before ``read`` raises :class:`rig.errors.CameraError`.
+        fourcc: pixel format asked of a device (``"MJPG"``: what webcams need for 720p at 30 fps;
+            None leaves the driver's choice).
     """
 
     def __init__(self, source: int | str, *, width: int | None = None, height: int | None = None,
                  fps: float | None = None, autofocus: bool = False, pace: bool = False, timeout: float = 2.0,
-                 backend: int | None = None):
+                 fourcc: str | None = "MJPG", backend: int | None = None):
         import os
         import threading
 
@@ -83,6 +85,9 @@ class OpenCVCamera(Camera):
                 devices = sorted(glob.glob("/dev/video*"))
                 raise CameraError(f"camera device {source} cannot be opened: is it plugged in, and not held by another "
                                   f"program? Video devices here: {devices or 'none'}. Fix [camera] source in the rig file")
+            if fourcc:
+                # UVC webcams deliver 720p at 30 fps only compressed; raw YUYV drops to a few fps over USB 2.
+                cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
             if width:
                 cap.set(cv2.CAP_PROP_FRAME_WIDTH, int(width))
             if height:

@@ -36,7 +36,7 @@ import dynamixel_sdk as sdk
 import serial
 
 from rig.dynamixel_tables import (
-    P1_ERROR_BITS, P2_ALERT, X_HARDWARE_ERROR_BITS, X_MODE_EXTENDED_POSITION, X_MODE_VELOCITY, ModelSpec,
+    P1_ERROR_BITS, P2_ALERT, X_HARDWARE_ERROR_BITS, X_TABLE, X_MODE_EXTENDED_POSITION, X_MODE_VELOCITY, ModelSpec,
     decode, encode, model_name, model_spec,
 )
 from rig.errors import RigFileError, ServoError
@@ -306,11 +306,14 @@ class DynamixelBus:
                                     f"({', '.join(names)}): {text} {hint}", error)
         detail = ""
         if error & P2_ALERT:
-            hw, comm, _ = self._pk.read1ByteTxRx(self._ph, id, model_spec("xl430").register("hardware_error_status").address)
+            hw, comm, _ = self._pk.read1ByteTxRx(self._ph, id, X_TABLE["hardware_error_status"].address)
             if comm == sdk.COMM_SUCCESS:
                 names = [n for b, n in X_HARDWARE_ERROR_BITS.items() if hw & b] or ["none left by the time it was read"]
                 detail = (f" hardware_error_status 0x{hw:02x} ({', '.join(names)}): the servo turned its torque "
                           f"off; fix the cause, then reboot it (power cycle)")
+        if (error & 0x7F) == 7 and what.startswith("write"):
+            detail += (" (EEPROM registers, such as operating_mode or the position limits, can be written with "
+                       "torque off only; read-only registers never)")
         return ServoStatusError(f"{self._where(id, what)} reports error 0x{error:02x}: {text}{detail}", error)
 
     # -- registers by name

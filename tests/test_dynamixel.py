@@ -313,3 +313,12 @@ def test_close_survives_a_silent_servo(ax_bus):
     ax_bus.inject(1, "no_reply")  # gone for good: close still releases the port, and does not raise
     servo2.close()
     assert not servo2.bus.is_open
+
+
+def test_eeprom_write_with_torque_on_is_refused_by_the_servo(x_bus):
+    with DynamixelBus(x_bus.port, protocol=2.0) as bus:
+        bus.handshake({1: "xl430"})
+        bus.write(1, "torque_enable", 1)
+        with pytest.raises(ServoStatusError, match=r"write operating_mode=4.*\[RxPacketError\] Writing or Reading is "
+                                                   r"not available.*torque off only"):
+            bus.write(1, "operating_mode", 4)
