@@ -81,3 +81,16 @@ def test_from_config(video):
         assert cam.read().index == 0
     with pytest.raises(RigFileError, match="simulated camera"):
         OpenCVCamera.from_config(CameraConfig(source="sim"))
+
+
+def test_a_source_that_stops_delivering_is_a_camera_error(tmp_path):
+    # A 2 fps file paced at its rate: the next frame is 0.5 s away, longer than the 0.2 s timeout.
+    p = tmp_path / "slow.avi"
+    w = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 2.0, (W, H))
+    for i in range(3):
+        w.write(np.full((H, W, 3), _level(i), np.uint8))
+    w.release()
+    with OpenCVCamera(str(p), pace=True, timeout=0.2) as cam:
+        cam.read()
+        with pytest.raises(CameraError, match=r"stopped delivering frames: none for 0.2 s"):
+            cam.read()

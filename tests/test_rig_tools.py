@@ -133,3 +133,17 @@ def test_check_and_move_on_the_simulated_rig(capsys):
     assert code == 0 and set(r["joints"]) == {"a", "b"} and r["camera"]["ok"]
     code, r = _run(capsys, "rig", "move", "--rig", "sim", "--joint", "b", "--q", "0.5", "--json")
     assert code == 0 and r["reached"] is True
+
+
+def test_open_rig_on_emulated_hardware(parts):
+    from rig.assembly import open_rig
+    from rig.rigfile import load_rig
+
+    with open_rig(load_rig(parts["rig"])) as rig:
+        assert set(rig.servos) == {"b", "a", "c"} and rig.truth() is None
+        rig.servos["b"].command(0.2)
+        assert parts["ax"].servo(1).get("goal_position") == round(512 + 0.2 / 0.005113)
+        assert rig.camera.read().image.shape == (60, 80, 3)
+        rig.gripper.grip()
+        assert parts["grip"].on
+    assert parts["ax"].servo(1).get("torque_enable") == 0
