@@ -472,8 +472,13 @@ def print_summary(s: dict, file=None) -> None:
         print(line(f"joint {j}", m), file=f)
     if s.get("ms_per_image") is not None:
         print(f"  {s['ms_per_image']:.2f} ms per image (batched)", file=f)
-    for c, r in (s.get("perturbed") or {}).items():
-        print(line(c, r["overall"]), file=f)
+    if s.get("perturbed"):
+        def maes(r):
+            return "  ".join(f"{j} {m['mae']:.4f}" for j, m in r["joints"].items())
+
+        print(f"  MAE per joint: {'clean':<10} {maes(s)}", file=f)
+        for c, r in s["perturbed"].items():
+            print(f"                 {c:<10} {maes(r)}", file=f)
     kf = s.get("kfold")
     if kf:
         print(f"  {kf['k']}-fold MAE {kf['mae']['mean']:.4f} ± {kf['mae']['std']:.4f} "
