@@ -218,12 +218,15 @@ def test_latency_timer_sets_the_sdk_timeout(ax_bus):
             DynamixelBus(ax_bus.port, latency_timer_ms=16, retries=1) as slow:
         times = {}
         for name, bus in (("fast", fast), ("slow", slow)):
-            t0 = time.perf_counter()
-            with pytest.raises(ServoSilentError):
-                bus.ping(9)
-            times[name] = time.perf_counter() - t0
+            tries = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                with pytest.raises(ServoSilentError):
+                    bus.ping(9)
+                tries.append(time.perf_counter() - t0)
+            times[name] = min(tries)  # the least disturbed by other jobs on the machine
     assert times["slow"] > 0.030  # 2 × 16 ms + 2 ms
-    assert times["fast"] < times["slow"]
+    assert times["fast"] < 0.6 * times["slow"]  # 2 × 2 ms + 2 ms
 
 
 def test_emulated_servo_moves_at_its_speed():
