@@ -212,6 +212,12 @@ class DynamixelBus:
             bus._refs += 1
             return bus
 
+    def acquire(self) -> "DynamixelBus":
+        """One more reference to a bus from :meth:`shared` (give it back with :meth:`release`)."""
+        with _BUSES_LOCK:
+            self._refs += 1
+        return self
+
     def release(self) -> None:
         """Give back a reference from :meth:`shared`; the last one closes the port."""
         with _BUSES_LOCK:
@@ -563,10 +569,11 @@ class DynamixelServo(Servo):
                 buses.append(bus)
                 bus.handshake({c.id: c.model for c in group})
                 for c in group:
-                    bus._refs += 1  # each servo holds a reference; the one from shared() is released below
-                    servos[c.name] = cls(bus, c.id, c.model, name=c.name, rad_per_tick=c.rad_per_tick,
-                                         zero_tick=c.zero_tick, mode=(modes or {}).get(c.name), handshake=False,
-                                         owns_bus=True)
+                    s = cls(bus, c.id, c.model, name=c.name, rad_per_tick=c.rad_per_tick, zero_tick=c.zero_tick,
+                            mode=(modes or {}).get(c.name), handshake=False)
+                    bus.acquire()  # each servo holds a reference; the one from shared() is released below
+                    s._owns_bus = True
+                    servos[c.name] = s
         except BaseException:
             for s in servos.values():
                 s.close()

@@ -325,3 +325,16 @@ def test_eeprom_write_with_torque_on_is_refused_by_the_servo(x_bus):
         with pytest.raises(ServoStatusError, match=r"write operating_mode=4.*\[RxPacketError\] Writing or Reading is "
                                                    r"not available.*torque off only"):
             bus.write(1, "operating_mode", 4)
+
+
+def test_a_failing_joint_closes_the_bus_it_opened(ax_bus):
+    ok = JointConfig(name="a", servo="dynamixel", port=ax_bus.port, id=1, model="ax-12a")
+    bad = JointConfig(name="b", servo="dynamixel", port=ax_bus.port, id=4, model="ax-12a")
+    with pytest.raises(ServoMissingError, match=r"missing id\(s\) \[4\]"):
+        DynamixelServo.from_configs([ok, bad], retries=1)
+    servo = DynamixelServo.from_config(ok)  # the port was released: it opens again
+    try:
+        assert servo.bus.is_open and servo.bus._refs == 1
+    finally:
+        servo.close()
+    assert not servo.bus.is_open
