@@ -159,6 +159,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--crop", help="crop X0,Y0,X1,Y1 as fractions of the frame (default: whole frame)")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--labels", choices=["label", "true"], help="train on the commanded labels (default) or the true values (simulation)")
 
     p = _add(sub, "evaluate", "i2j.evaluate:cli", "evaluate a model on a data set (the paper's whole evaluation)")
     p.add_argument("--model", required=True, help="checkpoint path or shipped name (sim, ccr-real)")
@@ -222,6 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", required=True, help="rig file (TOML) or 'sim'")
     p.add_argument("--joint", required=True)
     p.add_argument("--q", type=float, required=True, help="joint target, rad")
+    p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the joint to arrive (default 5)")
+    p.add_argument("--hold", action="store_true", help="leave torque on at exit (default: torque off)")
 
     p = _add(sub, "bench", None, "benchmarks: sim | sensor | filter | loop | all")
     p.add_argument("what", choices=["sim", "sensor", "filter", "loop", "all"])
