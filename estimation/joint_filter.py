@@ -225,7 +225,8 @@ class JointFilter:
     def update(self, measurement) -> bool:
         """Apply one sensor reading (any object with ``.t`` s, ``.q`` and ``.sigma`` dicts, rad).
 
-        A joint whose σ is missing or infinite carries no information. A reading older than the
+        A joint whose σ is missing or infinite carries no information (so does one whose value
+        and σ are both NaN: a gap in a recording). A reading older than the
         filter's time is applied at its image time (see the module docstring); one older than
         the ``history`` window is dropped and counted in ``stats['too_late']``.
         Returns True when every joint reading with information was accepted.
@@ -322,6 +323,8 @@ class JointFilter:
             i = self._joint(n, f"measurement at t = {t:.6f} s")
             s = sig.get(n, math.inf)
             s = _num(s, f"measurement at t = {t:.6f} s: sigma of joint {n!r}")
+            if math.isnan(s) and math.isnan(_num(z, f"measurement at t = {t:.6f} s: joint {n!r}")):
+                continue  # neither value nor σ: a gap (a recording's missing entry), no information
             if math.isnan(s):
                 raise EstimationError(
                     f"measurement at t = {t:.6f} s: sigma of joint {n!r} is NaN; send inf for 'no information'")

@@ -228,7 +228,7 @@ def test_missing_frames_grow_uncertainty_and_staleness():
     assert f.staleness(299 / 30) == pytest.approx(299 / 30)
     # A reading that informs only b (a's σ = inf, or a missing): a stays stale.
     f.update(Reading(t=299 / 30, q={"a": math.nan, "b": 0.0}, sigma={"a": math.inf, "b": 0.05}))
-    f.update(Reading(t=10.0, q={"b": 0.0}, sigma={"b": 0.05}))
+    f.update(Reading(t=10.0, q={"a": math.nan, "b": 0.0}, sigma={"a": math.nan, "b": 0.05}))  # a gap
     assert f.staleness(10.0, "b") == pytest.approx(0.0)
     assert f.staleness(10.0, "a") == pytest.approx(10.0)
     assert f.staleness(10.0) == pytest.approx(10.0)
