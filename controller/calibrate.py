@@ -86,9 +86,10 @@ class ExcitationPlan:
 
     sweep_step: float = 0.1       # rad between staircase levels
     sweep_dwell: float = 0.3      # s per level
-    step_small: float = 0.2       # rad, inside the servo's linear band
-    step_large: float = 0.8       # rad, speed-limited
-    steps_per_size: int = 8       # half of them reversals
+    # rad: step sizes, from inside the servo's linear band to speed-limited; the small ones
+    # reverse through part of the slack, which is what tells backlash from dead band
+    step_sizes: tuple = (0.4, 0.8, 1.1)
+    steps_per_size: int = 12      # half of them reversals
     step_dwell: float = 0.45      # s after each step
     probe_step: float = 0.25      # rad between probe levels
     probe_dwell: float = 0.2      # s per probe level
@@ -133,7 +134,7 @@ def design_excitation(lo: float, hi: float, plan: ExcitationPlan, fps: float = 3
         add(u, plan.sweep_dwell, "sweep")
     c = 0.5 * (lo + hi)
     half = 0.5 * (hi - lo)
-    for amp in (plan.step_small, plan.step_large):
+    for amp in plan.step_sizes:
         a = min(amp, 0.95 * half)
         # from lo upward to c - a, then 0, +a, 0, -a, 0, +a ...: half the steps continue the last
         # motion, half reverse it
@@ -284,10 +285,15 @@ def choose_window(probe: dict[str, np.ndarray], sigma_max: float, min_slope: flo
 
 
 def record_excitation(rig, sensor, joint: str, window: tuple[float, float], plan: ExcitationPlan,
-                      hold: dict[str, float]) -> ExcitationRecord:
-    """Run the designed excitation of ``joint`` inside ``window`` (rad) and record what the sensor saw."""
+                      hold: dict[str, float], tick: float | None = None) -> ExcitationRecord:
+    """Run the designed excitation of ``joint`` inside ``window`` (rad) and record what the sensor saw.
+
+    ``tick`` (rad): the servo's goal resolution; commands are rounded to it, so the model sees
+    the goals the servo really takes."""
     fps = float(getattr(rig.camera, "fps", 30.0) or 30.0)
     t_rel, u, phase = design_excitation(window[0], window[1], plan, fps=fps)
+    if tick:
+        u = np.round(u / tick) * tick
     raw = _run_schedule(rig, sensor, joint, t_rel, u, hold, tail=plan.step_dwell)
     truth = np.array(raw["truth"])
     return ExcitationRecord(joint=joint, t_cmd=np.array(raw["t_cmd"]), u_cmd=u, phase_cmd=phase,
@@ -540,12 +546,16 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
                 c = 0.5 * (win[0] + win[1])
                 win = (c - plan.max_window / 2, c + plan.max_window / 2)
             if win is None or win[1] - win[0] < MIN_SPAN:
-                w = 0.0 if win is None else win[1] - win[0]
+                w = 0.0 if win is None else max(0.0, win[1] - win[0])
+                med = float(np.nanmedian(probes[name]["sigma"])) if name in probes else math.nan
                 reasons.append(f"joint {name}: the sensor sees it over {w:.2f} rad of command only "
-                               f"(σ ≤ {sigma_max} rad); need {MIN_SPAN} rad")
-                win = win or (lo, hi)
+                               f"(σ ≤ {sigma_max} rad; its median σ over the range is {med:.3g} rad); need "
+                               f"{MIN_SPAN} rad: the sensor is too poor to calibrate with")
+                say(f"joint {name}: not excited (no window the sensor sees)")
+                rig.servos[name].command(hold[name])
+                continue
             say(f"joint {name}: exciting [{win[0]:.2f}, {win[1]:.2f}] rad")
-            rec = record_excitation(rig, sensor, name, win, plan, others)
+            rec = record_excitation(rig, sensor, name, win, plan, others, tick=abs(float(jcfg.rad_per_tick)))
             records[name] = rec
             say(f"joint {name}: fitting {len(rec.t)} frames")
             fit = fit_joint(rec, sigma_max=sigma_max, n_boot=n_boot, seed=seed)
@@ -558,7 +568,7 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
     finally:
         if own:
             rig.close()
-    out = {"trusted": not reasons, "reasons": reasons, "joints": fits, "records": records, "probes": probes,
+    out = {"trusted": not reasons, "reasons": reasons, "joints": fits, "names": names, "records": records, "probes": probes,
            "vision_latency": latency, "delivery_p50": float(np.median(delivery)),
            "compute_p50": float(np.median(compute)), "calibration": None}
     if not reasons:
@@ -579,7 +589,12 @@ def summary(result: dict, rig_cfg=None) -> dict:
     deadband, tau, dead_time, "sigma": {...}, ...}}}`` (rad, s). An untrusted joint carries its
     values as null (no numbers to act on) and the reasons; the fitted values stay in the report."""
     joints = {}
-    for name, fit in result["joints"].items():
+    for name in result.get("names", list(result["joints"])):
+        fit = result["joints"].get(name)
+        if fit is None:
+            joints[name] = {**{k: None for k in JOINT_KEYS}, "sigma": None, "frames": 0,
+                            "reasons": [r.split(": ", 1)[1] for r in result["reasons"] if r.startswith(f"joint {name}: ")]}
+            continue
         ok = result["trusted"]
         d = {k: (float(getattr(fit.params, k)) if ok else None) for k in JOINT_KEYS}
         d["sigma"] = {k: fit.sigma[k] for k in JOINT_KEYS}

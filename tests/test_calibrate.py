@@ -71,7 +71,7 @@ def test_static_fit_sees_the_hysteresis():
 
 
 def test_too_little_excitation_is_not_trusted():
-    rec = synthetic_record(TRUE, lo=-0.1, hi=0.1, plan=ExcitationPlan(step_small=0.05, step_large=0.08, seed=1))
+    rec = synthetic_record(TRUE, lo=-0.1, hi=0.1, plan=ExcitationPlan(step_sizes=(0.05, 0.08), seed=1))
     fit = fit_joint(rec, n_boot=8)
     assert not fit.trusted
     assert any("too little excitation" in r for r in fit.reasons)
@@ -140,3 +140,79 @@ def test_process_model_is_a_python_control_system():
     T = np.linspace(0.0, 0.8, 11)  # 0.08 s apart: T[1] is one time constant
     y = control.step_response(process_model(_calib(dead_time=0.0), "b"), T=T).outputs
     assert y[1] == pytest.approx(1.05 * (1 - math.exp(-1)), rel=1e-3)
+
+
+# ------------------------------------------------------------------------------------------------
+# On the simulated rig: the real SimServo and SimCamera through rig.assembly.open_rig.
+
+INJECTED = {"offset": 0.1, "gain": 1.05, "backlash": 0.15, "deadband": 0.05, "tau": 0.09, "dead_time": 0.03}
+
+
+def injected_rig(width=96, height=66, **over):
+    from rig.rigfile import parse_rig
+
+    b = {"name": "b", "servo": "sim", "min": -5.24, "max": 5.24} | INJECTED | over
+    return parse_rig({"camera": {"source": "sim", "width": width, "height": height, "fps": 30},
+                      "joint": [{"name": "a", "servo": "sim", "min": 9.4, "max": 11.2}, b]}, "injected.toml")
+
+
+class MockSensor:
+    """Stand-in for ``i2j.JointSensor`` (used where no trained ``sim`` model is installed): the
+    simulator's true joint plus white noise of σ ``noise``; blind (a constant, σ 0.5 rad) where
+    the arm's tendon is slack, as the camera is. It reads the truth, so it is no test of vision."""
+
+    joints = ["a", "b"]
+
+    def __init__(self, truth, noise=0.03, seed=0):
+        self.truth, self.noise, self.rng = truth, noise, np.random.default_rng(seed)
+        self.name = "mock"
+
+    def measure(self, frame):
+        from types import SimpleNamespace
+
+        from rig.sim.arm import in_slack
+
+        q = self.truth()
+        out, s = {}, {}
+        for n, v in q.items():
+            blind = n == "b" and in_slack(q)
+            s[n] = 0.5 if blind else self.noise
+            out[n] = (0.0 if blind else v) + self.rng.normal(0, 0.01 if blind else self.noise)
+        return SimpleNamespace(t=frame.t, q=out, sigma=s, frame_index=frame.index, latency=0.0)
+
+
+def test_recovers_injected_parameters_on_the_simulated_rig(tmp_path):
+    from controller.calibrate import calibrate, summary
+    from rig.assembly import open_rig
+
+    cfg = injected_rig()
+    with open_rig(cfg, seed=0) as rig:
+        res = calibrate(cfg, MockSensor(rig.truth), joints=["b"], rig=rig, n_boot=12)
+    s = summary(res, cfg)
+    assert s["trusted"], s["reasons"]
+    b = s["joints"]["b"]
+    lo, hi = b["span"]
+    assert hi <= 0.0 and lo >= -3.6  # kept out of the tendon slack (0 … 1.75 rad and below −3.6)
+    assert abs(b["offset"] - INJECTED["offset"]) < 0.02
+    assert abs(b["backlash"] - INJECTED["backlash"]) < 0.2 * INJECTED["backlash"]
+    assert abs(b["deadband"] - INJECTED["deadband"]) < 0.2 * INJECTED["deadband"]
+    assert abs(b["tau"] - INJECTED["tau"]) < 0.15 * INJECTED["tau"]
+    assert abs(b["dead_time"] - INJECTED["dead_time"]) < 0.01
+    assert abs(b["gain"] - INJECTED["gain"]) < 0.02
+    for k in INJECTED:  # each stated σ is small and not zero
+        assert 0 < b["sigma"][k] < 0.02
+    path = save_calibration(res["calibration"], tmp_path / "calib.toml")
+    assert load_calibration(path)["joint"]["b"]["offset"] == pytest.approx(b["offset"], abs=1e-5)
+
+
+def test_too_narrow_a_window_on_the_rig_is_refused():
+    from controller.calibrate import calibrate, summary
+    from rig.assembly import open_rig
+
+    cfg = injected_rig()
+    with open_rig(cfg, seed=0) as rig:
+        res = calibrate(cfg, MockSensor(rig.truth), joints=["b"], rig=rig, span=(-1.2, -0.9), n_boot=6)
+    s = summary(res, cfg)
+    assert s["trusted"] is False and res["calibration"] is None
+    assert s["joints"]["b"]["offset"] is None  # no numbers to act on
+    assert any("need" in r for r in s["reasons"])
