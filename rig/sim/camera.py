@@ -58,7 +58,9 @@ class SimCamera(Camera):
         self._drop_rng = np.random.default_rng([self.seed, 7])
         self._t0 = clock.now()
         self._k = 0                      # next exposure to schedule
-        self._ready: deque[tuple[int, float, dict[str, float]]] = deque(maxlen=max(1, int(buffer)))
+        # Frames in flight (exposed, not yet delivered) plus ``buffer`` delivered ones wait here.
+        in_flight = int(math.ceil(self.latency * self.fps)) + 1
+        self._ready: deque[tuple[int, float, dict[str, float]]] = deque(maxlen=max(1, int(buffer)) + in_flight)
         self._closed = False
         self.stats = {"exposed": 0, "dropped": 0, "delivered": 0}
         self._schedule()
