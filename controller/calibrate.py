@@ -616,6 +616,76 @@ def summary(result: dict, rig_cfg=None) -> dict:
 
 
 # --------------------------------------------------------------------------------------------
+# The loop with and without the calibration
+
+
+def loop_comparison(cfg, make_sensor, calib: dict | str, *, targets: int = 10, seed: int = 0,
+                    joints: list[str] | None = None, margin: float = 0.1, timeout: float = 4.0) -> dict:
+    """The closed loop (``controller.servo_loop.build_loop``) on rig ``cfg`` to the same random
+    targets, without and with ``calib``, side by side.
+
+    ``make_sensor(rig)`` gives the sensor for an opened rig (a ``JointSensor`` ignores the rig).
+    Targets are drawn per joint in the calibrated command window (``span`` of the calibration,
+    ``margin`` rad inside), other joints held at their mid-range. Per target: settling time (the
+    last entry of the *true* joint into the loop's tolerance band, s), steady-state error (mean
+    |true − target| over the last ``hold`` frames, rad) and whether it was reached.
+
+    Returns ``{"nominal": {...}, "calibrated": {...}, "targets": [...]}`` with per-run medians
+    ``settle_s``, ``steady_error``, ``reached``.
+    """
+    from controller.calibration import load_calibration
+    from controller.servo_loop import build_loop
+    from rig.assembly import open_rig
+
+    if not isinstance(calib, dict):
+        calib = load_calibration(calib)
+    names = joints or [n for n in calib["joint"] if n in cfg.joint_names]
+    rng = np.random.default_rng(seed)
+    mids = {j.name: 0.5 * (j.min + j.max) for j in cfg.joints}
+    tgs = []
+    for _ in range(targets):
+        tg = {}
+        for n in cfg.joint_names:
+            if n in names:
+                j = calib["joint"][n]
+                lo, hi = j.get("fit", {}).get("span", [cfg.joint(n).min, cfg.joint(n).max])
+                qlo, qhi = sorted((j["offset"] + j["gain"] * lo, j["offset"] + j["gain"] * hi))
+                tg[n] = float(rng.uniform(qlo + margin, qhi - margin))
+            else:
+                tg[n] = mids[n]
+        tgs.append(tg)
+    out: dict = {"targets": tgs}
+    for label, c in (("nominal", None), ("calibrated", calib)):
+        per = []
+        with open_rig(cfg, seed=seed) as rig:
+            sensor = make_sensor(rig)
+            loop = build_loop(rig, sensor, calib=c)
+            # start every run from the same place: the first target's neighbourhood
+            for tg in tgs:
+                res = loop.run(tg, timeout=timeout)
+                if res.stopped:
+                    loop = build_loop(rig, sensor, calib=c)
+                hist = res.history
+                row = {"reached": bool(res.reached), "frames": res.frames, "joints": {}}
+                for n in names:
+                    fig = res.joint_figures(n)
+                    tail = [h.truth[n] if h.truth else h.estimate[n] for h in hist[-loop.hold_frames:]]
+                    row["joints"][n] = {"settle_s": fig["settle_s"], "error": fig["error"],
+                                        "steady_error": float(np.mean(np.abs(np.array(tail) - tg[n]))) if tail else math.nan,
+                                        "overshoot": fig["overshoot"]}
+                per.append(row)
+        settle = np.array([[r["joints"][n]["settle_s"] for n in names] for r in per], float)
+        unsettled = ~np.isfinite(settle).all(axis=1)
+        # a run that never settled counts as the timeout (a censored time, not a missing one)
+        settle = np.where(np.isfinite(settle), settle, timeout).max(axis=1)
+        steady = np.array([[r["joints"][n]["steady_error"] for n in names] for r in per], float).max(axis=1)
+        out[label] = {"per_target": per, "reached": int(sum(r["reached"] for r in per)),
+                      "settle_s": float(np.median(settle)), "steady_error": float(np.median(steady)),
+                      "unsettled": int(unsettled.sum())}
+    return out
+
+
+# --------------------------------------------------------------------------------------------
 # Report
 
 

@@ -216,3 +216,18 @@ def test_too_narrow_a_window_on_the_rig_is_refused():
     assert s["trusted"] is False and res["calibration"] is None
     assert s["joints"]["b"]["offset"] is None  # no numbers to act on
     assert any("need" in r for r in s["reasons"])
+
+
+def test_the_calibrated_loop_settles_faster_with_smaller_steady_error():
+    from controller.calibrate import calibrate, loop_comparison
+    from rig.assembly import open_rig
+
+    cfg = injected_rig()
+    with open_rig(cfg, seed=0) as rig:
+        res = calibrate(cfg, MockSensor(rig.truth), joints=["b"], rig=rig, n_boot=4)
+    assert res["trusted"], res["reasons"]
+    c = loop_comparison(cfg, lambda rig: MockSensor(rig.truth), res["calibration"], targets=5, seed=3)
+    nom, cal = c["nominal"], c["calibrated"]
+    assert cal["reached"] >= nom["reached"] and cal["reached"] == 5
+    assert cal["settle_s"] < nom["settle_s"]
+    assert cal["steady_error"] < nom["steady_error"]
