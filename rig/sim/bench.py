@@ -17,12 +17,14 @@ import cv2
 import numpy as np
 
 from rig.sim.default import LIMITS
-from rig.sim.render import render
+from rig.sim.render import N_VARIANTS, background, render
 
 
 def _fps(width: int, height: int, frames: int, reps: int, randomize: bool, seed: int = 0) -> float:
     rng = np.random.default_rng(seed)
     qs = [{"a": rng.uniform(*LIMITS["a"]), "b": rng.uniform(*LIMITS["b"])} for _ in range(frames)]
+    for v in range(N_VARIANTS) if randomize else ():
+        background(width, height, v)   # the cached backgrounds are drawn once per size, not per frame
     for q in qs[:20]:  # warm-up: caches, allocator, code paths
         render(q, width, height, randomize=randomize, rng=rng)
     rates = []
