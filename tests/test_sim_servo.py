@@ -115,7 +115,7 @@ def test_stall_freezes_motion_then_releases():
     s.stall(0.5)
     s.command(2.0)
     c.sleep(0.4)
-    assert s.stalled() and s.position == 0.0
+    assert s.stalled() and s.position == 0.0 and s.read_state()["load"] == 1.0
     c.sleep(1.5)
     assert not s.stalled() and s.position == pytest.approx(STEP * round(2.0 / STEP), abs=1e-6)
 
@@ -129,10 +129,17 @@ def test_limits_encoderless_and_torque():
     j = JointConfig(name="b", servo="sim", min=-1, max=1)
     blind = SimServo(j, c, encoder=False)
     assert blind.read() is None
-    s.torque(False)
-    s.command(1.0)
+    s.command(3.0)
+    c.sleep(0.1)
+    s.torque(False)                                          # torque off mid-move: it stops there
+    stopped = s.position
     c.sleep(1.0)
-    assert s.position == 0.0                                 # no torque, no motion
+    assert 0 < stopped < 3.0 and s.position == stopped and s.read_state()["q_dot"] == 0.0
+    s.command(-1.0)                                          # a goal turns torque on again
+    c.sleep(0.05)
+    assert s.read_state()["q_dot"] < 0
+    c.sleep(2.0)
+    assert s.position == pytest.approx(STEP * round(-1.0 / STEP), abs=1e-6)
     s.close()
     with pytest.raises(ServoError, match="closed"):
         s.read()

@@ -19,7 +19,8 @@ Model (joint radians and seconds throughout; keys are the rig file's ``SIM_KEYS`
   raises :class:`rig.errors.ServoError` when every try was lost. :meth:`stall` freezes the motor
   (an overload) for a while; commands are still taken, motion resumes after it.
 * **Limits.** A command outside [min, max] is refused with :class:`~rig.errors.ServoError`, as the
-  AX-12A refuses goals beyond its angle limits.
+  AX-12A refuses goals beyond its angle limits. Torque off stops the motor where it is; a new goal
+  turns torque on again (as writing the AX-12A's goal register does).
 
 The state advances lazily: every call first brings the servo to ``clock.now()``.
 """
@@ -168,6 +169,8 @@ class SimServo(Servo):
                              f"[{self.joint.min}, {self.joint.max}] rad (angle limit error); clamp it first")
         now = self.clock.now()
         self._advance(now)
+        if not self._torque:  # writing a goal turns torque on, as on the AX-12A
+            self._torque = True
         self._pending.append((now + self.dead_time, self._quantise(q)))
         self.stats["commands"] += 1
         self._transaction("goal position")
@@ -181,8 +184,25 @@ class SimServo(Servo):
         self._transaction("present position")
         return self._quantise(self._m)
 
+    def read_state(self) -> dict[str, float | None]:
+        """``{"q": encoder rad (None without encoder), "q_dot": rad/s, "load": 1.0 while stalled, else 0.0}``."""
+        self._check_open()
+        now = self.clock.now()
+        self._advance(now)
+        self._transaction("present position, speed and load")
+        stalled = any(s0 <= now < s1 for s0, s1 in self._stalls)
+        e = self._g - self._m
+        if stalled or not self._torque or abs(e) <= self.deadband:
+            v = 0.0
+        elif abs(e) > self.tau * self.max_speed:
+            v = math.copysign(self.max_speed, e)
+        else:
+            v = e / self.tau
+        return {"q": self._quantise(self._m) if self.encoder else None, "q_dot": v, "load": 1.0 if stalled else 0.0}
+
     def torque(self, on: bool) -> None:
-        """Torque off: the motor stops where it is. Torque on: it holds where it stands."""
+        """Torque off: the motor stops where it is. Torque on: it holds where it stands (a new goal
+        also turns torque on)."""
         self._check_open()
         self._advance(self.clock.now())
         if on and not self._torque:
