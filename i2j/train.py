@@ -74,6 +74,8 @@ class TrainConfig:
         weights: a local torchvision VGG-16 weights file (``--weights``), or None.
         model_options: extra constructor options of the model.
         threads: torch CPU threads (0: leave as is).
+        labels: train on ``label`` (the commanded value, as the paper) or ``true`` (the true
+            value, known in simulation).
     """
 
     arch: str = "fast"
@@ -96,6 +98,7 @@ class TrainConfig:
     weights: str | None = None
     model_options: dict = field(default_factory=dict)
     threads: int = 0
+    labels: str = "label"
 
     @classmethod
     def from_preset(cls, preset: str = "default", **overrides) -> "TrainConfig":
@@ -486,7 +489,13 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
             raise TrainError(f"--resume: {out_path} holds a {d['arch']!r} model, the run asks for {config.arch!r}")
         model = model_from_checkpoint(d, str(out_path))
         state = d["train_state"]
-    labels = ds.labels()
+    if config.labels not in ("label", "true"):
+        raise TrainError(f"labels {config.labels!r}: use 'label' (commanded) or 'true'")
+    labels = ds.labels(true=config.labels == "true")
+    used = np.concatenate([labels[train_idx], labels[val_idx]]) if val_idx else labels[train_idx]
+    if not np.isfinite(used).all():
+        raise TrainError(f"the data set {getattr(ds, 'root', '')} has no {config.labels} values for some samples "
+                         "(true values exist only in simulation): train with labels='label'")
     Y = labels[train_idx]
     Yv = labels[val_idx] if val_idx else np.zeros((0, len(joints)))
     X = load_inputs(ds, train_idx, pre, progress and rank == 0)
@@ -560,7 +569,7 @@ def cli(args: argparse.Namespace) -> dict:
     for k in ("epochs", "seed", "weights"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
-    for k in ("batch_size", "lr", "threads"):
+    for k in ("batch_size", "lr", "threads", "labels"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     if getattr(args, "augment", None) is not None:

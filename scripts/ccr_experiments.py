@@ -32,10 +32,9 @@ from i2j.train import TrainConfig, calibrate, fit, load_inputs, predict_arrays  
 from rig.dataset import Dataset  # noqa: E402
 
 B = 1  # joint b's column
-FULL = Preprocess(128, 96, "area", None, "bgr")
-CROP = Preprocess(128, 96, "area", (0.25, 0.0, 1.0, 0.8), "bgr")  # the supportive arm's region
-CROP_S = Preprocess(64, 48, "area", (0.25, 0.0, 1.0, 0.8), "bgr")
-CROP_L = Preprocess(192, 144, "area", (0.25, 0.0, 1.0, 0.8), "bgr")
+FULL = Preprocess(64, 48, "area", None, "bgr")
+CROP = Preprocess(64, 48, "area", (0.25, 0.0, 1.0, 0.8), "bgr")  # the supportive arm's region
+CROP_L = Preprocess(96, 64, "area", (0.25, 0.0, 1.0, 0.8), "bgr")
 
 
 def cached(ds, pre: Preprocess, cache: Path) -> np.ndarray:
@@ -51,28 +50,76 @@ def cached(ds, pre: Preprocess, cache: Path) -> np.ndarray:
 
 # name → (preprocess, train range, TrainConfig overrides, seeds)
 EXPERIMENTS = {
-    "base_all_uniform": (FULL, (0, 700), dict(recency_halflife=None, jitter=0.0, augment=[])),
-    "recency150": (FULL, (0, 700), dict(recency_halflife=150.0, jitter=0.0, augment=[])),
-    "only_400_699": (FULL, (400, 700), dict(recency_halflife=None, jitter=0.0, augment=[])),
-    "crop": (CROP, (0, 700), dict(recency_halflife=150.0, jitter=0.0, augment=[])),
-    "crop_jitter": (CROP, (0, 700), dict(recency_halflife=150.0, jitter=1.0, augment=[])),
-    "crop_jitter_400": (CROP, (400, 700), dict(recency_halflife=150.0, jitter=1.0, augment=[])),
-    "crop_jitter_h80": (CROP, (0, 700), dict(recency_halflife=80.0, jitter=1.0, augment=[])),
-    "crop_small": (CROP_S, (0, 700), dict(recency_halflife=150.0, jitter=1.0, augment=[])),
-    "crop_large": (CROP_L, (0, 700), dict(recency_halflife=150.0, jitter=1.0, augment=[])),
-    "crop_jitter_perturb": (CROP, (0, 700), dict(recency_halflife=150.0, jitter=1.0, augment=None)),
+    "full_uniform": (FULL, (0, 700), dict(recency_halflife=None, jitter=0.0, augment=[])),
+    "crop_uniform": (CROP, (0, 700), dict(recency_halflife=None, jitter=0.0, augment=[])),
+    "crop_recency150": (CROP, (0, 700), dict(recency_halflife=150.0, jitter=0.0, augment=[])),
+    "crop_recency150_jitter": (CROP, (0, 700), dict(recency_halflife=150.0, jitter=1.0, augment=[])),
+    "crop_400_699_jitter": (CROP, (400, 700), dict(recency_halflife=None, jitter=1.0, augment=[])),
+    "crop_600_699_jitter": (CROP, (600, 700), dict(recency_halflife=None, jitter=1.0, augment=[])),
+    "crop_recency60_jitter": (CROP, (0, 700), dict(recency_halflife=60.0, jitter=1.0, augment=[])),
+    "crop_recency150_jitter_perturb": (CROP, (0, 700), dict(recency_halflife=150.0, jitter=1.0, augment=None)),
+    "cropL_recency150_jitter": (CROP_L, (0, 700), dict(recency_halflife=150.0, jitter=1.0, augment=[])),
 }
 
 
-def run(name, ds, Y, cache, epochs, seed):
+def train_or_load(name, ds, Y, cache, epochs, seed):
     pre, (lo, hi), over = EXPERIMENTS[name]
     X = cached(ds, pre, cache)
-    cfg = TrainConfig.from_preset("default", epochs=epochs, seed=seed, threads=2, **over)
+    f = cache / "models" / f"{name}-e{epochs}-s{seed}.pt"
+    cfg = TrainConfig.from_preset("default", epochs=epochs, seed=seed, threads=1, **over)
     torch.manual_seed(seed)
     model = build_model("fast", Y.shape[1], pre)
+    if f.exists():
+        d = torch.load(f, weights_only=True)
+        model.load_state_dict(d["state_dict"])
+        return model, pre, X, d["secs"]
     t0 = time.time()
     fit(model, pre, X[lo:hi], Y[lo:hi], cfg, val=None, progress=False)
     secs = time.time() - t0
+    f.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"state_dict": model.state_dict(), "secs": secs}, f)
+    return model.eval(), pre, X, secs
+
+
+def finetune_all(model, pre, X, Y, steps=40, lr=5e-4, anchor=1e-2, seed=0):
+    """Adaptation variant: every weight learns on the few frames, pulled to its old value."""
+    import copy
+    from i2j.train import _jitter
+    m = copy.deepcopy(model)
+    old = [p.detach().clone() for p in m.parameters()]
+    opt = torch.optim.Adam(m.parameters(), lr=lr)
+    g = torch.Generator().manual_seed(seed)
+    Yt = torch.as_tensor(Y, dtype=torch.float32)
+    sc = m.out_scale.abs()
+    m.train()
+    for mod in m.modules():
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.eval()
+    for _ in range(steps):
+        x = _jitter(pre.tensor(X), g, 0.5)
+        v, ls = m(x)
+        loss = (((v - Yt) / sc) ** 2).mean() + anchor * sum(((p - q) ** 2).sum() for p, q in zip(m.parameters(), old))
+        opt.zero_grad(); loss.backward(); opt.step()
+    return m.eval()
+
+
+def knn_correct(model, pre, Xa, Ya, Xt, k=3):
+    """Adaptation variant: add the residuals of the nearest adaptation frames (embedding space)."""
+    with torch.no_grad():
+        ea = model.embedding(pre.tensor(Xa)).numpy(); et = model.embedding(pre.tensor(Xt)).numpy()
+    va, _ = predict_arrays(model, pre, Xa)
+    vt, st = predict_arrays(model, pre, Xt)
+    r = Ya - va
+    d = ((et[:, None] - ea[None]) ** 2).sum(-1)
+    nn = np.argsort(d, 1)[:, :k]
+    w = 1 / (np.take_along_axis(d, nn, 1) + 1e-6)
+    corr = (r[nn] * w[..., None]).sum(1) / w.sum(1)[:, None]
+    return vt + corr, st
+
+
+def run(name, ds, Y, cache, epochs, seed):
+    model, pre, X, secs = train_or_load(name, ds, Y, cache, epochs, seed)
+    lo, hi = EXPERIMENTS[name][1]
     v, s = predict_arrays(model, pre, X[700:800])
     err = np.abs(v[:, B] - Y[700:800, B])
     z = err / s[:, B]
@@ -80,14 +127,25 @@ def run(name, ds, Y, cache, epochs, seed):
            "mae_b": float(err.mean()), "median_b": float(np.median(err)), "cover2s_raw": float(np.mean(z <= 2)),
            "gain_fit_b": float(np.polyfit(v[:, B], Y[700:800, B], 1)[0])}
     # adaptation: first 20 of 700-799, test on the other 80
+    Xa, Ya, Xt, Yt = X[700:720], Y[700:720], X[720:800], Y[720:800]
+
+    def score(tag, va, sa=None, sc=None):
+        ea = np.abs(va[:, B] - Yt[:, B])
+        row[f"{tag}_mae_b"] = float(ea.mean())
+        row[f"{tag}_lt005"] = float(np.mean(ea < 0.05))
+        if sa is not None:
+            row[f"{tag}_cover2s"] = float(np.mean(ea <= 2 * sc * sa[:, B]))
+
     for steps in (0, 60):
-        m2, info = adapt_model(model, pre, X[700:720], Y[700:720], AdaptConfig(head_steps=steps))
-        va, sa = predict_arrays(m2, pre, X[720:800])
-        ea = np.abs(va[:, B] - Y[720:800, B])
-        sc = info["sigma_scale"][B]
-        row[f"adapt{steps}_mae_b"] = float(ea.mean())
-        row[f"adapt{steps}_lt005"] = float(np.mean(ea < 0.05))
-        row[f"adapt{steps}_cover2s"] = float(np.mean(ea <= 2 * sc * sa[:, B]))
+        m2, info = adapt_model(model, pre, Xa, Ya, AdaptConfig(head_steps=steps))
+        va, sa = predict_arrays(m2, pre, Xt)
+        score(f"affine_head{steps}", va, sa, info["sigma_scale"][B])
+    m3, _ = adapt_model(model, pre, Xa, Ya, AdaptConfig())
+    score("affine_knn", knn_correct(m3, pre, Xa, Ya, Xt)[0])
+    m4 = finetune_all(model, pre, Xa, Ya)
+    score("finetune_all", predict_arrays(m4, pre, Xt)[0])
+    m5, _ = adapt_model(m4, pre, Xa, Ya, AdaptConfig())
+    score("finetune_all_affine", predict_arrays(m5, pre, Xt)[0])
     return row, model
 
 
@@ -100,7 +158,7 @@ def main():
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--out", default="ccr_experiments.jsonl")
     a = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # 2 shared cores: one thread each spins less
     ds = Dataset(a.data)
     Y = ds.labels()
     names = a.only.split(",") if a.only else list(EXPERIMENTS)
