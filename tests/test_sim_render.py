@@ -73,3 +73,10 @@ def test_image_does_not_change_inside_slack(b0, b1):
 def test_out_of_range_a_is_refused():
     with pytest.raises(ValueError, match="below the supportive base"):
         arm_shape({"a": 14.5})
+
+
+def test_bench_sim_reports_both_sizes():
+    from rig.sim.bench import run
+
+    r = run(quick=True)
+    assert r["fps_480x330"] > 0 and r["fps_1080x720"] > 0 and r["fps_480x330_randomized"] > 0 and r["cores"] == 1

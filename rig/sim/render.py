@@ -36,7 +36,7 @@ N_VARIANTS = 8                               # background variants under domain 
 
 # Colours, BGR.
 SURROUND = (92, 62, 60)
-BOARD = (222, 226, 221)
+BOARD = (232, 236, 231)
 ARM = (28, 28, 32)
 BACKBONE = (70, 70, 72)
 SHADOW = (196, 201, 197)
@@ -101,7 +101,7 @@ def _background(view: View, variant: int | None) -> np.ndarray:
     ramp = np.linspace(1.08, 0.85, h, dtype=np.float32)[:, None, None]
     img *= ramp
     # Whiteboard.
-    bx0, bx1 = -0.24 + jitter(-0.03, 0.03), 0.63 + jitter(-0.03, 0.03)
+    bx0, bx1 = -0.20 + jitter(-0.04, 0.04), 0.63 + jitter(-0.03, 0.03)
     by0, by1 = -0.05, 0.53 + jitter(-0.03, 0.03)
     corners = view.project(np.array([[bx0, by1], [bx1, by1], [bx1, by0], [bx0, by0]]), BOARD_Z)
     (x0, y0), (x1, y1) = corners[0], corners[2]
@@ -132,7 +132,7 @@ def _background(view: View, variant: int | None) -> np.ndarray:
     cv2.line(img, (int(x1) + int(2 * s), int(y0) + r), (int(x1) + int(2 * s), int(y1)), tuple(0.6 * c for c in SURROUND),
              max(1, int(3 * s)), cv2.LINE_AA)
     # Metal pole at the left and a rail at the top right (behind the board).
-    pole = view.project(np.array([[-0.39, 1.0], [-0.39, -0.3]]), -0.1)
+    pole = view.project(np.array([[-0.24, 1.0], [-0.24, -0.3]]), -0.1)
     cv2.line(img, tuple(int(v) for v in pole[0]), tuple(int(v) for v in pole[1]), (150, 150, 158), max(2, int(7 * s)))
     cv2.line(img, (int(pole[0][0] + 4 * s), 0), (int(pole[1][0] + 4 * s), h), (205, 205, 212), max(1, int(2 * s)))
     rail = view.project(np.array([[0.54, 1.0], [0.54, 0.50]]), -0.25)
@@ -172,7 +172,7 @@ def _background(view: View, variant: int | None) -> np.ndarray:
         # Posts: threaded rods at the plate's corners and middle.
         for px_, pz in ((w0 + 0.012, z_back), (w1 - 0.012, z_back), (w0 + 0.03, z_front), (w1 - 0.03, z_front),
                         (0.5 * (w0 + w1) - 0.05, z_back), (0.5 * (w0 + w1) + 0.06, z_front)):
-            seg = view.project(np.array([[bx + px_, 0.0], [bx + px_, 0.065]]), pz)
+            seg = view.project(np.array([[bx + px_, 0.0], [bx + px_, 0.09]]), pz)
             cv2.line(img, tuple(int(v) for v in seg[0]), tuple(int(v) for v in seg[1]), (62, 62, 70), max(1, int(2.2 * s)),
                      cv2.LINE_AA)
         # The arm's foot (the clamp of the backbone on the base).
