@@ -127,3 +127,17 @@ def test_nearest_neighbour_in_pixel_space_reads_the_joints_outside_slack(tmp_pat
     assert mae[0] <= 0.1 and mae[1] <= 0.1, mae
     # Inside slack the picture cannot tell b apart: the same regressor is far off there.
     assert np.abs(pred - truth)[~outside, 1].mean() > 0.2
+
+
+def test_acquisition_switches_the_gripper_on_first(tmp_path):
+    """The protocol on a rig with a gripper: the real rig.gripper code over a pseudo-terminal."""
+    from rig.sim.gripper_emulator import GripperEmulator
+
+    with GripperEmulator() as emu:
+        cfg = parse_rig({"camera": {"source": "sim", "width": 64, "height": 44},
+                         "joint": [{"name": "a", "servo": "sim", "min": 9.4, "max": 11.2},
+                                   {"name": "b", "servo": "sim", "min": -5.24, "max": 5.24}],
+                         "gripper": {"port": emu.port}})
+        with open_rig(cfg) as rig:
+            summary = acquire(rig, tmp_path / "g", 3, progress=False, fsync=False)
+        assert summary["count"] == 3 and emu.on and "G1" in emu.commands
