@@ -37,7 +37,7 @@ import numpy as np
 
 from rig.servo import Servo
 
-__all__ = ["RecordingServo", "RecordedSensor", "ClockedCamera", "MemoryRecorder", "replay", "cli", "ReplayResult"]
+__all__ = ["RecordingServo", "RecordedSensor", "BatchedReplayCamera", "MemoryRecorder", "ReplayRig", "replay", "cli", "ReplayResult"]
 
 
 class RecordingServo(Servo):
@@ -89,27 +89,6 @@ class RecordedSensor:
             nan = {n: math.nan for n in self.joints}
             return _Reading(float(frame.t), dict(nan), {n: math.inf for n in self.joints}, int(frame.index))
         return r
-
-
-class ClockedCamera:
-    """A camera on a simulated clock: each ``read()`` first lets the clock run to the frame's
-    time, so the loop's ``now()`` follows the recorded image times as it did live."""
-
-    def __init__(self, camera, clock, fps: float = 30.0, latency: float | None = None) -> None:
-        self.camera, self.clock = camera, clock
-        self.fps = float(getattr(camera, "fps", None) or fps)
-        self.latency = latency  # s, the live camera's (for the loop's design); None: unknown
-        self.count = 0  # frames read
-
-    def read(self):
-        frame = self.camera.read()
-        self.count += 1
-        if frame.t > self.clock.now():
-            self.clock.sleep_until(frame.t)
-        return frame
-
-    def close(self) -> None:
-        self.camera.close()
 
 
 class MemoryRecorder:
@@ -216,8 +195,71 @@ class ReplayRig:
             s.close()
 
 
+class BatchedReplayCamera:
+    """The recorded image stream as camera frames, on a simulated clock that follows the recorded
+    image times, with the sensor run ahead in batches.
+
+    Every ``read()`` returns the next recorded frame (``rig.Frame``: decoded BGR image, recorded
+    ``time`` and ``frame`` number), first letting ``clock`` run to its time. With a ``sensor``
+    (an ``i2j.JointSensor``) it decodes ``batch`` frames at a time and runs
+    ``sensor.predict`` on them together (several times faster per frame than one at a time), and
+    files each reading under its frame number in ``readings``, which a :class:`RecordedSensor`
+    then serves to the loop. Without a sensor the readings are the recorded ones (``readings``
+    given) and the images are not decoded (``Frame.image`` is an empty array): nothing looks at them.
+    Raises ``rig.errors.CameraError`` at the end of the recording, as ``ReplayCamera`` does.
+    """
+
+    def __init__(self, stream, clock, joints: list[str], readings: dict, sensor=None, batch: int = 32,
+                 latency: float | None = None, truncated: bool = False) -> None:
+        self.stream, self.clock, self.joints, self.readings = stream, clock, list(joints), readings
+        self.sensor, self.batch = sensor, max(1, int(batch))
+        self.latency = latency  # s, the live camera's (for the loop's design); None: unknown
+        self.fps = 30.0
+        self.truncated = truncated
+        self.count = 0
+        self._buf: list = []
+        self.sensor_s = 0.0
+        self._empty = np.zeros((0, 0, 3), np.uint8)
+
+    def _fill(self) -> None:
+        from rig.frame import Frame
+
+        s, n = self.stream, len(self.stream)
+        lo, hi = self.count, min(n, self.count + self.batch)
+        if self.sensor is None:
+            self._buf = [Frame(self._empty, float(s.times[i]), int(s.frames[i])) for i in range(lo, hi)]
+            return
+        t0 = time.perf_counter()
+        ims = [s.image(i) for i in range(lo, hi)]
+        v, sg = self.sensor.predict(ims)
+        col = [self.sensor.joints.index(j) for j in self.joints]
+        for k, i in enumerate(range(lo, hi)):
+            f = int(s.frames[i])
+            self.readings[f] = _Reading(float(s.times[i]), {j: float(v[k, c]) for j, c in zip(self.joints, col)},
+                                        {j: float(sg[k, c]) for j, c in zip(self.joints, col)}, f)
+        self.sensor_s += time.perf_counter() - t0
+        self._buf = [Frame(im, float(s.times[i]), int(s.frames[i])) for im, i in zip(ims, range(lo, hi))]
+
+    def read(self):
+        from rig.errors import CameraError
+
+        if not self._buf:
+            if self.count >= len(self.stream):
+                raise CameraError(f"end of the recording: all {len(self.stream)} camera frames were read"
+                                  + (" (the file was cut short)" if self.truncated else ""))
+            self._fill()
+        frame = self._buf.pop(0)
+        self.count += 1
+        if frame.t > self.clock.now():
+            self.clock.sleep_until(frame.t)
+        return frame
+
+    def close(self) -> None:
+        self._buf = []
+
+
 def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dict | None = None,
-           batch: int = 16, camera_latency: float | None = None, progress=None) -> ReplayResult:
+           batch: int = 32, camera_latency: float | None = None, progress=None) -> ReplayResult:
     """Replay the recording at ``path`` (see the module docstring).
 
     Args:
@@ -228,11 +270,13 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         camera_latency: s, the live camera's latency the loop was designed for (default: 0 for
             the simulated rig's camera, else unknown: one frame period, as ``build_loop`` assumes).
     """
+    import logging
+
     from controller.calibration import load_calibration
     from controller.servo_loop import LoopStopped, build_loop
+    from estimation import JointFilter
     from estimation.smoother import smooth
     from rig.errors import CameraError, RecordingError
-    from rig.replay_camera import ReplayCamera
     from rig.rigfile import load_rig
     from rig.sim.clock import SimClock
     from rig.telemetry import IMAGE_PATH, read_recording
@@ -254,102 +298,54 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         camera_latency = 0.0
     if isinstance(calib, (str, Path)):
         calib = load_calibration(calib)
+    old = {k: (_at_frames(rec[p], joints, frames) if p in rec else None)
+           for k, p in (("sensor", "sensor/q"), ("sigma", "sensor/sigma"), ("estimate", "estimate/q"),
+                        ("command", "command/q"), ("target", "target/q"), ("truth", "truth/q"))}
 
-    # 1. the sensor
-    t0 = time.perf_counter()
+    # the sensor: re-run (batched, inside the replay camera) or the recorded readings
+    sensor = None
+    readings: dict[int, _Reading] = {}
     if model is not None:
         from i2j.sensor import JointSensor
 
         sensor = JointSensor.load(model)
         joints = [n for n in (joints or sensor.joints) if n in sensor.joints]
-        values = np.zeros((len(frames), len(sensor.joints)))
-        sigmas = np.zeros_like(values)
-        for s in range(0, len(frames), batch):
-            ims = [img.image(i) for i in range(s, min(len(frames), s + batch))]
-            v, sg = sensor.predict(ims)
-            values[s:s + len(ims)], sigmas[s:s + len(ims)] = v, sg
-            say(f"sensor: {s + len(ims)}/{len(frames)} frames")
-        col = {n: sensor.joints.index(n) for n in joints}
-        new_sensor = {n: values[:, col[n]] for n in joints}
-        new_sigma = {n: sigmas[:, col[n]] for n in joints}
         model_name = str(model)
     else:
         if "sensor/q" not in rec:
             raise RecordingError(f"recording {path} has no sensor readings (sensor/q); pass --model to compute them")
-        new_sensor = _at_frames(rec["sensor/q"], joints, frames)
-        new_sigma = (_at_frames(rec["sensor/sigma"], joints, frames) if "sensor/sigma" in rec
-                     else {n: np.full(len(frames), 0.05) for n in joints})
+        sig = old["sigma"] if old["sigma"] is not None else {n: np.full(len(frames), 0.05) for n in joints}
+        for i, f in enumerate(frames):
+            readings[int(f)] = _Reading(float(t[i]), {n: float(old["sensor"][n][i]) for n in joints},
+                                        {n: float(sig[n][i]) for n in joints}, int(f))
         model_name = None
-    t_sensor = time.perf_counter() - t0
     if not joints:
         raise RecordingError(f"recording {path} names no joints (no sensor/q or estimate/q)")
-    readings = {int(f): _Reading(float(t[i]), {n: float(new_sensor[n][i]) for n in joints},
-                                 {n: float(new_sigma[n][i]) for n in joints}, int(f))
-                for i, f in enumerate(frames)}
-    old = {k: (_at_frames(rec[p], joints, frames) if p in rec else None)
-           for k, p in (("sensor", "sensor/q"), ("sigma", "sensor/sigma"), ("estimate", "estimate/q"),
-                        ("command", "command/q"), ("target", "target/q"), ("truth", "truth/q"))}
     for k in ("sensor", "estimate", "command", "target"):
         if old[k] is None:
             old[k] = {n: np.full(len(frames), np.nan) for n in joints}
 
-    # 2. filter and smoother, driven by the recorded commands
-    t0 = time.perf_counter()
-    commands = []
-    if "command/q" in rec:
-        cs = rec["command/q"]
-        cols = _col(cs, joints)
-        # a command is sent after its frame's image: place it just after the image time
-        for i in range(len(cs)):
-            u = {n: float(cols[n][i]) for n in joints if math.isfinite(cols[n][i])}
-            if u and math.isfinite(cs.times[i]):
-                commands.append((float(cs.times[i]) + 1e-3, u))
-    from estimation import JointFilter
-
-    # the filter's process model as build_loop gives the live loop; told the recorded commands
-    params = _filter_params_like_loop(cfg, joints, calib)
-    f = JointFilter(joints, params)
-    est = {n: np.full(len(frames), np.nan) for n in joints}
-    ci = 0
-    ms = [readings[int(fr)] for fr in frames]
-    for i, m in enumerate(ms):
-        while ci < len(commands) and commands[ci][0] <= m.t:
-            f.command(*commands[ci])
-            ci += 1
-        f.update(m)
-        if f.time is None or m.t > f.time:
-            f.predict(m.t)
-        q, _qd, _P = f.state
-        for n in joints:
-            est[n][i] = q[n]
-    usable = [m for m in ms if all(math.isfinite(v) for v in m.q.values())]
-    sm = smooth(joints, usable, commands, params) if usable else None
-    smoothed = {n: np.full(len(frames), np.nan) for n in joints}
-    smoothed_sigma = {n: np.full(len(frames), np.nan) for n in joints}
-    if sm is not None:
-        pos = {float(m.t): i for i, m in enumerate(ms)}
-        idx = np.array([pos[float(x)] for x in sm.t if float(x) in pos])
-        if len(idx) == len(sm.t):
-            for n in joints:
-                smoothed[n][idx] = sm.q[n]
-                smoothed_sigma[n][idx] = sm.sigma[n]
-    t_filter = time.perf_counter() - t0
-
-    # 3. the same images through the same ServoLoop, servos replaced by recorders
+    # 1. the image stream through the same ServoLoop (build_loop), servos replaced by recorders
     t0 = time.perf_counter()
     clock = SimClock(realtime=False)
     if len(t):
         clock.sleep_until(float(t[0]) - 1e-6)
     mem = MemoryRecorder()
-    cam = ClockedCamera(ReplayCamera(rec), clock, latency=camera_latency)
+    cam = BatchedReplayCamera(img, clock, joints, readings, sensor=sensor, batch=batch, latency=camera_latency,
+                              truncated=rec.truncated)
     rrig = ReplayRig(cfg, joints, cam, clock)
     servos = rrig.servos
     loop = build_loop(rrig, RecordedSensor(joints, readings), calib=calib, recorder=mem, log_images=False)
     limits = loop.limits
     tg = old["target"]
     events = []
+    quiet = logging.getLogger("controller.servo_loop")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)  # the replayed loop's events are collected, not printed
+    start_frames = 0
     try:
         loop.start()
+        start_frames = cam.count  # frames the loop took to accept a first reading (as live)
         while True:
             try:
                 # the target in force at the next frame: the recorded one (held where missing)
@@ -367,18 +363,96 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
                 events.append(f"frame {loop.frames}: {e}")  # a stale estimate live would have stopped the run
     except (LoopStopped, CameraError) as e:
         events.append(f"loop replay ended early: {e}")
-    t_loop = time.perf_counter() - t0
+    finally:
+        quiet.setLevel(level)
+    t_loop = time.perf_counter() - t0 - cam.sensor_s
+    if sensor is not None:
+        say(f"sensor: {len(readings)} frames in {cam.sensor_s:.2f} s")
+    new_sensor = {n: np.array([readings[int(f)].q[n] if int(f) in readings else np.nan for f in frames]) for n in joints}
+    new_sigma = {n: np.array([readings[int(f)].sigma[n] if int(f) in readings else np.nan for f in frames])
+                 for n in joints}
+
+    # 2. a fresh filter and the RTS smoother over the readings, driven by the recorded commands
+    t0 = time.perf_counter()
+    commands = []
+    if "command/q" in rec:
+        cs = rec["command/q"]
+        cols = _col(cs, joints)
+        # a command is sent after its frame's image: place it just after the image time
+        for i in range(len(cs)):
+            u = {n: float(cols[n][i]) for n in joints if math.isfinite(cols[n][i])}
+            if u and math.isfinite(cs.times[i]):
+                commands.append((float(cs.times[i]) + 1e-3, u))
+    smap = _static_map(commands, readings, joints)
+    commands = [(tc, {n: smap[n][0] + smap[n][1] * v for n, v in u.items()}) for tc, u in commands]
+    params = _filter_params_like_loop(cfg, joints, calib)
+    f = JointFilter(joints, params)
+    est = {n: np.full(len(frames), np.nan) for n in joints}
+    ms = [readings.get(int(fr)) for fr in frames]
+    ci = 0
+    for i, m in enumerate(ms):
+        if m is None:
+            continue
+        while ci < len(commands) and commands[ci][0] <= m.t:
+            f.command(*commands[ci])
+            ci += 1
+        f.update(m)
+        if f.time is None or m.t > f.time:
+            f.predict(m.t)
+        q, _qd, _P = f.state
+        for n in joints:
+            est[n][i] = q[n]
+    usable = [m for m in ms if m is not None and all(math.isfinite(v) for v in m.q.values())]
+    smoothed = {n: np.full(len(frames), np.nan) for n in joints}
+    smoothed_sigma = {n: np.full(len(frames), np.nan) for n in joints}
+    if usable:
+        sm = smooth(joints, usable, commands, params)
+        pos = {float(m.t): i for i, m in enumerate(ms) if m is not None}
+        idx = np.array([pos.get(float(x), -1) for x in sm.t])
+        ok = idx >= 0
+        for n in joints:
+            smoothed[n][idx[ok]] = np.asarray(sm.q[n])[ok]
+            smoothed_sigma[n][idx[ok]] = np.asarray(sm.sigma[n])[ok]
+    t_filter = time.perf_counter() - t0
+
     loop_commands = {n: (np.array([c[0] for c in s.commands]), np.array([c[1] for c in s.commands]))
                      for n, s in servos.items()}
     wall = time.perf_counter() - t_wall0
     duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
     timing = {"wall_s": wall, "recording_s": duration, "speedup": duration / wall if wall > 0 else math.inf,
-              "read_s": t_read, "sensor_s": t_sensor, "filter_s": t_filter, "loop_s": t_loop,
-              "loop_compute_p50_ms": loop.timing().get("compute", {}).get("p50_ms")}
+              "read_s": t_read, "sensor_s": cam.sensor_s, "filter_s": t_filter, "loop_s": t_loop,
+              "loop_compute_p50_ms": loop.timing().get("compute", {}).get("p50_ms"), "loop_start_frames": start_frames}
     new = {"sensor": new_sensor, "sigma": new_sigma, "estimate": est, "smoothed": smoothed,
            "smoothed_sigma": smoothed_sigma}
     return ReplayResult(str(path), rec.truncated, joints, frames, t, old, new, loop_commands, model_name, timing,
                         events + [txt for _lvl, txt in mem.events])
+
+
+def _static_map(commands: list, readings: dict, joints: list[str], rest: float = 0.3) -> dict[str, tuple[float, float]]:
+    """Per joint ``(offset rad, gain)`` of ``reading ≈ offset + gain · command``, fitted from the
+    frames where the recorded command had held still for ``rest`` s (``controller.static_map``,
+    no forgetting). The live loop tells its filter the joint value each command should give (its
+    online map, which the recording does not hold); this refits that map from the same data, so
+    the replayed filter is told the same kind of goal. A calibrated run's commands are already
+    joint values: the fit comes out near (0, 1)."""
+    from controller.static_map import StaticMapEstimator
+
+    est = {n: StaticMapEstimator(forget=1.0) for n in joints}
+    ts = np.array([c[0] for c in commands])
+    ms = sorted(readings.values(), key=lambda m: m.t)
+    for m in ms:
+        k = int(np.searchsorted(ts, m.t, side="right")) - 1
+        if k < 0:
+            continue
+        u_now = commands[k][1]
+        k0 = int(np.searchsorted(ts, m.t - rest, side="right")) - 1
+        if k0 < 0:
+            continue
+        for n in joints:
+            if n not in u_now or not all(abs(commands[j][1].get(n, math.nan) - u_now[n]) < 1e-3 for j in range(k0, k + 1)):
+                continue
+            est[n].add(u_now[n], m.q[n], m.sigma[n])
+    return {n: e.estimate for n, e in est.items()}
 
 
 def _filter_params_like_loop(cfg, joints, calib) -> dict:

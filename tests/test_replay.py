@@ -41,7 +41,11 @@ def test_replay_of_a_loop_recording(run_rrd, tmp_path):
         assert j["rmse_smoothed"] < 0.1
     # the same ServoLoop re-ran on the images: one command per loop step, inside the limits
     tc, qc = res.loop_commands["b"]
-    assert len(tc) == s["frames"] - 1  # the first image starts the loop, as live
+    # the first images start the loop (a confirmed first reading), as live; then one command a frame
+    assert 1 <= s["loop_start_frames"] <= 5
+    # (a frame on which the replayed estimate was stale commands nothing: the live watchdog's case)
+    stale = sum("stale" in e for e in res.events)
+    assert len(tc) == s["frames"] - s["loop_start_frames"] - stale
     assert np.all((qc >= -5.24) & (qc <= 5.24))
     rec = res.old["command"]["b"]
     k = np.searchsorted(tc, res.t + 1e-3, side="right") - 1
