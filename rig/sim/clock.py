@@ -24,6 +24,7 @@ class SimClock:
     Scheduled callbacks (:meth:`at`) run in time order whenever time passes their due time: during
     ``sleep``/``sleep_until``, and (in real time) at the start of ``now()``. While a callback runs,
     ``now()`` returns its due time, so lazy simulated parts advance exactly to that instant.
+    Not thread-safe: one thread drives a simulated rig.
     """
 
     def __init__(self, realtime: bool = False) -> None:
