@@ -116,7 +116,7 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
             from rig.sim.camera import SimCamera
 
             camera = SimCamera(arm.state, clock, cfg.camera.width, cfg.camera.height, cfg.camera.fps, seed=seed,
-                               randomize=randomize, **(camera_kw or {}))
+                               randomize=randomize, **{"params": arm.params, **(camera_kw or {})})
         else:
             from rig.camera import OpenCVCamera
 

@@ -46,6 +46,9 @@ def test_dataset_simulate_end_to_end(tmp_path):
     assert r.returncode == 2 and "seed = 3" in r.stderr
     r = i2j("dataset", "simulate", "--out", str(tmp_path / "x"), "--n", "2", "--size", "480by330")
     assert r.returncode == 2 and "WIDTHxHEIGHT" in r.stderr
+    r = i2j("dataset", "simulate", "--out", str(tmp_path / "big"), "--n", "1", "--size", "1080x720", "--randomize", "--json")
+    assert r.returncode == 0, r.stderr
+    assert Dataset(tmp_path / "big", check_images="decode").image(0).shape == (720, 1080, 3)
 
 
 def test_resume_after_kill(tmp_path):

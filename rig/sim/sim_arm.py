@@ -18,7 +18,9 @@ class SimArm:
         params: arm geometry for the camera (default :class:`~rig.sim.arm.ArmParams`).
         servo_kw: extra keyword arguments for every :class:`SimServo` (``drop``, ``encoder``, ...).
 
-    ``state()`` is the camera's ``arm_state``: the true joint values now, rad.
+    ``state()`` is the camera's ``arm_state``: the true joint values now, rad. The motors start at
+    ``rig.sim.arm.DEFAULT_Q`` (a at its fourth set-point, 10.74 rad; b at 0) where that lies inside
+    the limits, else in the middle of them.
     """
 
     def __init__(self, cfg: RigConfig, clock: SimClock, seed: int = 0, params: ArmParams | None = None,
