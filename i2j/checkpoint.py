@@ -101,3 +101,12 @@ def load_checkpoint(path: str | os.PathLike, arch: str | None = None) -> tuple[J
     """``(model in eval mode, checkpoint dict)``; refuses another ``arch``, missing keys, non-checkpoints."""
     d = read_checkpoint(path)
     return model_from_checkpoint(d, str(path), arch), d
+
+
+def strip_training_state(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
+    """Copy a checkpoint without its optimiser state (what ships: a third of the size)."""
+    d = read_checkpoint(src)
+    d.pop("train_state", None)
+    for k in ("format", "format_version", "saved"):
+        d.pop(k, None)
+    return save_checkpoint(dst, d)
