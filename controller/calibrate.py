@@ -63,6 +63,8 @@ MAX_RESIDUAL_RMS = 0.08
 MIN_SPAN = 0.5
 #: Fewest usable frames per joint.
 MIN_FRAMES = 150
+#: A sensor whose σ is above this (rad) over the whole range is not used at all.
+SIGMA_CEILING = 0.5
 
 
 class CalibrationRefused(CalibrationError):
@@ -257,6 +259,18 @@ def record_probe(rig, sensor, joint: str, lo: float, hi: float, plan: Excitation
         ys.append(float(np.median(y[sel])) if sel.any() else math.nan)
         ss.append(float(np.median(s[sel])) if sel.any() else math.nan)
     return {"u": levels, "y": np.array(ys), "sigma": np.array(ss)}
+
+
+def sigma_threshold(probe_sigma, sigma_max: float = 0.15, rel: float = 1.3, ceiling: float = SIGMA_CEILING) -> float:
+    """The σ (rad) above which a frame counts as not seen: ``sigma_max``, or ``rel`` × the
+    sensor's own good σ (the lower quartile over the probe) where the sensor states a larger σ
+    everywhere (a cautious σ head), but never above ``ceiling``: a sensor that claims more than
+    that everywhere is too poor to calibrate with."""
+    s = np.asarray(probe_sigma, float)
+    s = s[np.isfinite(s)]
+    if not len(s):
+        return sigma_max
+    return float(min(ceiling, max(sigma_max, rel * np.percentile(s, 25))))
 
 
 def choose_window(probe: dict[str, np.ndarray], sigma_max: float, min_slope: float = 0.4) -> tuple[float, float] | None:
@@ -525,7 +539,7 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
             raise CalibrationError(f"the sensor's joints {list(getattr(sensor, 'joints', []))} and the rig's "
                                    f"{rig_cfg.joint_names} have none in common")
         hold = {j.name: 0.5 * sum(_joint_range(j)) for j in rig_cfg.joints}
-        fits, records, probes, reasons = {}, {}, {}, []
+        fits, records, probes, reasons, cuts = {}, {}, {}, [], {}
         for name in names:
             _sensor_joint_check(sensor, rig, name)
             jcfg = rig_cfg.joint(name)
@@ -537,9 +551,11 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
             if hi - lo >= 2 * plan.probe_step:
                 probe = record_probe(rig, sensor, name, lo, hi, plan, others)
                 probes[name] = probe
-                win = choose_window(probe, sigma_max)
+                s_cut = sigma_threshold(probe["sigma"], sigma_max)
+                win = choose_window(probe, s_cut)
             else:
-                win = (lo, hi)
+                win, s_cut = (lo, hi), sigma_max
+            cuts[name] = s_cut
             if win is not None:
                 win = (win[0] + plan.edge_margin, win[1] - plan.edge_margin)
             if win is not None and win[1] - win[0] > plan.max_window:
@@ -549,7 +565,7 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
                 w = 0.0 if win is None else max(0.0, win[1] - win[0])
                 med = float(np.nanmedian(probes[name]["sigma"])) if name in probes else math.nan
                 reasons.append(f"joint {name}: the sensor sees it over {w:.2f} rad of command only "
-                               f"(σ ≤ {sigma_max} rad; its median σ over the range is {med:.3g} rad); need "
+                               f"(σ ≤ {s_cut:.3g} rad; its median σ over the range is {med:.3g} rad); need "
                                f"{MIN_SPAN} rad: the sensor is too poor to calibrate with")
                 say(f"joint {name}: not excited (no window the sensor sees)")
                 rig.servos[name].command(hold[name])
@@ -558,7 +574,7 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
             rec = record_excitation(rig, sensor, name, win, plan, others, tick=abs(float(jcfg.rad_per_tick)))
             records[name] = rec
             say(f"joint {name}: fitting {len(rec.t)} frames")
-            fit = fit_joint(rec, sigma_max=sigma_max, n_boot=n_boot, seed=seed)
+            fit = fit_joint(rec, sigma_max=s_cut, n_boot=n_boot, seed=seed)
             fits[name] = fit
             reasons += [f"joint {name}: {r}" for r in fit.reasons]
             rig.servos[name].command(hold[name])
@@ -568,7 +584,8 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
     finally:
         if own:
             rig.close()
-    out = {"trusted": not reasons, "reasons": reasons, "joints": fits, "names": names, "records": records, "probes": probes,
+    out = {"trusted": not reasons, "reasons": reasons, "joints": fits, "names": names, "sigma_cut": cuts,
+           "records": records, "probes": probes,
            "vision_latency": latency, "delivery_p50": float(np.median(delivery)),
            "compute_p50": float(np.median(compute)), "calibration": None}
     if not reasons:
@@ -601,6 +618,7 @@ def summary(result: dict, rig_cfg=None) -> dict:
         d["residual_rms"] = fit.residual_rms
         d["frames"] = fit.frames
         d["span"] = list(fit.span)
+        d["sigma_cut"] = result.get("sigma_cut", {}).get(name)
         if not ok:
             d["reasons"] = fit.reasons
         if rig_cfg is not None:
