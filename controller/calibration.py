@@ -188,15 +188,16 @@ class Compensator:
     ``command(name, v)`` turns a wanted joint value ``v`` (rad) into the servo command (rad) that
     settles the joint there: the inverse of the static map, plus ``deadband + backlash/2`` in the
     direction the command is moving (the side the slack must be taken up on). The direction is
-    that of the last change larger than ``hysteresis`` rad, so a command that holds still keeps
-    its side and noise does not chatter across the slack.
+    that of the last change larger than :meth:`band` rad, so a command that holds still keeps its
+    side, and the small corrections of a settling loop do not throw it across the slack (which
+    moves the command by the whole slack width at once).
 
     Joints missing from the calibration pass through unchanged.
     """
 
-    def __init__(self, calib: dict, *, hysteresis: float = 1e-3, slack: bool = True) -> None:
+    def __init__(self, calib: dict, *, hysteresis: float | None = 1e-3, slack: bool = True) -> None:
         self.joints = {n: dict(j) for n, j in calib["joint"].items()}
-        self.hysteresis = float(hysteresis)
+        self.hysteresis = None if hysteresis is None else float(hysteresis)
         self.slack = bool(slack)
         self._last: dict[str, float] = {}
         self._dir: dict[str, float] = {}
@@ -205,13 +206,22 @@ class Compensator:
         self._last.clear()
         self._dir.clear()
 
+    def band(self, name: str) -> float:
+        """How far (rad) a command must move back before the slack is crossed the other way:
+        ``hysteresis``, or (None) half the slack's half-width ``(deadband + backlash/2)/2``, at
+        least 0.01 rad."""
+        if self.hysteresis is not None:
+            return self.hysteresis
+        j = self.joints.get(name, {})
+        return max(0.01, 0.5 * (float(j.get("deadband", 0.0)) + float(j.get("backlash", 0.0)) / 2))
+
     def direction(self, name: str, v: float) -> float:
         """+1 or −1: the side the joint is approached from; 0 before the first move."""
         last = self._last.get(name)
         if last is None:
             self._last[name] = v
             return self._dir.get(name, 0.0)
-        if abs(v - last) > self.hysteresis:
+        if abs(v - last) > self.band(name):
             self._dir[name] = 1.0 if v > last else -1.0
             self._last[name] = v
         return self._dir.get(name, 0.0)
@@ -324,10 +334,12 @@ class CompensatedServo:
         return getattr(self.servo, item)
 
 
-def compensated_servos(calib: dict, servos: dict, *, hysteresis: float = 0.01) -> dict:
+def compensated_servos(calib: dict, servos: dict, *, hysteresis: float | None = None) -> dict:
     """``{name: CompensatedServo}`` for the servos the calibration covers; others unchanged.
 
     ``hysteresis`` (rad): a command must move this far back before the slack is crossed the
-    other way (below it, the noise of a settled loop would chatter across the slack)."""
+    other way; None: per joint half the slack's half-width (:meth:`Compensator.band`). A loop
+    that reverses on every small correction throws the servo across the slack each time and
+    stops the joint short of a move still under way."""
     comp = Compensator(calib, hysteresis=hysteresis)
     return {n: (CompensatedServo(s, n, comp) if n in calib["joint"] else s) for n, s in servos.items()}
