@@ -160,6 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--labels", choices=["label", "true"], help="train on the commanded labels (default) or the true values (simulation)")
+    p.add_argument("--forward-block", type=int, help="drift extrapolation: fit the drift over the newest N training samples on a forward split (0: off)")
 
     p = _add(sub, "evaluate", "i2j.evaluate:cli", "evaluate a model on a data set (the paper's whole evaluation)")
     p.add_argument("--model", required=True, help="checkpoint path or shipped name (sim, ccr-real)")

@@ -76,6 +76,11 @@ class TrainConfig:
         threads: torch CPU threads (0: leave as is).
         labels: train on ``label`` (the commanded value, as the paper) or ``true`` (the true
             value, known in simulation).
+        forward_block: drift extrapolation (0: off). The same recipe is trained once more without
+            the newest ``forward_block`` training samples and scored on them; the per-joint line
+            ``true ≈ a + k·predicted`` fitted there (how the rig drifted over one block) is applied
+            to the final model, and σ is calibrated on those forward residuals — what a model
+            meets on the *next* block, not on data like its own.
     """
 
     arch: str = "fast"
@@ -99,6 +104,7 @@ class TrainConfig:
     model_options: dict = field(default_factory=dict)
     threads: int = 0
     labels: str = "label"
+    forward_block: int = 0
 
     @classmethod
     def from_preset(cls, preset: str = "default", **overrides) -> "TrainConfig":
@@ -525,7 +531,10 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
                   state=state, on_epoch=on_epoch, stop_after=stop_after)
     if stop_after is not None and len(history) < config.epochs:
         return TrainResult(out_path, None, history, {}, time.time() - t_start)
-    if len(Xv):
+    fb = int(config.forward_block or 0)
+    if fb and len(train_idx) >= 2 * fb:
+        calibration = _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx)
+    elif len(Xv):
         v, s = predict_arrays(model, pre, Xv)
         calibration = calibrate(v, s, Yv, joints, on=f"validation {_ranges(val_idx)}")
     else:
@@ -537,6 +546,33 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
         save_checkpoint(out_path, final)
         _write_curves(history, out_path)
     return TrainResult(out_path, JointSensor.from_checkpoint(final), history, calibration, time.time() - t_start)
+
+
+def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx) -> dict:
+    """Fit the one-block drift on a forward split and apply it to ``model`` (see ``forward_block``)."""
+    torch.manual_seed(config.seed)
+    fwd = build_model(config.arch, len(joints), pre, **config.model_options)
+    if progress:
+        print(f"forward split: training without the newest {fb} samples, scoring on them", file=sys.stderr)
+    fit(fwd, pre, X[:-fb], Y[:-fb], replace(config, forward_block=0), progress=progress)
+    vf, sf = predict_arrays(fwd, pre, X[-fb:])
+    yf = Y[-fb:]
+    off = model.out_offset.numpy().astype(float).copy()
+    sc = model.out_scale.numpy().astype(float).copy()
+    cal = {}
+    for j, name in enumerate(joints):
+        k, a = np.polyfit(vf[:, j], yf[:, j], 1)
+        err = np.abs(vf[:, j] - yf[:, j])
+        s = max(float(np.quantile(err / np.maximum(sf[:, j], 1e-9), 0.94) / 2.0), 1e-3)
+        corrected = np.abs(a + k * vf[:, j] - yf[:, j])
+        off[j], sc[j] = a + k * off[j], k * sc[j]
+        cal[name] = {"sigma_scale": s, "mae": float(err.mean()), "mae_corrected": float(corrected.mean()),
+                     "cover_1s": float(np.mean(err <= s * sf[:, j])), "cover_2s": float(np.mean(err <= 2 * s * sf[:, j])),
+                     "n": int(fb), "drift_gain": float(k), "drift_offset": float(a),
+                     "on": f"forward split: trained without samples {_ranges(train_idx[-fb:])}, scored on them"}
+    model.set_output_affine(off, sc)
+    provenance["forward_block"] = _ranges(train_idx[-fb:])
+    return cal
 
 
 def _version() -> str:
@@ -569,7 +605,7 @@ def cli(args: argparse.Namespace) -> dict:
     for k in ("epochs", "seed", "weights"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
-    for k in ("batch_size", "lr", "threads", "labels"):
+    for k in ("batch_size", "lr", "threads", "labels", "forward_block"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     if getattr(args, "augment", None) is not None:

@@ -149,6 +149,52 @@ def run(name, ds, Y, cache, epochs, seed):
     return row, model
 
 
+def forward_row(name, ds, Y, cache, epochs, seed):
+    """No-adaptation drift correction and σ calibration from the *forward* split inside the
+    training range: the same recipe trained on samples before 600 is scored on 600–699; the
+    per-joint correction ``true ≈ a + k·pred + d·sign(pred)`` and the σ scale fitted there are
+    applied to the model trained on 0–699 when it meets 700–799. Uses no label of 700–799."""
+    pre, (lo, hi), over = EXPERIMENTS[name]
+    fwd = f"{name}@fwd"
+    EXPERIMENTS[fwd] = (pre, (max(0, lo - 100), hi - 100), over)  # the same window, one block earlier
+    m_f, _, X, _ = train_or_load(fwd, ds, Y, cache, epochs, seed)
+    m, _, _, _ = train_or_load(name, ds, Y, cache, epochs, seed)
+    vf, sf = predict_arrays(m_f, pre, X[600:700])
+    v, s = predict_arrays(m, pre, X[700:800])
+    yb, y = Y[600:700, B], Y[700:800, B]
+    row = {"name": name + " +forward", "seed": seed, "epochs": epochs}
+    for kind in ("affine", "sign"):
+        cols = lambda p: np.stack([np.ones_like(p), p] + ([np.sign(p)] if kind == "sign" else []), 1)
+        c = np.linalg.lstsq(cols(vf[:, B]), yb, rcond=None)[0]
+        pc = cols(v[:, B]) @ c
+        err = np.abs(pc - y)
+        row[f"fwd_{kind}_mae_b"] = float(err.mean())
+        row[f"fwd_{kind}_coef"] = [float(x) for x in c]
+    # σ: scale fitted on the forward residuals, applied to the final model on 700-799
+    err_f = np.abs(vf[:, B] - yb)
+    scale = float(np.quantile(err_f / sf[:, B], 0.94) / 2)
+    err = np.abs(v[:, B] - y)
+    row["mae_b"] = float(err.mean())
+    row["fwd_sigma_scale"] = scale
+    row["fwd_cover1s"] = float(np.mean(err <= scale * s[:, B]))
+    row["fwd_cover2s"] = float(np.mean(err <= 2 * scale * s[:, B]))
+    # and with the sign correction applied, its σ scale refitted on the corrected forward residuals
+    cols = lambda p: np.stack([np.ones_like(p), p, np.sign(p)], 1)
+    c = np.linalg.lstsq(cols(vf[:, B]), yb, rcond=None)[0]
+    ef = np.abs(cols(vf[:, B]) @ c - yb)
+    sc2 = float(np.quantile(ef / sf[:, B], 0.94) / 2)
+    e2 = np.abs(cols(v[:, B]) @ c - y)
+    row["fwd_sign_cover2s"] = float(np.mean(e2 <= 2 * sc2 * s[:, B]))
+    # corrected (affine) predictions with the σ scale of the *uncorrected* forward residuals
+    ca = np.linalg.lstsq(np.stack([np.ones_like(vf[:, B]), vf[:, B]], 1), yb, rcond=None)[0]
+    pa = ca[0] + ca[1] * v[:, B]
+    ea = np.abs(pa - y)
+    row["fwd_affine_cover1s"] = float(np.mean(ea <= scale * abs(ca[1]) * s[:, B]))
+    row["fwd_affine_cover2s"] = float(np.mean(ea <= 2 * scale * abs(ca[1]) * s[:, B]))
+    row["fwd_affine_lt005"] = float(np.mean(ea < 0.05))
+    return row
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", required=True)
@@ -157,6 +203,7 @@ def main():
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--out", default="ccr_experiments.jsonl")
+    ap.add_argument("--forward", action="store_true", help="the forward-split correction rows instead")
     a = ap.parse_args()
     torch.set_num_threads(1)  # 2 shared cores: one thread each spins less
     ds = Dataset(a.data)
@@ -164,7 +211,10 @@ def main():
     names = a.only.split(",") if a.only else list(EXPERIMENTS)
     for name in names:
         for seed in [int(s) for s in a.seeds.split(",")]:
-            row, _ = run(name, ds, Y, Path(a.cache), a.epochs, seed)
+            if a.forward:
+                row = forward_row(name, ds, Y, Path(a.cache), a.epochs, seed)
+            else:
+                row, _ = run(name, ds, Y, Path(a.cache), a.epochs, seed)
             print(json.dumps(row), flush=True)
             with open(a.out, "a") as f:
                 f.write(json.dumps(row) + "\n")

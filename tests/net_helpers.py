@@ -21,11 +21,13 @@ def bar_image(qa: float, qb: float, w: int = 64, h: int = 48, seed: int = 0) -> 
 
 
 def make_bar_dataset(root: Path, n: int = 32, seed: int = 0, gain: float = 1.0, offset: float = 0.0,
-                     w: int = 64, h: int = 48) -> Path:
-    """``n`` samples with q drawn in [-1, 1]; labels are ``offset + gain * q`` (a drifted rig)."""
+                     w: int = 64, h: int = 48, drift: float = 0.0) -> Path:
+    """``n`` samples with q drawn in [-1, 1]; labels are ``offset + g * q`` (a drifted rig), the
+    gain ``g`` growing from ``gain`` to ``gain * (1 + drift)`` over the samples (a rig that drifts)."""
     rng = np.random.default_rng(seed)
     with DatasetWriter(root, ["a", "b"], {"rig": "synthetic bars"}, fsync=False) as wr:
         for i in range(n):
             qa, qb = rng.uniform(-1, 1, 2)
-            wr.append(bar_image(qa, qb, w, h, seed * 1000 + i), {"a": offset + gain * qa, "b": offset + gain * qb}, t=i * 0.1)
+            g = gain * (1 + drift * i / max(1, n - 1))
+            wr.append(bar_image(qa, qb, w, h, seed * 1000 + i), {"a": offset + g * qa, "b": offset + g * qb}, t=i * 0.1)
     return root

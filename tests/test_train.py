@@ -61,6 +61,18 @@ def test_training_is_deterministic_and_resumes_exactly(bars, tmp_path):
     assert [e["train_loss"] for e in c.history] == [e["train_loss"] for e in a.history]
 
 
+def test_forward_split_measures_the_drift_and_calibrates_on_it(tmp_path):
+    ds = Dataset(make_bar_dataset(tmp_path / "drift", n=60, seed=2, drift=0.8))
+    cfg = TrainConfig.from_preset("default", epochs=20, seed=0, jitter=0.0, recency_halflife=None,
+                                  forward_block=20, **SMALL)
+    res = train(ds, range(60), None, cfg, tmp_path / "f.pt", progress=False)
+    cal = res.calibration["b"]
+    assert cal["on"].startswith("forward split") and cal["n"] == 20
+    assert cal["drift_gain"] > 1.05  # the newest samples mean more angle for the same picture
+    _, d = load_checkpoint(tmp_path / "f.pt")
+    assert d["provenance"]["forward_block"] == "40:60"
+
+
 def test_presets_and_bad_input(bars, tmp_path):
     p = TrainConfig.from_preset("paper")
     assert (p.arch, p.epochs, p.batch_size, p.optimizer) == ("vgg16", 150, 16, "adam")
