@@ -283,6 +283,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
 
     say = progress or (lambda s: None)
     t_wall0 = time.perf_counter()
+    cpu0 = time.process_time()
     rec = read_recording(path)
     t_read = time.perf_counter() - t_wall0
     if IMAGE_PATH not in rec or not len(rec[IMAGE_PATH]):
@@ -304,11 +305,14 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
 
     # the sensor: re-run (batched, inside the replay camera) or the recorded readings
     sensor = None
+    t_load = 0.0
     readings: dict[int, _Reading] = {}
     if model is not None:
         from i2j.sensor import JointSensor
 
+        t_load0 = time.perf_counter()
         sensor = JointSensor.load(model)
+        t_load = time.perf_counter() - t_load0
         joints = [n for n in (joints or sensor.joints) if n in sensor.joints]
         model_name = str(model)
     else:
@@ -365,6 +369,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         events.append(f"loop replay ended early: {e}")
     finally:
         quiet.setLevel(level)
+        cam.close()
     t_loop = time.perf_counter() - t0 - cam.sensor_s
     if sensor is not None:
         say(f"sensor: {len(readings)} frames in {cam.sensor_s:.2f} s")
@@ -418,9 +423,11 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     loop_commands = {n: (np.array([c[0] for c in s.commands]), np.array([c[1] for c in s.commands]))
                      for n, s in servos.items()}
     wall = time.perf_counter() - t_wall0
+    cpu = time.process_time() - cpu0
     duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
-    timing = {"wall_s": wall, "recording_s": duration, "speedup": duration / wall if wall > 0 else math.inf,
-              "read_s": t_read, "sensor_s": cam.sensor_s, "filter_s": t_filter, "loop_s": t_loop,
+    work = wall - t_load  # loading (and tracing) a model is once per process, not per frame
+    timing = {"wall_s": wall, "recording_s": duration, "speedup": duration / work if work > 0 else math.inf,
+              "model_load_s": t_load, "cpu_s": cpu, "read_s": t_read, "sensor_s": cam.sensor_s, "filter_s": t_filter, "loop_s": t_loop,
               "loop_compute_p50_ms": loop.timing().get("compute", {}).get("p50_ms"), "loop_start_frames": start_frames}
     new = {"sensor": new_sensor, "sigma": new_sigma, "estimate": est, "smoothed": smoothed,
            "smoothed_sigma": smoothed_sigma}
