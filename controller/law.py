@@ -66,15 +66,17 @@ class JointLaw:
         q_min, q_max: joint limits, rad; the command never asks for a joint beyond them.
         rate_limit: largest command speed, rad/s (default 1.5 × the servo's speed limit: never
             slower than the servo, but a wild command cannot jump).
-        integrate_band: |r − r_m| (rad) beyond which the integrator is frozen (default: the
-            servo's linear band ``tau · max_speed``, at least 0.05 rad).
+        integrate_band: |r − r_m| (rad) over which the feedback fades in as the reference model
+            arrives (none beyond it; integration only in its inner half). Default: twice the
+            servo's linear band ``tau · max_speed``, at least 0.1 rad.
+        sigma_max: an estimate less certain than this (rad) is not fed back.
         feedforward: optional ``ff(r, u_prev) -> u`` replacing the static inverse (for a
             calibration's compensation of backlash and dead band).
     """
 
     def __init__(self, plant: ServoPlant, design: Design, q_min: float, q_max: float, *,
                  rate_limit: float | None = None, integrate_band: float | None = None,
-                 feedforward: FeedForward | None = None) -> None:
+                 feedforward: FeedForward | None = None, sigma_max: float = 0.1) -> None:
         if not q_min < q_max:
             raise ValueError(f"joint {plant.name!r}: limits {q_min} .. {q_max} rad are empty")
         self.plant, self.design = plant, design
@@ -82,7 +84,8 @@ class JointLaw:
         c1, c2 = plant.command_for(q_min), plant.command_for(q_max)
         self.u_min, self.u_max = min(c1, c2), max(c1, c2)
         self.rate_limit = float(rate_limit) if rate_limit else 1.5 * plant.max_speed
-        self.integrate_band = float(integrate_band) if integrate_band else max(0.05, plant.linear_band)
+        self.integrate_band = float(integrate_band) if integrate_band else max(0.1, 2 * plant.linear_band)
+        self.sigma_max = float(sigma_max)
         self._ff = feedforward
         self.ref = NominalServo(plant)
         self._ref_hist: deque[tuple[float, float]] = deque(maxlen=64)
@@ -158,11 +161,14 @@ class JointLaw:
         u_prev = self.u_prev if self.u_prev is not None else self.plant.command_for(r)
         return self._ff(r, u_prev) if self._ff else self.plant.command_for(r)
 
-    def step(self, t: float, target: float, q_est: float | None, t_est: float | None = None) -> float:
+    def step(self, t: float, target: float, q_est: float | None, t_est: float | None = None,
+             sigma: float | None = None) -> float:
         """One control step at time ``t`` (s): returns the command (rad).
 
-        ``q_est`` (rad) is the joint estimate, valid at ``t_est`` (s; default ``t``); ``None``
-        (no estimate) holds the feedback (no integration) and sends the feed-forward alone.
+        ``q_est`` (rad) is the joint estimate, valid at ``t_est`` (s; default ``t``), with its σ
+        (rad, optional). ``None`` (no estimate), or a σ above ``sigma_max`` (the camera cannot tell
+        the joint: tendon slack, occlusion), holds the feedback — no proportional action, no
+        integration — and the feed-forward and the integrator's content carry the joint.
         """
         if self.t_prev is None:
             self.reset(t, q_est if q_est is not None else target)
@@ -176,15 +182,18 @@ class JointLaw:
         self.ref.command(t, u_ff)  # issued now; acts after the model's dead time
         self._ref_hist.append((t, self.ref.advance(t)))
         ref_now = self.ref.q
-        if q_est is None or not math.isfinite(q_est):
-            e = 0.0
-            r_m = self._ref_at(t if t_est is None else t_est)
-        else:
-            r_m = self._ref_at(t if t_est is None else t_est)
-            e = r_m - float(q_est)
+        r_m = self._ref_at(t if t_est is None else t_est)
+        trusted = q_est is not None and math.isfinite(q_est) and (sigma is None or sigma <= self.sigma_max)
+        e = r_m - float(q_est) if trusted else 0.0
+        # Feedback fades in as the reference model arrives: while the servo slews at its speed
+        # limit, an error (mostly the estimate's lag) is nothing the feedback could fix, and
+        # acting on it would only push the goal past the target.
+        gap = abs(target - ref_now)
+        w = min(1.0, max(0.0, 2.0 - 2.0 * gap / self.integrate_band))
+        e_fb = w * e
         # Derivative part (discrete first-order filter of c2d(Kd s/(Tf s+1))).
-        u_d = self._c_d * self.x_d + self._d_d * e if d.kd else 0.0
-        u_unsat = u_ff + d.kp * e + self.x_i + u_d
+        u_d = self._c_d * self.x_d + self._d_d * e_fb if d.kd else 0.0
+        u_unsat = u_ff + d.kp * e_fb + self.x_i + u_d
         u_sat = min(max(u_unsat, self.u_min), self.u_max)
         saturated = u_sat != u_unsat
         du = u_sat - self.u_prev
@@ -193,12 +202,12 @@ class JointLaw:
         # Clamping: integrate only if it does not push further into a limit, and only once the
         # reference has (nearly) arrived — the servo's speed limit is a saturation too.
         pushing = (u - u_unsat) * e < 0 if (saturated or rate_limited) else False
-        slewing = abs(target - ref_now) > self.integrate_band
-        integrating = q_est is not None and not pushing and not slewing
+        slewing = gap > 0.5 * self.integrate_band
+        integrating = trusted and not pushing and not slewing
         if integrating:
             self.x_i += d.ki * h * e
         if d.kd:
-            self.x_d = self._a_d * self.x_d + self._b_d * e
+            self.x_d = self._a_d * self.x_d + self._b_d * e_fb
         at_rest = u_ff == u_ff_goal and abs(u_ff_goal - self.ref.x) < 5e-3 and not self.ref._pending_after(t)
         if not at_rest:
             self._rest_since = None
@@ -243,8 +252,9 @@ class ControlLaw:
             law.reset(t, q[n], None if u is None else u.get(n))
 
     def step(self, t: float, targets: Mapping[str, float], q_est: Mapping[str, float] | None,
-             t_est: float | None = None) -> dict[str, float]:
-        return {n: law.step(t, targets[n], None if q_est is None else q_est.get(n), t_est)
+             t_est: float | None = None, sigma: Mapping[str, float] | None = None) -> dict[str, float]:
+        return {n: law.step(t, targets[n], None if q_est is None else q_est.get(n), t_est,
+                            None if sigma is None else sigma.get(n))
                 for n, law in self.joints.items()}
 
     def states(self) -> dict[str, LawState]:

@@ -26,9 +26,11 @@ is refused before anything moves (``controller.limits.TargetError``, exit 2).
 ``overshoot``) come from the simulator's truth where there is one (``source: "truth"``) and from
 the estimate otherwise.
 
-**Simulated time**: with a simulated clock the loop charges the compute time it measured
-(sensor, filter, control) to the clock before commanding, so the simulated servo sees the same
-sensing-to-command latency a real rig would.
+**Simulated time**: with a simulated clock the loop charges a sensing-to-command latency to the
+clock between the image and the command (``compute_latency``: by default the design's compute
+budget, 15 ms, so results do not depend on what else the machine runs; ``"measured"`` charges the
+sensor's measured time), so the simulated servo sees the latency a real rig would. The compute
+time really measured is reported in ``timing()`` and checked against that budget by the bench.
 
 **Timing**: per section (camera wait, sensor, filter, control, servo I/O, telemetry), p50 / p99
 in ms; *compute* is sensor + filter + control + telemetry.
@@ -178,12 +180,15 @@ class ServoLoop:
         tolerance: convergence band, rad. hold_frames: frames within it to call a target reached.
         stale_after: watchdog bound on the estimate's staleness, s.
         log_images: log camera images to the recorder (every ``image_every``-th frame).
+        compute_latency: latency charged to a simulated clock per frame, s, or "measured".
+        adapt_map: fit the static map online (``controller.static_map``).
+        filter_joint_space: tell the filter joint-space goals (its servo model: offset 0, gain 1).
     """
 
     def __init__(self, camera, sensor, filter, servos: Mapping, limits: Mapping, law: ControlLaw,
                  recorder=None, clock=None, *, truth: Callable[[], dict] | None = None,
                  tolerance: float = 0.05, hold_frames: int = 10, stale_after: float = 0.3,
-                 log_images: bool = True, image_every: int = 1, charge_compute: bool = True,
+                 log_images: bool = True, image_every: int = 1, compute_latency: float | str = 0.015,
                  adapt_map: bool = True, filter_joint_space: bool = True) -> None:
         self.camera, self.sensor, self.filter = camera, sensor, filter
         self.servos = dict(servos)
@@ -194,7 +199,12 @@ class ServoLoop:
         self.truth = truth
         self.tolerance, self.hold_frames, self.stale_after = float(tolerance), int(hold_frames), float(stale_after)
         self.log_images, self.image_every = log_images, max(1, int(image_every))
-        self.charge_compute = charge_compute and _is_simulated(self.clock)
+        # Simulated time: the sensing-to-command latency charged to the clock, s; a number (the
+        # design's compute budget by default: deterministic, whatever else runs on the machine) or
+        # "measured" (the compute time this frame really took). Real time: nothing to charge.
+        if compute_latency != "measured" and not (isinstance(compute_latency, (int, float)) and compute_latency >= 0):
+            raise ValueError(f"compute_latency = {compute_latency!r}: seconds ≥ 0 or 'measured'")
+        self.compute_latency = compute_latency if _is_simulated(self.clock) else 0.0
         names = set(self.servos)
         for what, keys in (("limits", set(self.limits)), ("law", set(law.names))):
             if keys != names:
@@ -274,20 +284,23 @@ class ServoLoop:
         self.timer.add("camera", time.perf_counter() - t0)
         return frame
 
+    def _charge(self, measured: float) -> None:
+        if self.compute_latency == "measured":
+            self.clock.sleep(measured)
+        elif self.compute_latency:
+            self.clock.sleep(float(self.compute_latency))
+
     def _estimate(self, frame):
         t0 = time.perf_counter()
         m = self.sensor.measure(frame)
         t1 = time.perf_counter()
-        if self.charge_compute:
-            self.clock.sleep(t1 - t0)
+        self._charge(t1 - t0)
         now = self.clock.now()
         accepted = self.filter.update(m)
         if self.filter.time is None or now > self.filter.time:
             self.filter.predict(now)
         q, qd, _P = self.filter.state
         t2 = time.perf_counter()
-        if self.charge_compute:
-            self.clock.sleep(t2 - t1)
         return m, accepted, q, qd, t1 - t0, t2 - t1
 
     def _send(self, cmd: dict[str, float], now: float) -> None:
@@ -348,7 +361,11 @@ class ServoLoop:
     def start(self, max_frames: int = 30) -> dict[str, float]:
         """Initialise: read frames until the filter has accepted a reading of every joint, then
         start the law from that estimate and the servos' present goals. Raises ``LoopStopped``
-        when no reading is accepted within ``max_frames``."""
+        when no reading is accepted within ``max_frames``.
+
+        The sensor's first call (network warm-up: allocation, tracing) is made on the first frame
+        and not charged to a simulated clock: a rig is not started cold in the middle of a move."""
+        self.sensor.measure(self._read_frame())
         for _ in range(max_frames):
             frame = self._read_frame()
             m, accepted, q, _qd, _ts, _tf = self._estimate(frame)
@@ -371,13 +388,10 @@ class ServoLoop:
         if stale > self.stale_after:
             raise LoopStopped("stale", f"estimate stale for {stale:.3f} s (bound {self.stale_after} s)")
         t0 = time.perf_counter()
-        cmd = self._limit(self.law.step(now, targets, q, now), now)
+        cmd = self._limit(self.law.step(now, targets, q, now, self.filter.sigma), now)
         if self.adapt_map:
             self._adapt(m, now)
         t1 = time.perf_counter()
-        if self.charge_compute:
-            self.clock.sleep(t1 - t0)
-            now = self.clock.now()
         self._send(cmd, now)
         enc = self._read_servos()
         truth = self.truth() if self.truth is not None else None

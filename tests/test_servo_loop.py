@@ -1,0 +1,156 @@
+"""controller.servo_loop on the simulated rig: the real SimCamera, the real JointSensor with the
+shipped ``sim`` model, the real JointFilter, real SimServos, a real .rrd read back. Simulated time.
+"""
+
+import math
+import os
+
+import pytest
+
+from controller.limits import TargetError
+from controller.servo_loop import build_loop
+from rig.assembly import open_rig
+from rig.rigfile import load_rig
+
+
+@pytest.fixture(scope="module")
+def sensor():
+    from i2j.errors import CheckpointError
+    from i2j.sensor import JointSensor
+
+    # I2J_SIM_MODEL: a locally trained sim checkpoint, for a checkout without the shipped weights.
+    name = os.environ.get("I2J_SIM_MODEL", "sim")
+    try:
+        return JointSensor.load(name)
+    except CheckpointError as e:
+        pytest.skip(f"no sim model to close the loop with: {e}")
+
+
+def _rig(seed=0, **kw):
+    return open_rig(load_rig("sim"), seed=seed, **kw)
+
+
+def test_loop_reaches_targets_and_its_recording_reads_back(sensor, tmp_path):
+    from rig.telemetry import ENTITY_PATHS, Recorder, read_recording
+
+    path = tmp_path / "run.rrd"
+    with _rig() as rig, Recorder(path, joints=rig.joints) as rec:
+        loop = build_loop(rig, sensor, recorder=rec)
+        results = [loop.run(t, timeout=5.0) for t in ({"a": 10.6, "b": 2.5}, {"a": 9.9, "b": -2.0})]
+        truth = rig.truth()
+    for res, t in zip(results, ({"a": 10.6, "b": 2.5}, {"a": 9.9, "b": -2.0})):
+        s = res.summary()
+        assert s["reached"], s
+        for n, j in s["joints"].items():
+            assert j["source"] == "truth"
+            assert abs(j["error"]) <= 0.05 + 2 * loop.filter.sigma[n], (n, j)
+            assert j["overshoot"] < 0.15, (n, j)
+            # settle_s is the last entry into the ±0.05 rad band of the truth: there when ended inside
+            assert math.isfinite(j["settle_s"]) == (abs(j["error"]) <= 0.05)
+    assert abs(truth["b"] + 2.0) < 0.1
+    frames = sum(r.frames for r in results)
+    assert frames == loop.frames
+    rec_back = read_recording(path)
+    assert not rec_back.truncated
+    assert set(ENTITY_PATHS) <= set(rec_back.paths), rec_back.paths
+    for p in ENTITY_PATHS:
+        if p != "events":
+            assert len(rec_back[p]) == loop.frames, p
+    t = loop.timing()
+    assert t["compute"]["p99_ms"] > 0 and 0 < t["telemetry_share"] < 1
+
+
+def test_target_outside_the_limits_is_refused_before_anything_moves(sensor):
+    with _rig() as rig:
+        loop = build_loop(rig, sensor)
+        goal = rig.servos["b"].goal
+        with pytest.raises(TargetError, match=r"outside the joint's limits \[-5.24, 5.24\]"):
+            loop.run({"b": 6.0})
+        with pytest.raises(TargetError, match="no such joint"):
+            loop.run({"c": 0.0})
+        assert loop.frames == 0 and rig.servos["b"].goal == goal
+    assert TargetError.exit_code == 2
+
+
+class CloseAfter:
+    """The real camera, closed (unplugged) after ``n`` more reads: the next read raises its
+    CameraError."""
+
+    def __init__(self, camera, n):
+        self.camera, self.n = camera, n
+
+    def read(self):
+        if self.n == 0:
+            self.camera.close()
+        self.n -= 1
+        return self.camera.read()
+
+
+def test_watchdog_holds_the_servos_when_the_camera_is_lost(sensor):
+    with _rig() as rig:
+        loop = build_loop(rig, sensor)
+        loop.run({"b": 1.0}, timeout=1.0)
+        n0 = loop.frames
+        loop.camera = CloseAfter(rig.camera, 6)  # the camera dies mid-move
+        res = loop.run({"b": -3.0}, timeout=3.0)
+        assert res.stopped == "camera" and not res.reached
+        assert loop.frames - n0 == 6
+        b = rig.servos["b"]
+        held = loop.command["b"]  # the hold: the encoder's reading when the camera died
+        assert -2.5 < held < 0.9  # mid-move, far from the target
+        rig.clock.sleep(0.05)  # past the servo's dead time
+        assert b.goal == pytest.approx(held, abs=0.006)
+        q_stop = b.true_q
+        rig.clock.sleep(1.0)
+        assert b.true_q == pytest.approx(q_stop, abs=0.05)  # no further motion toward −3
+        assert any("camera lost" in e["text"] for e in loop.events)
+        with pytest.raises(Exception, match="stopped"):
+            loop.run({"b": 0.0})
+
+
+def test_watchdog_turns_torque_off_when_a_servo_goes_silent(sensor):
+    with _rig() as rig:
+        loop = build_loop(rig, sensor)
+        loop.run({"b": 0.5}, timeout=1.0)
+        silent = rig.servos["a"]
+
+        def mute():
+            silent.drop = 0.9999  # every try of every transaction is lost: a silent id
+
+        rig.clock.at(rig.clock.now() + 0.1, mute)
+        res = loop.run({"b": 3.5}, timeout=3.0)
+        assert res.stopped == "servo" and "joint a" in res.stop_text
+        b = rig.servos["b"]
+        m0 = b.position
+        rig.clock.sleep(1.0)
+        assert b.position == m0  # torque off: the motor does not move any more
+        assert not b._torque
+        assert any("torque off" in e["text"] for e in loop.events)
+
+
+class BlindAfter:
+    """The real sensor, whose readings carry no information (σ = ∞) after ``n`` frames: the arm
+    out of view. (A wrapper of the real JointSensor, not a replacement.)"""
+
+    def __init__(self, sensor, n):
+        self.sensor, self.n, self.joints, self.k = sensor, n, sensor.joints, 0
+
+    def measure(self, frame):
+        m = self.sensor.measure(frame)
+        self.k += 1
+        if self.k > self.n:
+            return type(m)(m.t, m.q, {j: math.inf for j in m.q}, m.frame_index, m.latency)
+        return m
+
+
+def test_watchdog_stops_on_a_stale_estimate(sensor):
+    with _rig() as rig:
+        loop = build_loop(rig, BlindAfter(sensor, 20), stale_after=0.3)
+        res = loop.run({"b": -4.0}, timeout=3.0)
+        assert res.stopped == "stale" and "stale" in res.stop_text
+        # the estimate went stale 0.3 s after the last informative frame; the servo holds there
+        assert loop.frames - 20 <= 0.3 * 30 + 2
+        b = rig.servos["b"]
+        q = b.true_q
+        rig.clock.sleep(1.0)
+        assert b.true_q == pytest.approx(q, abs=0.05)
