@@ -455,14 +455,25 @@ def write_markdown(path: Path, summary: dict, files: dict, history_len: int) -> 
     if kf:
         L.append(f"## {kf['k']}-fold cross-validation without shuffling (the paper: MAE 0.03–0.04 rad per fold)")
         L.append("")
-        L.append("| fold | test samples | MAE (rad) | MSE (rad²) | < 0.05 rad | > 0.15 rad | inside 2σ |")
-        L.append("|---|---|---|---|---|---|---|")
+        multi = len(joints) > 1
+        per_head = "".join(f" MAE `{j}` |" for j in joints) if multi else ""
+        L.append(f"| fold | test samples | MAE (rad) |{per_head} MSE (rad²) | < 0.05 rad | > 0.15 rad | inside 2σ |")
+        L.append("|---|---|---|" + ("---|" * len(joints) if multi else "") + "---|---|---|---|")
         for r in kf["folds"]:
             m = r["overall"]
-            L.append(f"| {r['fold'] + 1} | {r['test'][0]}:{r['test'][1]} | {_f(m['mae'])} | {_f(m['mse'])} | "
+            per = "".join(f" {_f(r['joints'][j]['mae'])} |" for j in joints) if multi else ""
+            L.append(f"| {r['fold'] + 1} | {r['test'][0]}:{r['test'][1]} | {_f(m['mae'])} |{per} {_f(m['mse'])} | "
                      f"{_pct(m['lt_0.05'])} | {_pct(m['gt_0.15'])} | {_pct(m['cover_2s'])} |")
+        per_all = ""
+        if multi:
+            for j in joints:
+                a = np.array([r["joints"][j]["mae"] for r in kf["folds"]], dtype=float)
+                per_all += f" {_f(float(a.mean()))} ± {_f(float(a.std()))} |"
         L.append(f"| all | | {_f(kf['mae']['mean'])} ± {_f(kf['mae']['std'])} (range {_f(kf['mae']['min'])}–"
-                 f"{_f(kf['mae']['max'])}) | {_f(kf['mse']['mean'])} | | | |")
+                 f"{_f(kf['mae']['max'])}) |{per_all} {_f(kf['mse']['mean'])} | | | |")
+        if multi:
+            L.append("")
+            L.append("MAE and the shares pool every joint's errors; the per-joint columns are each joint's MAE.")
         L.append("")
         r0, r1 = kf.get("range") or (kf["folds"][0]["test"][0], kf["folds"][-1]["test"][1])
         L.append(f"Samples {r0}:{r1} in {kf['k']} contiguous folds. Each fold trains a fresh model "
@@ -476,13 +487,17 @@ def write_markdown(path: Path, summary: dict, files: dict, history_len: int) -> 
     if bb:
         L.append("## Backbones (test MSE, rad²)")
         L.append("")
-        L.append(f"Each trained on samples {bb['train'][0]}:{bb['train'][1]}, tested on {bb['test'][0]}:{bb['test'][1]}.")
+        L.append(f"Each trained on samples {bb['train'][0]}:{bb['train'][1]}, tested on {bb['test'][0]}:{bb['test'][1]}; "
+                 "MSE and MAE pool every joint (per joint in brackets); the paper's MSE is of its one joint.")
         L.append("")
         L.append("| backbone | paper | ours: MSE | ours: MAE (rad) | epochs | ms / image | note |")
         L.append("|---|---|---|---|---|---|---|")
         for a, r in bb["rows"].items():
             if r.get("available"):
-                L.append(f"| {a} | {_f(r.get('paper_test_mse'))} | {_f(r['test_mse'])} | {_f(r['test_mae'])} | "
+                per = ""
+                if len(joints) > 1 and r.get("joints"):
+                    per = " (" + ", ".join(f"{j} {_f(r['joints'][j]['mae'])}" for j in joints) + ")"
+                L.append(f"| {a} | {_f(r.get('paper_test_mse'))} | {_f(r['test_mse'])} | {_f(r['test_mae'])}{per} | "
                          f"{r.get('epochs')} | {_f(r.get('ms_per_image'), 3)} | "
                          f"{'ImageNet weights' if r.get('pretrained') else 'from random weights'} |")
             else:
