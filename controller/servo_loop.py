@@ -504,7 +504,8 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
       ``latency``; one frame period for a real camera, or the calibration's ``vision_latency``)
       plus the compute budget as the loop delay.
     - Filter: ``estimation.JointFilter`` over the rig's joints with the plants' lag, dead time and
-      speed, and an ideal static map (the loop tells it joint-space goals; see ``ServoLoop``).
+      speed, and an ideal static map (the loop tells it joint-space goals; see ``ServoLoop``);
+      ``filter_kw`` overrides its settings (defaults here: accel 1.0, tau_d 0.2 s).
 
     ``camera`` replaces the rig's camera (e.g. a perturbing wrapper); the rest of ``loop_kw`` goes
     to :class:`ServoLoop`.
@@ -544,6 +545,10 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
                            loop_delay=vision_latency + COMPUTE_BUDGET, **(law_kw or {}))
     params = {n: {"tau": p.tau, "dead_time": p.dead_time, "max_speed": abs(p.gain) * p.max_speed,
                   "deadband": abs(p.gain) * p.deadband} for n, p in plants.items()}
-    filt = JointFilter(joints, params, **(filter_kw or {}))
+    # The filter's unmodelled rate d is held tighter than its generic defaults (accel 3, tau_d
+    # 0.5 s): the sensor's errors are correlated over neighbouring frames (the same pose, the same
+    # slack), so in the loop a free d learns a rate from them and runs the estimate ahead of a
+    # move (measured on the shipped sim model: an estimate 1.2 rad ahead, then stale).
+    filt = JointFilter(joints, params, **{"accel": 1.0, "tau_d": 0.2, **(filter_kw or {})})
     return ServoLoop(camera, sensor, filt, servos, limits, law, recorder, rig.clock,
                      truth=rig.truth if rig.truth() is not None else None, **loop_kw)

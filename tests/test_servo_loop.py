@@ -34,28 +34,37 @@ def test_loop_reaches_targets_and_its_recording_reads_back(sensor, tmp_path):
     from rig.telemetry import ENTITY_PATHS, Recorder, read_recording
 
     path = tmp_path / "run.rrd"
+    targets = ({"a": 10.6, "b": 2.5}, {"a": 9.9, "b": -2.0})
+    results, bias = [], []
     with _rig() as rig, Recorder(path, joints=rig.joints) as rec:
         loop = build_loop(rig, sensor, recorder=rec)
-        results = [loop.run(t, timeout=5.0) for t in ({"a": 10.6, "b": 2.5}, {"a": 9.9, "b": -2.0})]
-        truth = rig.truth()
-    for res, t in zip(results, ({"a": 10.6, "b": 2.5}, {"a": 9.9, "b": -2.0})):
+        for t in targets:
+            results.append(loop.run(t, timeout=5.0))
+            # The sensor's own error at the pose reached (the network's bias there, not the loop's)
+            truth = rig.truth()
+            reads = [sensor.measure(rig.camera.read()).q for _ in range(3)]
+            bias.append({n: sum(r[n] for r in reads) / 3 - truth[n] for n in truth})
+        n_loop = loop.frames
+    for res, t, b in zip(results, targets, bias):
         s = res.summary()
-        assert s["reached"], s
+        assert s["reached"] and not res.stopped, s
         for n, j in s["joints"].items():
             assert j["source"] == "truth"
-            assert abs(j["error"]) <= 0.05 + 2 * loop.filter.sigma[n], (n, j)
-            assert j["overshoot"] < 0.15, (n, j)
+            assert abs(j["final_estimate"] - t[n]) <= 0.05  # the convergence criterion held
+            # the truth is within the tolerance, or no further off than the sensor's own error
+            # there (the network's bias at that pose, which no loop on this sensor can see)
+            assert abs(j["error"]) <= 0.05 + abs(b[n]), (n, j, b[n])
+            assert j["overshoot"] < 0.1, (n, j)
             # settle_s is the last entry into the ±0.05 rad band of the truth: there when ended inside
             assert math.isfinite(j["settle_s"]) == (abs(j["error"]) <= 0.05)
-    assert abs(truth["b"] + 2.0) < 0.1
-    frames = sum(r.frames for r in results)
-    assert frames == loop.frames
+    assert sum(r.frames for r in results) == n_loop
     rec_back = read_recording(path)
     assert not rec_back.truncated
     assert set(ENTITY_PATHS) <= set(rec_back.paths), rec_back.paths
     for p in ENTITY_PATHS:
         if p != "events":
-            assert len(rec_back[p]) == loop.frames, p
+            assert len(rec_back[p]) == n_loop, p
+    assert rec_back["camera/image"].image(0).shape == (330, 480, 3)
     t = loop.timing()
     assert t["compute"]["p99_ms"] > 0 and 0 < t["telemetry_share"] < 1
 
