@@ -242,18 +242,25 @@ def _sensor_joint_check(sensor, rig, joint: str) -> None:
 
 
 def record_probe(rig, sensor, joint: str, lo: float, hi: float, plan: ExcitationPlan,
-                 hold: dict[str, float]) -> dict[str, np.ndarray]:
+                 hold: dict[str, float], below: float | None = None) -> dict[str, np.ndarray]:
     """A coarse staircase over ``[lo, hi]`` (rad): per level the command, the median sensor value
     and the median σ over the level's settled second half. Returns arrays ``u``, ``y``, ``sigma``."""
     n = max(2, int(math.ceil((hi - lo) / plan.probe_step)))
     levels = np.linspace(lo, hi, n + 1)
-    t_rel = np.arange(len(levels)) * plan.probe_dwell
-    raw = _run_schedule(rig, sensor, joint, t_rel, levels, hold, tail=plan.probe_dwell)
-    t_cmd = np.array(raw["t_cmd"])
+    # the first level is held longer (the servo may come from anywhere in its range) and, where
+    # the limits leave room (``below``, rad), approached from below: then every step continues the
+    # motion and the servo's own hysteresis does not flatten the first steps like a slack would
+    pre = [] if below is None or below >= lo else [float(below)]
+    cmd = np.concatenate([pre, levels])
+    t_first = plan.settle * len(pre)  # when the first level is commanded
+    t_rel = np.concatenate([[0.0] * len(pre), [t_first],
+                            t_first + plan.settle + np.arange(len(levels) - 1) * plan.probe_dwell])
+    raw = _run_schedule(rig, sensor, joint, t_rel, cmd, hold, tail=plan.probe_dwell)
+    t_cmd = np.array(raw["t_cmd"])[len(pre):]
     t, y, s = (np.array(raw[k]) for k in ("t", "y", "sigma"))
     ys, ss = [], []
     for i in range(len(levels)):
-        a = t_cmd[i] + 0.5 * plan.probe_dwell
+        a = (t_cmd[i + 1] if i + 1 < len(t_cmd) else t_cmd[i] + plan.probe_dwell) - 0.5 * plan.probe_dwell
         b = t_cmd[i + 1] if i + 1 < len(t_cmd) else t_cmd[i] + plan.probe_dwell
         sel = (t >= a) & (t < b + 1e-9)
         ys.append(float(np.median(y[sel])) if sel.any() else math.nan)
@@ -283,7 +290,11 @@ def choose_window(probe: dict[str, np.ndarray], sigma_max: float, min_slope: flo
     slope = np.diff(y) / np.diff(u)
     med = np.nanmedian(np.abs(slope)) if np.isfinite(slope).any() else math.nan
     sign = np.sign(np.nanmedian(slope)) if np.isfinite(slope).any() else 1.0
-    ok_seg = (np.isfinite(slope) & (sign * slope >= min_slope * med) & (s[:-1] <= sigma_max) & (s[1:] <= sigma_max))
+    steep = np.isfinite(slope) & (sign * slope >= min_slope * med)
+    # the first step reverses the approach to the first level: the servo's own hysteresis
+    # flattens it, which is not the sensor's blindness
+    steep[0] = np.isfinite(slope[0]) and sign * slope[0] > 0
+    ok_seg = steep & (s[:-1] <= sigma_max) & (s[1:] <= sigma_max)
     best, cur, best_span = None, None, 0.0
     for i, ok in enumerate(ok_seg):
         if ok:
@@ -548,16 +559,22 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
                 lo, hi = max(lo, span[0]), min(hi, span[1])
             others = {k: v for k, v in hold.items() if k != name}
             say(f"joint {name}: probing [{lo:.2f}, {hi:.2f}] rad")
+            if hi - lo < MIN_SPAN:
+                reasons.append(f"joint {name}: the command window [{lo:.3f}, {hi:.3f}] is {hi - lo:.2f} rad wide; need "
+                               f"{MIN_SPAN} rad (too little excitation): widen --span or the joint's limits")
+                say(f"joint {name}: not excited (window too narrow)")
+                continue
             if hi - lo >= 2 * plan.probe_step:
-                probe = record_probe(rig, sensor, name, lo, hi, plan, others)
+                probe = record_probe(rig, sensor, name, lo, hi, plan, others,
+                                     below=max(float(jcfg.min), lo - 0.5))
                 probes[name] = probe
                 s_cut = sigma_threshold(probe["sigma"], sigma_max)
                 win = choose_window(probe, s_cut)
+                if win is not None:  # keep clear of the slack beyond the ends
+                    win = (max(lo, win[0] + plan.edge_margin), min(hi, win[1] - plan.edge_margin))
             else:
                 win, s_cut = (lo, hi), sigma_max
             cuts[name] = s_cut
-            if win is not None:
-                win = (win[0] + plan.edge_margin, win[1] - plan.edge_margin)
             if win is not None and win[1] - win[0] > plan.max_window:
                 c = 0.5 * (win[0] + win[1])
                 win = (c - plan.max_window / 2, c + plan.max_window / 2)
@@ -566,7 +583,8 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
                 med = float(np.nanmedian(probes[name]["sigma"])) if name in probes else math.nan
                 reasons.append(f"joint {name}: the sensor sees it over {w:.2f} rad of command only "
                                f"(σ ≤ {s_cut:.3g} rad; its median σ over the range is {med:.3g} rad); need "
-                               f"{MIN_SPAN} rad: the sensor is too poor to calibrate with")
+                               f"{MIN_SPAN} rad: the sensor is too poor to calibrate with"
+                               + (", or the window too narrow (widen --span)" if span is not None else ""))
                 say(f"joint {name}: not excited (no window the sensor sees)")
                 rig.servos[name].command(hold[name])
                 continue
@@ -677,6 +695,11 @@ def loop_comparison(cfg, make_sensor, calib: dict | str, *, targets: int = 10, s
         per = []
         with open_rig(cfg, seed=seed) as rig:
             sensor = make_sensor(rig)
+            # both runs start with the joints parked inside the window, open loop: the way there
+            # may cross a stretch the camera cannot see, which is no test of the calibration
+            for n in names:
+                rig.servos[n].command(float(np.mean(calib["joint"][n].get("fit", {}).get("span", [0.0, 0.0]))))
+            rig.clock.sleep(1.5)
             loop = build_loop(rig, sensor, calib=c)
             # start every run from the same place: the first target's neighbourhood
             for tg in tgs:

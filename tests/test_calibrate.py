@@ -191,8 +191,12 @@ def test_recovers_injected_parameters_on_the_simulated_rig(tmp_path):
     s = summary(res, cfg)
     assert s["trusted"], s["reasons"]
     b = s["joints"]["b"]
-    lo, hi = b["span"]
-    assert hi <= 0.0 and lo >= -3.6  # kept out of the tendon slack (0 … 1.75 rad and below −3.6)
+    # kept out of the arm's tendon slack (joint b in 0 … 1.75 rad and below −3.6 rad), where the
+    # camera cannot see it: the window, mapped to the joint with its hysteresis, lies outside
+    hyst = INJECTED["deadband"] + INJECTED["backlash"] / 2
+    qlo = INJECTED["offset"] + INJECTED["gain"] * (b["span"][0] - hyst)
+    qhi = INJECTED["offset"] + INJECTED["gain"] * (b["span"][1] + hyst)
+    assert (qlo >= -3.6 and qhi <= 0.0) or qlo >= 1.75, (qlo, qhi)
     assert abs(b["offset"] - INJECTED["offset"]) < 0.02
     assert abs(b["backlash"] - INJECTED["backlash"]) < 0.2 * INJECTED["backlash"]
     assert abs(b["deadband"] - INJECTED["deadband"]) < 0.2 * INJECTED["deadband"]
@@ -211,11 +215,12 @@ def test_too_narrow_a_window_on_the_rig_is_refused():
 
     cfg = injected_rig()
     with open_rig(cfg, seed=0) as rig:
-        res = calibrate(cfg, MockSensor(rig.truth), joints=["b"], rig=rig, span=(-1.2, -0.9), n_boot=6)
+        res = calibrate(cfg, MockSensor(rig.truth), joints=["b"], rig=rig, span=(-1.5, -0.7), n_boot=6)
     s = summary(res, cfg)
     assert s["trusted"] is False and res["calibration"] is None
     assert s["joints"]["b"]["offset"] is None  # no numbers to act on
-    assert any("need" in r for r in s["reasons"])
+    # 0.8 rad of window, 0.5 after the probe's margins: excited, but the fit is too uncertain
+    assert any("uncertain" in r or "need" in r for r in s["reasons"]), s["reasons"]
 
 
 def test_the_calibrated_loop_settles_faster_with_smaller_steady_error():
@@ -231,3 +236,33 @@ def test_the_calibrated_loop_settles_faster_with_smaller_steady_error():
     assert cal["reached"] >= nom["reached"] and cal["reached"] == 5
     assert cal["settle_s"] < nom["settle_s"]
     assert cal["steady_error"] < nom["steady_error"]
+
+
+def test_command_line_refuses_and_writes_nothing(tmp_path):
+    """``i2j calibrate`` with too little room to excite: trusted false, reasons, exit 1, no file."""
+    import json
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    try:
+        from i2j.sensor import JointSensor
+
+        JointSensor.load("sim")
+    except Exception as e:
+        pytest.skip(f"the shipped sim model is not installed ({e})")
+    rig = tmp_path / "rig.toml"
+    rig.write_text('[camera]\nsource = "sim"\n\n[[joint]]\nname = "a"\nservo = "sim"\nmin = 9.4\nmax = 11.2\n\n'
+                   '[[joint]]\nname = "b"\nservo = "sim"\nmin = -5.24\nmax = 5.24\noffset = 0.1\nbacklash = 0.15\n')
+    out = tmp_path / "calib.toml"
+    r = subprocess.run([sys.executable, "-m", "i2j", "calibrate", "--rig", str(rig), "--model", "sim", "--out", str(out),
+                        "--joints", "b", "--span=-1.2:-0.9", "--json", "--report", str(tmp_path / "rep")],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 1, r.stderr
+    s = json.loads(r.stdout)
+    assert s["trusted"] is False and s["calibration"] is None
+    assert any("0.30 rad wide" in x and "too little excitation" in x for x in s["reasons"])
+    assert s["joints"]["b"]["offset"] is None
+    assert not out.exists()
+    assert (tmp_path / "rep" / "summary.json").exists()
