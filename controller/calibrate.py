@@ -721,7 +721,8 @@ def loop_comparison(cfg, make_sensor, calib: dict | str, *, targets: int = 10, s
         settle = np.where(np.isfinite(settle), settle, timeout).max(axis=1)
         steady = np.array([[r["joints"][n]["steady_error"] for n in names] for r in per], float).max(axis=1)
         out[label] = {"per_target": per, "reached": int(sum(r["reached"] for r in per)),
-                      "settle_s": float(np.median(settle)), "steady_error": float(np.median(steady)),
+                      "settle_s": float(np.median(settle)),
+                      "steady_error": float(np.nanmedian(steady)) if np.isfinite(steady).any() else math.nan,
                       "unsettled": int(unsettled.sum())}
     return out
 
