@@ -353,7 +353,10 @@ class ServoLoop:
             if not law.resting(now) or n not in self.command:
                 continue
             z, s = m.q.get(n), m.sigma.get(n)
-            if z is None or s is None or not math.isfinite(s):
+            # Only readings the law itself would trust: a wide σ means the image cannot tell the
+            # joint here (slack), and its error is a bias at that pose, not noise that averages out
+            # (measured: b's offset learnt 0.2 rad wrong from σ ≈ 0.4 readings).
+            if z is None or s is None or not math.isfinite(s) or s > law.sigma_max:
                 continue
             est.add(self.command[n], float(z), float(s))
             law.set_map(*est.estimate)
