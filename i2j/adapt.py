@@ -36,6 +36,10 @@ class AdaptConfig:
         head_lr: learning rate of that fine-tune.
         anchor: weight of the pull of the head's weights to their old values.
         cover: share of leave-one-out errors that 2σ should hold after adaptation.
+        full_steps: steps of a fine-tune of *every* weight on the new frames (with mild
+            photometric jitter, batch norm statistics frozen, weights pulled to their old values),
+            run before the affine fit (0: off).
+        full_lr, full_anchor: its learning rate and pull strength.
     """
 
     prior: float = 0.5
@@ -44,6 +48,9 @@ class AdaptConfig:
     anchor: float = 1.0
     cover: float = 0.94
     seed: int = 0
+    full_steps: int = 40
+    full_lr: float = 5e-4
+    full_anchor: float = 1e-2
 
 
 def fit_affine(pred: np.ndarray, truth: np.ndarray, prior: float = 2.0) -> tuple[float, float]:
@@ -72,6 +79,32 @@ def loo_affine_residuals(pred: np.ndarray, truth: np.ndarray, prior: float) -> n
     return out
 
 
+def _finetune_all(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, cfg: AdaptConfig) -> None:
+    """Every weight learns on the few frames, pulled towards its old value (in place)."""
+    from i2j.train import _jitter
+
+    torch.manual_seed(cfg.seed)
+    g = torch.Generator().manual_seed(cfg.seed)
+    old = [p.detach().clone() for p in model.parameters()]
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.full_lr)
+    Yt = torch.as_tensor(Y, dtype=torch.float32)
+    sc = model.out_scale.abs().clone()
+    model.train()
+    for m in model.modules():  # a few frames cannot re-estimate batch statistics
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.eval()
+    for _ in range(cfg.full_steps):
+        x = pre.tensor(X)
+        if pre.mean is None and pre.std is None:
+            x = _jitter(x, g, 0.5)
+        v, _ = model(x)
+        loss = (((v - Yt) / sc) ** 2).mean() + cfg.full_anchor * sum(((p - q) ** 2).sum() for p, q in zip(model.parameters(), old))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+
+
 def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
                 config: AdaptConfig | None = None, sigma_scale: Sequence[float] | None = None) -> tuple[JointNet, dict]:
     """Adapted copy of ``model`` from uint8 inputs ``X [N,H,W,3]`` and labels ``Y [N,J]`` (rad).
@@ -85,6 +118,8 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
     if len(X) < 2:
         raise TrainError(f"adaptation needs at least 2 labelled frames, got {len(X)}")
     model = copy.deepcopy(model).eval()
+    if cfg.full_steps > 0:
+        _finetune_all(model, pre, X, Y, cfg)
     v0, s0 = predict_arrays(model, pre, X)
     J = Y.shape[1]
     info: dict = {"n": int(len(X)), "joints": {}}
@@ -125,8 +160,8 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
             res = np.abs(loo_affine_residuals(v0[:, j], Y[:, j], cfg.prior))
         z = res / np.maximum(s1[:, j], 1e-9)
         s_new = float(np.quantile(z, cfg.cover) / 2.0)
-        if sigma_scale is not None:  # few frames: never trust them to shrink σ below the old scale much
-            s_new = max(s_new, 0.5 * float(sigma_scale[j]))
+        if sigma_scale is not None:  # a few frames are weak evidence: they may widen σ, never narrow it
+            s_new = max(s_new, float(sigma_scale[j]))
         scales.append(max(s_new, 1e-3))
         info["joints"][j].update(mae_after=float(np.abs(v1[:, j] - Y[:, j]).mean()), sigma_scale=scales[-1])
     info["sigma_scale"] = scales
@@ -189,4 +224,6 @@ def cli(args: argparse.Namespace) -> dict:
     cfg = AdaptConfig()
     if getattr(args, "head_steps", None) is not None:
         cfg.head_steps = args.head_steps
+    if getattr(args, "full_steps", None) is not None:
+        cfg.full_steps = args.full_steps
     return adapt_checkpoint(args.model, ds, idx, args.out, cfg)

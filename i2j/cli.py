@@ -161,6 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--labels", choices=["label", "true"], help="train on the commanded labels (default) or the true values (simulation)")
     p.add_argument("--forward-block", type=int, help="drift extrapolation: fit the drift over the newest N training samples on a forward split (0: off)")
+    p.add_argument("--jitter", type=float, help="strength of the photometric/shift jitter (0: off; default: the preset's)")
 
     p = _add(sub, "evaluate", "i2j.evaluate:cli", "evaluate a model on a data set (the paper's whole evaluation)")
     p.add_argument("--model", required=True, help="checkpoint path or shipped name (sim, ccr-real)")
@@ -188,6 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--range", dest="adapt_range", help="samples to adapt on, as START:STOP")
     p.add_argument("--out", required=True, help="adapted checkpoint to write (.pt)")
     p.add_argument("--head-steps", type=int, help="fine-tune steps of the head after the gain/offset fit")
+    p.add_argument("--full-steps", type=int, help="fine-tune steps of every weight before the gain/offset fit")
 
     p = _add(sub, "servo", "controller.demo:cli_servo", "drive joints to a target using only the camera")
     p.add_argument("--rig", required=True, help="rig file (TOML) or 'sim'")

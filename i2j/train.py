@@ -605,7 +605,7 @@ def cli(args: argparse.Namespace) -> dict:
     for k in ("epochs", "seed", "weights"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
-    for k in ("batch_size", "lr", "threads", "labels", "forward_block"):
+    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "jitter"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     if getattr(args, "augment", None) is not None:
