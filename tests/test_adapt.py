@@ -53,13 +53,17 @@ def test_adaptation_lowers_the_error_on_a_shifted_set(trained, tmp_path):
     mae_before = np.abs(before - y).mean(0)
     mae_after = np.abs(after - y).mean(0)
     assert (mae_after < 0.7 * mae_before).all(), (mae_before, mae_after)
-    assert 1.05 < info["joints"]["b"]["gain"] < 1.5
+    # the gain/offset fit alone (no fine-tune) finds the rig's new gain
+    info_a = adapt_checkpoint(str(res.checkpoint_path), new, range(8), tmp_path / "aff.pt", AdaptConfig(full_steps=0))
+    assert 1.05 < info_a["joints"]["b"]["gain"] < 1.5
+    after_a, _ = JointSensor.load(tmp_path / "aff.pt").predict([new.image(i) for i in test])
+    assert (np.abs(after_a - y).mean(0) < mae_before).all()
     _, d = load_checkpoint(out)
     rec = d["provenance"]["adapted_on"][-1]
     assert rec["range"] == "0:8" and rec["n"] == 8 and rec["dataset_name"] == "new"
     assert d["calibration"]["b"]["on"].startswith("adaptation")
     # the head fine-tune variant runs too and does not make things worse than no adaptation
-    info2 = adapt_checkpoint(str(res.checkpoint_path), new, range(8), tmp_path / "a2.pt", AdaptConfig(head_steps=30))
+    info2 = adapt_checkpoint(str(res.checkpoint_path), new, range(8), tmp_path / "a2.pt", AdaptConfig(full_steps=0, head_steps=30))
     after2, _ = JointSensor.load(tmp_path / "a2.pt").predict([new.image(i) for i in test])
     assert (np.abs(after2 - y).mean(0) < mae_before).all()
 
