@@ -205,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="CALIB.toml to write")
     p.add_argument("--report", help="folder for plots, the raw records and summary.json")
     p.add_argument("--joints", help="comma list of joints to calibrate (default: every joint the model measures)")
-    p.add_argument("--span", help="command window to keep the excitation in, as LO:HI (rad)")
+    p.add_argument("--span", help="command window to keep the excitation in, as LO:HI (rad; write --span=-1.2:-0.9 for a negative LO)")
     p.add_argument("--sigma-max", type=float, default=0.15, help="frames with a larger sensor σ are left out (rad)")
     p.add_argument("--n-boot", type=int, default=30, help="bootstrap refits for the uncertainties (default 30)")
     p.add_argument("--seed", type=int, default=0)
