@@ -50,10 +50,15 @@ def _figures(summary: dict, plants: dict) -> dict:
     if any(not math.isfinite(j["settle_s"]) for j in js.values()):
         settle = math.nan
     held = all(abs(j["error"]) <= TOL for j in js.values())
+    settle_est = max((j["settle_s_estimate"] for j in js.values()), default=math.nan)
+    if any(not math.isfinite(j["settle_s_estimate"]) for j in js.values()):
+        settle_est = math.nan
     return {"reached": bool(summary["reached"] and held and math.isfinite(settle)),
             "loop_reached": bool(summary["reached"]), "frames": summary["frames"],
             "min_time_s": t_min, "settle_s": settle,
             "settle_ratio": settle / t_min if t_min > 0 and math.isfinite(settle) else math.nan,
+            "settle_s_estimate": settle_est,
+            "settle_ratio_estimate": settle_est / t_min if t_min > 0 and math.isfinite(settle_est) else math.nan,
             "overshoot": max(j["overshoot"] for j in js.values()),
             "error": max(abs(j["error"]) for j in js.values()),
             "stopped": summary.get("stopped"),
@@ -127,6 +132,7 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
         violations = [v for w in watches for v in w.violations]
         max_excess = max(w.max_excess for w in watches)
     ratios = np.array([p["settle_ratio"] for p in per_target], float)
+    ratios_est = np.array([p["settle_ratio_estimate"] for p in per_target], float)
     reached = sum(p["reached"] for p in per_target)
 
     hostile: list[dict] = []
@@ -139,8 +145,10 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
             tg = random_targets(cfg, 1, seed + 200 + k)[0]
             res = loop.run(tg, timeout=8.0)
             f = _figures(res.summary(), {n: law.plant for n, law in loop.law.joints.items()})
-            outcome = "converged" if f["reached"] else ("stopped" if res.stopped else "timeout")
-            hostile.append({"perturbation": name, "outcome": outcome, "stopped": res.stopped,
+            # converged: the loop's own criterion held (the estimate within 0.05 rad for
+            # hold_frames); within_tol: the truth too. stopped: the watchdog held the servos.
+            outcome = "converged" if f["loop_reached"] else ("stopped" if res.stopped else "timeout")
+            hostile.append({"perturbation": name, "outcome": outcome, "within_tol": f["reached"], "stopped": res.stopped,
                             "error": f["error"], "frames": f["frames"], "occluded_frames": cam.stats["occluded"],
                             "limit_violations": len(watch.violations), "max_excess_rad": watch.max_excess,
                             "rejected": loop.filter.stats.get("rejected", 0)})
@@ -153,6 +161,10 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
         "targets": len(per_target), "reached": reached,
         "median_settle_ratio": float(np.nanmedian(ratios)) if np.isfinite(ratios).any() else math.nan,
         "max_settle_ratio": float(np.nanmax(ratios)) if np.isfinite(ratios).any() else math.nan,
+        "settle_ratio_over": "targets whose true joints ended within the tolerance",
+        "reached_by_estimate": sum(p["loop_reached"] for p in per_target),
+        "median_settle_ratio_estimate": float(np.nanmedian(ratios_est)) if np.isfinite(ratios_est).any() else math.nan,
+        "median_final_error": float(np.median([p["error"] for p in per_target])) if per_target else math.nan,
         "max_overshoot": max((p["overshoot"] for p in per_target), default=math.nan),
         "max_error": max((p["error"] for p in per_target), default=math.nan),
         "p99_ms": comp.get("p99_ms", math.nan), "p50_ms": comp.get("p50_ms", math.nan),
@@ -161,6 +173,7 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
         "frames": frames, "calibrated": calib is not None,
         "perturbed": {"runs": len(hostile), "converged": sum(h["outcome"] == "converged" for h in hostile),
                       "stopped_safely": sum(h["outcome"] == "stopped" for h in hostile),
+                      "within_tol": sum(h["within_tol"] for h in hostile),
                       "timed_out": sum(h["outcome"] == "timeout" for h in hostile), "per_run": hostile},
         "limit_violations": len(violations), "violations": violations[:10], "max_excess_rad": max_excess,
         "per_target": per_target, "wall_s": time.perf_counter() - t_wall,

@@ -148,10 +148,16 @@ class LoopResult:
         if inside[-1]:
             bad = np.flatnonzero(~inside)
             settle = float((ts[bad[-1] + 1] if len(bad) else ts[0]) - self.t_start) if len(bad) else 0.0
+        est = np.array([h.estimate[name] for h in self.history]) if self.history else np.array([q0])
+        inside_est = np.abs(est - r) <= self.tolerance
+        settle_est = math.nan
+        if inside_est[-1]:
+            bad = np.flatnonzero(~inside_est)
+            settle_est = float(ts[bad[-1] + 1] - self.t_start) if len(bad) else 0.0
         direction = np.sign(r - q0) if abs(r - q0) > 1e-9 else 0.0
         overshoot = float(max(0.0, np.max((xs - r) * direction))) if direction else float(np.max(np.abs(xs - r)))
         return {"target": r, "start": float(q0), "final": final, "error": final - r, "settle_s": settle,
-                "overshoot": overshoot, "final_estimate": float(self.history[-1].estimate[name]) if self.history
+                "overshoot": overshoot, "settle_s_estimate": settle_est, "final_estimate": float(self.history[-1].estimate[name]) if self.history
                 else math.nan, "source": src}
 
     def summary(self) -> dict:
@@ -233,7 +239,9 @@ class ServoLoop:
     def event(self, text: str, level: str = "info", t: float | None = None) -> None:
         t = self.clock.now() if t is None else t
         self.events.append({"t": t, "level": level, "text": text})
-        getattr(log, "warning" if level in ("warn", "warning", "error", "critical") else "info")(text)
+        # stderr sees errors (the watchdog); warnings (a clipped command, a timeout) and the rest
+        # go to the recording and the summary, not to the terminal at every frame
+        getattr(log, "warning" if level in ("error", "critical") else "info")(text)
         if self.recorder is not None:
             try:
                 self.recorder.event(text, level)
