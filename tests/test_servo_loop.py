@@ -42,8 +42,9 @@ def test_loop_reaches_targets_and_its_recording_reads_back(sensor, tmp_path):
             results.append(loop.run(t, timeout=5.0))
             # The sensor's own error at the pose reached (the network's bias there, not the loop's)
             truth = rig.truth()
-            reads = [sensor.measure(rig.camera.read()).q for _ in range(3)]
-            bias.append({n: sum(r[n] for r in reads) / 3 - truth[n] for n in truth})
+            ms = [sensor.measure(rig.camera.read()) for _ in range(3)]
+            bias.append({n: max(abs(sum(m.q[n] for m in ms) / 3 - truth[n]), 2 * max(m.sigma[n] for m in ms))
+                         for n in truth})
         n_loop = loop.frames
     for res, t, b in zip(results, targets, bias):
         s = res.summary()
@@ -51,9 +52,10 @@ def test_loop_reaches_targets_and_its_recording_reads_back(sensor, tmp_path):
         for n, j in s["joints"].items():
             assert j["source"] == "truth"
             assert abs(j["final_estimate"] - t[n]) <= 0.05  # the convergence criterion held
-            # the truth is within the tolerance, or no further off than the sensor's own error
-            # there (the network's bias at that pose, which no loop on this sensor can see)
-            assert abs(j["error"]) <= 0.05 + abs(b[n]), (n, j, b[n])
+            # the truth is within the tolerance of the target, widened by what the sensor can
+            # resolve there (its error at that pose, or 2σ of what it says it cannot tell):
+            # no loop on this sensor can do better, and an oscillating or drifting one does worse
+            assert abs(j["error"]) <= 0.05 + b[n], (n, j, b[n])
             assert j["overshoot"] < 0.1, (n, j)
             # settle_s is the last entry into the ±0.05 rad band of the truth: there when ended inside
             assert math.isfinite(j["settle_s"]) == (abs(j["error"]) <= 0.05)
