@@ -104,9 +104,18 @@ def load_checkpoint(path: str | os.PathLike, arch: str | None = None) -> tuple[J
 
 
 def strip_training_state(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
-    """Copy a checkpoint without its optimiser state (what ships: a third of the size)."""
+    """Copy a checkpoint without its optimiser state and without local paths (what ships).
+
+    The data sets' folder names stay in the provenance; their absolute paths (which name the
+    machine it was trained on) are dropped.
+    """
     d = read_checkpoint(src)
     d.pop("train_state", None)
+    prov = dict(d.get("provenance") or {})
+    if "dataset" in prov:
+        prov["dataset"] = Path(str(prov["dataset"])).name
+    prov["adapted_on"] = [dict(a, dataset=Path(str(a.get("dataset", ""))).name) for a in prov.get("adapted_on") or []]
+    d["provenance"] = prov
     for k in ("format", "format_version", "saved"):
         d.pop(k, None)
     return save_checkpoint(dst, d)
