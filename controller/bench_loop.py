@@ -93,15 +93,17 @@ class _LimitWatch:
 
 
 def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: int = 0, calib=None,
-              record: str | None = None, sensor=None, hold_frames: int = 10) -> dict:
-    """Both phases (see the module docstring); returns the figures (rad, s, ms)."""
+              record: str | None = None, sensor=None, hold_frames: int = 10, threads: int = 1) -> dict:
+    """Both phases (see the module docstring); returns the figures (rad, s, ms). ``threads``:
+    torch threads for the network (``servo_loop.loop_threads``)."""
     from controller.perturbed_camera import PerturbedCamera
-    from controller.servo_loop import build_loop
+    from controller.servo_loop import build_loop, loop_threads
     from i2j.perturb import PERTURBATIONS
     from rig.assembly import open_rig
     from rig.rigfile import load_rig
     from rig.telemetry import Recorder
 
+    loop_threads(threads)
     if sensor is None:
         from i2j.sensor import JointSensor
 
@@ -169,8 +171,9 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
         "max_error": max((p["error"] for p in per_target), default=math.nan),
         "p99_ms": comp.get("p99_ms", math.nan), "p50_ms": comp.get("p50_ms", math.nan),
         "telemetry_share": timing.get("telemetry_share", math.nan),
+        "p99_ms_without_telemetry": timing.get("compute_without_telemetry", {}).get("p99_ms", math.nan),
         "sections_ms": {k: v for k, v in timing.items() if isinstance(v, dict)},
-        "frames": frames, "calibrated": calib is not None,
+        "frames": frames, "calibrated": calib is not None, "torch_threads": threads, "cpu_count": os.cpu_count(),
         "perturbed": {"runs": len(hostile), "converged": sum(h["outcome"] == "converged" for h in hostile),
                       "stopped_safely": sum(h["outcome"] == "stopped" for h in hostile),
                       "within_tol": sum(h["within_tol"] for h in hostile),

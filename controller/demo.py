@@ -40,9 +40,10 @@ def cli_servo(args: argparse.Namespace) -> dict:
     cfg, opener = _open(args.rig)
     limits = limits_from_rig(cfg)
     targets = check_targets(parse_targets(args.target), limits)  # exit 2 before anything moves
-    from controller.servo_loop import build_loop
+    from controller.servo_loop import build_loop, loop_threads
     from i2j.sensor import JointSensor
 
+    loop_threads(1)
     sensor = JointSensor.load(args.model)
     t0 = time.perf_counter()
     with opener() as rig:
@@ -79,9 +80,10 @@ def demo_targets(cfg, n: int = 6, seed: int = 0) -> list[dict[str, float]]:
 def run_demo(model: str = "sim", record: str | None = "demo.rrd", seed: int = 0, n_targets: int = 6,
              timeout: float = 6.0, sensor=None) -> dict:
     """The demo as a function: returns the summary dict (see ``cli_demo``)."""
-    from controller.servo_loop import build_loop
+    from controller.servo_loop import build_loop, loop_threads
 
     cfg, opener = _open("sim", seed=seed)
+    loop_threads(1)
     if sensor is None:
         from i2j.sensor import JointSensor
 

@@ -96,6 +96,10 @@ class SectionTimer:
                               "mean_ms": float(a.mean())}
             tel = np.asarray(self.samples.get("telemetry") or [0.0]) * 1e3
             out["telemetry_share"] = float(tel.sum() / max(a.sum(), 1e-12)) if len(tel) == len(a) else math.nan
+            if len(tel) == len(a):
+                b = a - tel
+                out["compute_without_telemetry"] = {"p50_ms": float(np.percentile(b, 50)),
+                                                    "p99_ms": float(np.percentile(b, 99)), "mean_ms": float(b.mean())}
         return out
 
 
@@ -223,6 +227,7 @@ class ServoLoop:
         self.command: dict[str, float] = {}
         self._t_cmd: float | None = None
         self._started = False
+        self._targets: dict[str, float] = {}  # the last target of each joint (a joint left out keeps it)
         self._log_kw = _recorder_keywords(recorder)
         # Online static map (controller.static_map): fitted from resting frames, moved into the
         # law's feed-forward. The filter is then told the joint value each command should give
@@ -437,8 +442,8 @@ class ServoLoop:
 
     # ------------------------------------------------------------------ a run
     def run(self, targets: Mapping[str, float], timeout: float = 10.0) -> LoopResult:
-        """Drive every joint to ``targets`` (rad; joints left out keep their present target:
-        the estimate at the start). Ends when reached (convergence criterion), at ``timeout``
+        """Drive every joint to ``targets`` (rad; a joint left out keeps its previous target, or
+        before any, holds at its estimate). Ends when reached (convergence criterion), at ``timeout``
         (simulated or wall seconds), or when the watchdog stops the loop."""
         targets = check_targets(targets, self.limits)
         if self.stopped:
@@ -450,7 +455,8 @@ class ServoLoop:
             q0, _qd, _P = self.filter.state
             truth0 = self.truth() if self.truth is not None else None
             start = dict(truth0 or q0)
-            full = {n: targets.get(n, q0[n]) for n in self.joints}
+            full = {n: targets.get(n, self._targets.get(n, q0[n])) for n in self.joints}
+            self._targets = dict(full)
             t_start = self.clock.now()
             self.event(f"target {', '.join(f'{n}={v:.3f}' for n, v in full.items())} rad", "info", t_start)
             hist: list[FrameLog] = []
@@ -563,3 +569,17 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
     filt = JointFilter(joints, params, **{"accel": 1.0, "tau_d": 0.2, **(filter_kw or {})})
     return ServoLoop(camera, sensor, filt, servos, limits, law, recorder, rig.clock,
                      truth=rig.truth if rig.truth() is not None else None, **loop_kw)
+
+
+def loop_threads(n: int = 1) -> None:
+    """Run the network on ``n`` torch threads (default 1) for a loop on a small CPU.
+
+    Why: a 2-thread intra-op region stalls whenever the other core is busy (Rerun's encoder and
+    flush threads, the renderer, anything else on the machine). Measured on the 2-core machine,
+    ``bench loop`` at 8 targets, recording on: sensor p50/p99 10.0/389 ms with 2 threads,
+    1.6/10.2 ms with 1; loop compute p99 404 → 16 ms.
+    """
+    import torch
+
+    torch.set_num_threads(int(n))
+

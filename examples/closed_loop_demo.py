@@ -3,12 +3,13 @@
     python examples/closed_loop_demo.py            # writes closed_loop.rrd; open it with `rerun closed_loop.rrd`
 """
 
-from controller.servo_loop import build_loop
+from controller.servo_loop import build_loop, loop_threads
 from i2j.sensor import JointSensor
 from rig.assembly import open_rig
 from rig.rigfile import load_rig
 from rig.telemetry import Recorder
 
+loop_threads(1)                                       # one torch thread: no stalls on a small CPU
 sensor = JointSensor.load("sim")                      # the shipped model of the simulated rig
 with open_rig(load_rig("sim")) as rig, Recorder("closed_loop.rrd", joints=rig.joints) as rec:
     loop = build_loop(rig, sensor, recorder=rec)      # designs the gains, checks their margins
