@@ -65,6 +65,8 @@ MIN_SPAN = 0.5
 MIN_FRAMES = 150
 #: A sensor whose σ is above this (rad) over the whole range is not used at all.
 SIGMA_CEILING = 0.5
+#: Largest RMS (rad) by which the probe's readings outside the window may miss the fitted model.
+MAX_CROSS_RMS = 0.06
 
 
 class CalibrationRefused(CalibrationError):
@@ -265,7 +267,8 @@ def record_probe(rig, sensor, joint: str, lo: float, hi: float, plan: Excitation
         sel = (t >= a) & (t < b + 1e-9)
         ys.append(float(np.median(y[sel])) if sel.any() else math.nan)
         ss.append(float(np.median(s[sel])) if sel.any() else math.nan)
-    return {"u": levels, "y": np.array(ys), "sigma": np.array(ss)}
+    return {"u": levels, "y": np.array(ys), "sigma": np.array(ss),
+            "raw": {"t_cmd": t_cmd, "u_cmd": levels, "t": t, "y": y, "sigma": s}}
 
 
 def sigma_threshold(probe_sigma, sigma_max: float = 0.15, rel: float = 1.3, ceiling: float = SIGMA_CEILING) -> float:
@@ -345,6 +348,7 @@ class JointFit:
     span: tuple[float, float]     # command window, rad
     static: dict[str, float]      # the settled-level linear fit (start of the nonlinear one)
     reasons: list[str] = field(default_factory=list)
+    cross: dict | None = None     # the probe's readings outside the window against the model
     residuals: np.ndarray | None = None
     used: np.ndarray | None = None
     boot: np.ndarray | None = None
@@ -513,6 +517,47 @@ def fit_joint(rec: ExcitationRecord, *, sigma_max: float = 0.15, sigma_floor: fl
                     used=used, boot=boot)
 
 
+def cross_check(fit: "JointFit", probe: dict, window: tuple[float, float], sigma_cut: float,
+                settle: float = 0.1) -> dict | None:
+    """The fitted model against the probe's frames (rad): inside the excitation window and on the
+    rest of the range the sensor sees. A linear static map fitted through a sensor whose own
+    reading bends (a network's gain or offset that varies over the range) fits its window well and
+    misses elsewhere; a servo's map is one line over the whole range. Returns ``{"rms", "bias",
+    "rms_inside", "frames", "span"}`` for the outside frames (σ below ``sigma_cut``, at least
+    ``settle`` s after a level change), or None where the probe saw nothing outside the window."""
+    raw = probe.get("raw")
+    if raw is None or len(raw["t_cmd"]) < 2:
+        return None
+    p = fit.params
+    lo = float(raw["u_cmd"][0])
+    p0 = lo - max(p.deadband, 0.0)  # the first level was approached from below
+    q = simulate(p, raw["t_cmd"], raw["u_cmd"], raw["t"], p0=p0, x0=p0 - max(p.backlash, 0.0) / 2)
+    k = np.searchsorted(raw["t_cmd"], raw["t"], side="right") - 1
+    ok = (k >= 1) & np.isfinite(raw["y"]) & (raw["sigma"] <= sigma_cut)
+    ok &= raw["t"] - raw["t_cmd"][np.clip(k, 0, None)] >= settle
+    u_at = raw["u_cmd"][np.clip(k, 0, None)]
+    # only where the probe's levels were seen (the window search's criterion), outside the window
+    seen = np.zeros(len(raw["t"]), bool)
+    yl, sl, ul = probe["y"], probe["sigma"], probe["u"]
+    slope = np.diff(yl) / np.diff(ul)
+    med = np.nanmedian(np.abs(slope))
+    good_level = np.zeros(len(ul), bool)
+    for i in range(len(slope)):
+        if np.isfinite(slope[i]) and abs(slope[i]) >= 0.4 * med and sl[i] <= sigma_cut and sl[i + 1] <= sigma_cut:
+            good_level[i] = good_level[i + 1] = True
+    seen = good_level[np.clip(k, 0, len(ul) - 1)]
+    inside = (u_at >= window[0]) & (u_at <= window[1])
+    out = ok & seen & ~inside
+    ins = ok & seen & inside
+    if out.sum() < 6:
+        return None
+    r = raw["y"][out] - q[out]
+    ri = raw["y"][ins] - q[ins]
+    return {"rms": float(np.sqrt(np.mean(r ** 2))), "bias": float(np.mean(r)),
+            "rms_inside": float(np.sqrt(np.mean(ri ** 2))) if ins.any() else math.nan, "frames": int(out.sum()),
+            "span": [float(u_at[out].min()), float(u_at[out].max())]}
+
+
 # --------------------------------------------------------------------------------------------
 # The whole procedure
 
@@ -593,6 +638,15 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
             records[name] = rec
             say(f"joint {name}: fitting {len(rec.t)} frames")
             fit = fit_joint(rec, sigma_max=s_cut, n_boot=n_boot, seed=seed)
+            if name in probes and fit.trusted:
+                fit.cross = cross_check(fit, probes[name], win, s_cut)
+                if fit.cross and fit.cross["rms"] > MAX_CROSS_RMS:
+                    c = fit.cross
+                    fit.reasons.append(
+                        f"the sensor disagrees with the fitted map by {c['rms']:.3f} rad RMS (bias {c['bias']:+.3f}) on "
+                        f"the other stretch it sees, [{c['span'][0]:.2f}, {c['span'][1]:.2f}] rad of command, against "
+                        f"{c['rms_inside']:.3f} rad inside the window: the network's own error (a gain or offset of its "
+                        f"reading), not the servo's, would go into the calibration (limit {MAX_CROSS_RMS} rad)")
             fits[name] = fit
             reasons += [f"joint {name}: {r}" for r in fit.reasons]
             rig.servos[name].command(hold[name])
@@ -614,7 +668,8 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
             tables[name] = {**v, "sigma": {k: fit.sigma[k] for k in JOINT_KEYS},
                             "fit": {"residual_rms": fit.residual_rms, "chi2_dof": fit.chi2_dof, "frames": fit.frames,
                                     "span": list(fit.span)}}
-        out["calibration"] = new_calibration(tables, rig=rig_cfg.path, model=str(getattr(sensor, "name", "")),
+        model = getattr(sensor, "name", None) or getattr(sensor, "path", None) or type(sensor).__name__
+        out["calibration"] = new_calibration(tables, rig=rig_cfg.path, model=str(model),
                                              vision_latency=latency)
     return out
 
@@ -637,6 +692,7 @@ def summary(result: dict, rig_cfg=None) -> dict:
         d["frames"] = fit.frames
         d["span"] = list(fit.span)
         d["sigma_cut"] = result.get("sigma_cut", {}).get(name)
+        d["cross_check"] = fit.cross
         if not ok:
             d["reasons"] = fit.reasons
         if rig_cfg is not None:

@@ -266,3 +266,29 @@ def test_command_line_refuses_and_writes_nothing(tmp_path):
     assert s["joints"]["b"]["offset"] is None
     assert not out.exists()
     assert (tmp_path / "rep" / "summary.json").exists()
+
+
+class MockBentSensor(MockSensor):
+    """The stand-in with a network-like error: on the upper visible stretch of joint b it reads
+    the joint with a gain of 0.9 about 2 rad (a smooth error a single window cannot see)."""
+
+    def measure(self, frame):
+        m = super().measure(frame)
+        b = m.q["b"]
+        if b > 1.75:
+            m.q["b"] = 2.0 + 0.9 * (b - 2.0) - 0.15
+        return m
+
+
+def test_a_sensor_whose_reading_bends_is_caught_by_the_cross_check():
+    from controller.calibrate import calibrate, summary
+    from rig.assembly import open_rig
+
+    cfg = injected_rig()
+    with open_rig(cfg, seed=0) as rig:
+        res = calibrate(cfg, MockBentSensor(rig.truth), joints=["b"], rig=rig, n_boot=6)
+    s = summary(res, cfg)
+    assert s["trusted"] is False and res["calibration"] is None
+    assert any("disagrees with the fitted map" in r for r in s["reasons"]), s["reasons"]
+    c = s["joints"]["b"]["cross_check"]
+    assert c["rms"] > 0.06 > c["rms_inside"]
