@@ -123,7 +123,8 @@ def cli_demo(args: argparse.Namespace) -> dict:
               f"{out['frames']} frames ({out['simulated_s']:.1f} s simulated, {out['wall_s']:.1f} s wall)")
         for k, r in enumerate(out["runs"]):
             figs = ", ".join(f"{n} {j['start']:+.2f}→{j['target']:+.2f} rad: final {j['final']:+.3f}, "
-                             f"settle {j['settle_s']:.2f} s, overshoot {j['overshoot']:.3f}" for n, j in r["joints"].items())
+                             + (f"settled {j['settle_s']:.2f} s" if math.isfinite(j["settle_s"]) else "not within ±0.05")
+                             + f", overshoot {j['overshoot']:.3f}" for n, j in r["joints"].items())
             print(f"  target {k + 1}: {'reached' if r['reached'] else 'NOT reached'} in {r['frames']} frames — {figs}"
                   + (f" [stopped: {r.get('stop_reason')}]" if r.get("stopped") else ""))
         print(f"  loop compute p99 {out['compute_p99_ms']:.1f} ms (telemetry {100 * out['telemetry_share']:.0f} %)")
