@@ -165,3 +165,21 @@ def test_watchdog_stops_on_a_stale_estimate(sensor):
         q = b.true_q
         rig.clock.sleep(1.0)
         assert b.true_q == pytest.approx(q, abs=0.05)
+
+
+def test_the_same_loop_runs_through_a_calibration_file(sensor, tmp_path):
+    """The calibration hook: a CALIB.toml (here with the simulated rig's true figures) puts the
+    servos behind their compensation and the plants on the fitted lag and dead time."""
+    from controller.calibration import CompensatedServo, new_calibration, save_calibration
+    from rig.sim.default import DEFAULT_IMPERFECTIONS
+
+    calib = new_calibration({n: dict(v) for n, v in DEFAULT_IMPERFECTIONS.items()}, rig="sim", model="sim",
+                            vision_latency=0.0)
+    path = save_calibration(calib, tmp_path / "calib.toml")
+    with _rig() as rig:
+        loop = build_loop(rig, sensor, calib=str(path))
+        assert all(isinstance(s, CompensatedServo) for s in loop.servos.values())
+        assert {law.plant.source for law in loop.law.joints.values()} == {"calibration"}
+        assert loop.law.joints["a"].plant.tau == 0.08
+        res = loop.run({"a": 10.2, "b": 1.5}, timeout=4.0)
+        assert res.reached and not res.stopped
