@@ -859,10 +859,20 @@ def write_report(result: dict, out: str | Path, summary_dict: dict | None = None
         rec = result["records"].get(name)
         if rec is not None:
             ax.axvspan(*rec.window, alpha=0.15, label="window")
+        fit = result["joints"].get(name)
+        if fit is not None and math.isfinite(fit.params.offset):
+            p = fit.params  # the probe climbs: its levels sit on the fitted map's up branch
+            ax.plot(pr["u"], p.offset + p.gain * (pr["u"] - p.deadband - p.backlash / 2), "k:", lw=1,
+                    label="fitted map (up)")
+            if fit.cross:
+                ax.set_title(f"joint {name}: probe; outside the window the sensor misses the map by "
+                             f"{fit.cross['rms']:.3f} rad RMS", fontsize=8)
+        ax.legend(fontsize=7, loc="lower right")
         ax.set_xlabel("command (rad)")
         ax.set_ylabel("sensor (rad)")
         ax2.set_ylabel("σ (rad)")
-        ax.set_title(f"joint {name}: probe")
+        if not ax.get_title():
+            ax.set_title(f"joint {name}: probe")
         fig.tight_layout()
         f = out / f"probe_{name}.png"
         fig.savefig(f, dpi=90)
