@@ -336,9 +336,10 @@ def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: 
             order = torch.multinomial(w_t, steps * per_rank * world, replacement=True, generator=g)
             order = order.view(steps, world, per_rank)[:, rank]
             net.train()
-            if frozen:
-                for m in model.modules():  # frozen convolutions keep their batch-norm statistics too
-                    if isinstance(m, nn.BatchNorm2d) and m in set(model.features.modules()):
+            if frozen:  # frozen convolutions keep their batch-norm statistics too
+                frozen_ids = {id(p) for p in model.backbone_parameters()}
+                for m in model.modules():
+                    if isinstance(m, nn.BatchNorm2d) and any(id(p) in frozen_ids for p in m.parameters()):
                         m.eval()
             tot = 0.0
             for s in range(steps):
@@ -356,12 +357,9 @@ def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: 
                     for k in range(len(xb)):
                         if rng.random() < config.augment_p:
                             xb[k] = pfn(xb[k], pnames[int(rng.integers(len(pnames)))], rng)
-                x = pre.tensor(xb) if pre.mean is None and pre.std is None else None
-                if x is None:
-                    x = pre.tensor(xb)
-                if config.jitter > 0:
-                    if pre.mean is None and pre.std is None:
-                        x = _jitter(x, g, config.jitter).contiguous(memory_format=torch.channels_last)
+                x = pre.tensor(xb)
+                if config.jitter > 0 and pre.mean is None and pre.std is None:  # jitter works on [0, 1] images
+                    x = _jitter(x, g, config.jitter).contiguous(memory_format=torch.channels_last)
                 yb = Yt[idx]
                 value, log_sigma = net(x)
                 err = (value - yb) / scale_t

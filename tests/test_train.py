@@ -133,3 +133,21 @@ def test_ddp_two_gloo_processes(bars, tmp_path):
     _, d = load_checkpoint(out)
     h = d["history"]
     assert len(h) == 16 and np.mean([e["train_loss"] for e in h[-3:]]) < np.mean([e["train_loss"] for e in h[:3]])
+
+
+def test_transfer_stage_keeps_the_imagenet_convolutions_frozen(bars, tmp_path):
+    from test_models import TORCHVISION_VGG16_BLOCKS_1_4, _fake_torchvision_file
+
+    sd = _fake_torchvision_file(tmp_path / "vgg16.pth", TORCHVISION_VGG16_BLOCKS_1_4)
+    cfg = TrainConfig.from_preset("paper", epochs=2, batch_size=4, threads=1, weights=str(tmp_path / "vgg16.pth"),
+                                  input={"width": 32, "height": 32, "interpolation": "nearest", "crop": None,
+                                         "color": "rgb", "mean": None, "std": None})
+    part = train(bars, range(8), None, cfg, tmp_path / "v.pt", progress=False, stop_after=1)
+    assert [e["stage"] for e in part.history] == ["transfer"]
+    after_transfer = load_checkpoint(tmp_path / "v.pt")[1]["state_dict"]
+    assert torch.equal(after_transfer["features.0.weight"], sd["features.0.weight"])
+    assert not torch.equal(after_transfer["head.weight"], torch.zeros_like(after_transfer["head.weight"]))
+    done = train(bars, range(8), None, cfg, tmp_path / "v.pt", progress=False, resume=True)
+    assert [e["stage"] for e in done.history] == ["transfer", "finetune"]
+    final = load_checkpoint(tmp_path / "v.pt")[1]["state_dict"]
+    assert not torch.equal(final["features.0.weight"], sd["features.0.weight"])  # fine-tuning moved them
