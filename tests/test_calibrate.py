@@ -163,8 +163,9 @@ class MockSensor:
 
     joints = ["a", "b"]
 
-    def __init__(self, truth, noise=0.03, seed=0):
+    def __init__(self, truth, noise=0.03, seed=0, at_exposure=None):
         self.truth, self.noise, self.rng = truth, noise, np.random.default_rng(seed)
+        self.at_exposure = at_exposure  # optional: image time (s) -> the truth the camera exposed
         self.name = "mock"
 
     def measure(self, frame):
@@ -172,7 +173,7 @@ class MockSensor:
 
         from rig.sim.arm import in_slack
 
-        q = self.truth()
+        q = self.at_exposure(frame.t) if self.at_exposure else self.truth()
         out, s = {}, {}
         for n, v in q.items():
             blind = n == "b" and in_slack(q)
@@ -292,3 +293,28 @@ def test_a_sensor_whose_reading_bends_is_caught_by_the_cross_check():
     assert any("disagrees with the fitted map" in r for r in s["reasons"]), s["reasons"]
     c = s["joints"]["b"]["cross_check"]
     assert c["rms"] > 0.06 > c["rms_inside"]
+
+
+def test_vision_latency_is_measured_and_kept_out_of_the_dead_time():
+    from controller.calibrate import calibrate, summary
+    from rig.assembly import open_rig
+
+    cfg = injected_rig()
+    with open_rig(cfg, seed=0, camera_kw={"latency": 0.05}) as rig:
+        # the stand-in must read the joint as the camera exposed it, not when the frame arrives
+        exposed: dict[float, dict] = {}
+        state = rig.camera.arm_state
+
+        def at_exposure():
+            q = state()
+            exposed[round(rig.clock.now(), 9)] = q
+            return q
+
+        rig.camera.arm_state = at_exposure
+        sensor = MockSensor(rig.truth, at_exposure=lambda t: exposed[round(t, 9)])
+        res = calibrate(cfg, sensor, joints=["b"], rig=rig, n_boot=4)
+    s = summary(res, cfg)
+    assert s["trusted"], s["reasons"]
+    assert s["vision_latency"] == pytest.approx(0.05, abs=0.005)  # frames delivered 50 ms late
+    # frames carry their exposure time: the servo's own dead time comes out, not the camera's
+    assert abs(s["joints"]["b"]["dead_time"] - INJECTED["dead_time"]) < 0.01
