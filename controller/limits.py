@@ -99,6 +99,7 @@ def check_targets(targets: Mapping[str, float], limits: Mapping[str, JointLimits
             raise TargetError(f"target for joint {n!r}: {q!r} is not a number (rad)") from None
         if not (math.isfinite(q) and lim.contains(q)):
             raise TargetError(f"target {n}={q:g} rad is outside the joint's limits [{lim.lo:g}, {lim.hi:g}] rad; "
-                              "choose a target inside them (the rig file's min/max)")
+                              "choose a target inside them (the rig file's min/max, narrowed where a calibration's "
+                              "compensation would send the servo past its own limits)")
         out[n] = q
     return out

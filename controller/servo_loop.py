@@ -558,6 +558,22 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
     from controller.law import ControlLaw
 
     limits = limits_from_rig(cfg, plants=plants)
+    if calib is not None:
+        # Behind a compensation the servo is sent (q − offset)/gain ± (deadband + backlash/2):
+        # keep the joint range to what that leaves inside the servo's own limits, or a target near
+        # a limit becomes a goal the servo refuses (an angle-limit ServoError, torque off).
+        from controller.limits import JointLimits
+
+        for j in cfg.joints:
+            c = calib["joint"].get(j.name)
+            if c is None:
+                continue
+            slack = float(c["deadband"]) + float(c["backlash"]) / 2
+            ends = sorted(float(c["offset"]) + float(c["gain"]) * u for u in (j.min + slack, j.max - slack))
+            lim = limits[j.name]
+            lo, hi = max(lim.lo, ends[0]), min(lim.hi, ends[1])
+            if lo < hi:
+                limits[j.name] = JointLimits(j.name, lo, hi, lim.rate)
     law = ControlLaw.build(plants, {n: (lim.lo, lim.hi) for n, lim in limits.items()}, dt=1.0 / fps,
                            loop_delay=vision_latency + COMPUTE_BUDGET, **(law_kw or {}))
     params = {n: {"tau": p.tau, "dead_time": p.dead_time, "max_speed": abs(p.gain) * p.max_speed,
