@@ -50,8 +50,9 @@ from controller.calibration import (CalibrationError, Compensator, JOINT_KEYS, l
                                     save_calibration)
 from controller.servo_response import PARAMS, ServoResponse, simulate
 
-__all__ = ["ExcitationPlan", "ExcitationRecord", "JointFit", "TOLERANCE", "calibrate", "cli", "design_excitation",
-           "fit_joint", "load_calibration", "Compensator", "CalibrationRefused", "record_excitation", "choose_window"]
+__all__ = ["ExcitationPlan", "ExcitationRecord", "JointFit", "TOLERANCE", "calibrate", "cli", "cross_check",
+           "design_excitation", "fit_joint", "load_calibration", "loop_comparison", "Compensator", "record_excitation",
+           "choose_window", "summary", "write_report"]
 
 #: Largest standard error (bootstrap σ) a trusted calibration may carry, per parameter (rad, s);
 #: ``tau`` also relative (the larger of the two applies).
@@ -67,17 +68,6 @@ MIN_FRAMES = 150
 SIGMA_CEILING = 0.5
 #: Largest RMS (rad) by which the probe's readings outside the window may miss the fitted model.
 MAX_CROSS_RMS = 0.06
-
-
-class CalibrationRefused(CalibrationError):
-    """The calibration could not be trusted; ``reasons`` lists why. Exit status 1."""
-
-    exit_code = 1
-
-    def __init__(self, reasons: list[str], summary: dict | None = None) -> None:
-        super().__init__("calibration not trusted: " + "; ".join(reasons))
-        self.reasons = reasons
-        self.summary = summary
 
 
 # --------------------------------------------------------------------------------------------

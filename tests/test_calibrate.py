@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.calibrate import (CalibrationRefused, ExcitationPlan, ExcitationRecord, choose_window,
+from controller.calibrate import (ExcitationPlan, ExcitationRecord, choose_window,
                                   design_excitation, fit_joint, fit_static)
 from controller.calibration import (CalibrationError, Compensator, compensate, load_calibration, new_calibration,
                                     process_model, save_calibration)
