@@ -132,6 +132,9 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
         info["joints"][j] = {"gain": k, "offset": a, "mae_before": float(np.abs(v0[:, j] - Y[:, j]).mean())}
     model.set_output_affine(off, sc)
 
+    if cfg.head_steps > 0 and not hasattr(model, "head"):
+        raise TrainError(f"--head-steps needs a model with one head; a {model.arch!r} model has none "
+                         "(use the default fine-tune, --full-steps)")
     if cfg.head_steps > 0:
         torch.manual_seed(cfg.seed)
         with torch.no_grad():

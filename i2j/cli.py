@@ -162,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--labels", choices=["label", "true"], help="train on the commanded labels (default) or the true values (simulation)")
     p.add_argument("--forward-block", type=int, help="drift extrapolation: fit the drift over the newest N training samples on a forward split (0: off)")
     p.add_argument("--jitter", type=float, help="strength of the photometric/shift jitter (0: off; default: the preset's)")
+    p.add_argument("--members", type=int, help="members of --arch fast_ensemble (default 3)")
 
     p = _add(sub, "evaluate", "i2j.evaluate:cli", "evaluate a model on a data set (the paper's whole evaluation)")
     p.add_argument("--model", required=True, help="checkpoint path or shipped name (sim, ccr-real)")
@@ -232,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = _add(sub, "bench", None, "benchmarks: sim | sensor | filter | loop | all")
     p.add_argument("what", choices=["sim", "sensor", "filter", "loop", "all"])
     p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, not a figure to report)")
+    p.add_argument("--model", help="model for sensor/loop benches (default: the shipped sim model)")
+    p.add_argument("--calib", help="loop: also run with this CALIB.toml, side by side with the uncalibrated loop")
+    p.add_argument("--seed", type=int, default=0)
     return ap
 
 

@@ -483,6 +483,8 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
         load_imagenet_features(model, config.weights)
     out_path = Path(out) if out else None
     state = None
+    if resume and config.arch == "fast_ensemble":
+        raise TrainError("--resume works for single models; an ensemble trains its members in one run")
     if resume:
         if out_path is None or not out_path.is_file():
             raise TrainError(f"--resume: no checkpoint at {out_path} to resume from")
@@ -525,8 +527,8 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
             save_checkpoint(out_path, pack(train_state["history"], {}, train_state))
             _write_curves(train_state["history"], out_path)
 
-    history = fit(model, pre, X, Y, config, val=(Xv, Yv) if len(Xv) else None, progress=progress,
-                  state=state, on_epoch=on_epoch, stop_after=stop_after)
+    history = _fit_model(model, pre, X, Y, config, val=(Xv, Yv) if len(Xv) else None, progress=progress,
+                         state=state, on_epoch=on_epoch, stop_after=stop_after)
     if stop_after is not None and len(history) < config.epochs:
         return TrainResult(out_path, None, history, {}, time.time() - t_start)
     fb = int(config.forward_block or 0)
@@ -546,20 +548,41 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     return TrainResult(out_path, JointSensor.from_checkpoint(final), history, calibration, time.time() - t_start)
 
 
+def _fit_model(model, pre, X, Y, config, val=None, progress=True, state=None, on_epoch=None, stop_after=None):
+    """:func:`fit` for one model; for an ensemble, each member on its own, seeded apart."""
+    from i2j.models.ensemble import EnsembleJoints
+
+    if not isinstance(model, EnsembleJoints):
+        return fit(model, pre, X, Y, config, val=val, progress=progress, state=state, on_epoch=on_epoch,
+                   stop_after=stop_after)
+    history = []
+    for i, member in enumerate(model.members):
+        h = fit(member, pre, X, Y, replace(config, seed=config.seed + 1000 * i), val=val, progress=progress,
+                stop_after=stop_after)
+        history += [dict(e, member=i) for e in h]
+    model.set_output_affine(np.zeros(model.n_joints), np.ones(model.n_joints))
+    return history
+
+
 def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx) -> dict:
     """Fit the one-block drift on a forward split and apply it to ``model`` (see ``forward_block``)."""
     torch.manual_seed(config.seed)
     fwd = build_model(config.arch, len(joints), pre, **config.model_options)
     if progress:
         print(f"forward split: training without the newest {fb} samples, scoring on them", file=sys.stderr)
-    fit(fwd, pre, X[:-fb], Y[:-fb], replace(config, forward_block=0), progress=progress)
+    _fit_model(fwd, pre, X[:-fb], Y[:-fb], replace(config, forward_block=0), progress=progress)
     vf, sf = predict_arrays(fwd, pre, X[-fb:])
     yf = Y[-fb:]
     off = model.out_offset.numpy().astype(float).copy()
     sc = model.out_scale.numpy().astype(float).copy()
     cal = {}
     for j, name in enumerate(joints):
-        k, a = np.polyfit(vf[:, j], yf[:, j], 1)
+        from i2j.adapt import fit_affine
+
+        # the drift of one block is a modest change of gain: a weak prior towards the identity
+        # and bounds keep a degenerate forward split (few samples, flat predictions) harmless
+        a, k = fit_affine(vf[:, j], yf[:, j], prior=1.0)
+        k = float(np.clip(k, 0.5, 2.0))
         err = np.abs(vf[:, j] - yf[:, j])
         s = max(float(np.quantile(err / np.maximum(sf[:, j], 1e-9), 0.94) / 2.0), 1e-3)
         corrected = np.abs(a + k * vf[:, j] - yf[:, j])
@@ -610,6 +633,8 @@ def cli(args: argparse.Namespace) -> dict:
         over["augment"] = [] if args.augment in ("", "none") else (None if args.augment == "all" else args.augment.split(","))
     if getattr(args, "halflife", None) is not None:
         over["recency_halflife"] = None if args.halflife <= 0 else args.halflife
+    if getattr(args, "members", None) is not None:
+        over["model_options"] = {"members": int(args.members)}
     preset = args.preset or "default"
     if preset == "paper" and "arch" in over and args.arch == "fast":
         over.pop("arch")  # --arch's default; the paper's preset means VGG-16

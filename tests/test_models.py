@@ -109,3 +109,17 @@ def test_registry_names_and_errors():
 def test_backbones_say_torchvision_is_needed(arch):
     with pytest.raises(ArchitectureError, match="needs torchvision"):
         build_model(arch, 1)
+
+
+def test_ensemble_value_is_the_mean_and_sigma_the_spread():
+    from i2j.models import EnsembleJoints
+
+    m = build_model("fast_ensemble", 2, default_preprocess("fast"), members=3).eval()
+    assert isinstance(m, EnsembleJoints) and len(m.members) == 3
+    x = torch.rand(2, 3, 96, 128)
+    v, ls = m(x)
+    vs = torch.stack([mem(x)[0] for mem in m.members])
+    assert torch.allclose(v, vs.mean(0), atol=1e-6)
+    assert torch.allclose(torch.exp(ls), torch.sqrt(vs.var(0) + 1e-6), rtol=1e-4)
+    with pytest.raises(ValueError, match="at least 2"):
+        build_model("fast_ensemble", 1, members=1)

@@ -151,3 +151,18 @@ def test_transfer_stage_keeps_the_imagenet_convolutions_frozen(bars, tmp_path):
     assert [e["stage"] for e in done.history] == ["transfer", "finetune"]
     final = load_checkpoint(tmp_path / "v.pt")[1]["state_dict"]
     assert not torch.equal(final["features.0.weight"], sd["features.0.weight"])  # fine-tuning moved them
+
+
+def test_ensemble_trains_members_apart_and_refuses_resume(bars, tmp_path):
+    opts = dict(SMALL, model_options=dict(SMALL["model_options"], members=2))
+    cfg = TrainConfig.from_preset("default", arch="fast_ensemble", epochs=6, seed=0, jitter=0.0, **opts)
+    res = train(bars, range(24), range(24, 32), cfg, tmp_path / "e.pt", progress=False)
+    assert [e["member"] for e in res.history] == [0] * 6 + [1] * 6
+    m, d = load_checkpoint(tmp_path / "e.pt")
+    assert d["arch"] == "fast_ensemble"
+    a, b = (list(mem.parameters())[0] for mem in m.members)
+    assert not torch.equal(a, b)  # seeded apart
+    v, s = res.sensor.predict([bars.image(i) for i in range(24, 28)])
+    assert np.isfinite(v).all() and (s > 0).all()
+    with pytest.raises(TrainError, match="single models"):
+        train(bars, range(24), None, cfg, tmp_path / "e.pt", progress=False, resume=True)

@@ -4,6 +4,7 @@ Every model maps ``x [N, 3, H, W]`` (float, after :mod:`i2j.preprocess`) to
 ``(value [N, J] rad, log_sigma [N, J])``.
 
 - ``fast``: the real-time default (:mod:`i2j.models.fast`).
+- ``fast_ensemble``: K seeded ``fast`` members, σ from their spread (:mod:`i2j.models.ensemble`).
 - ``vgg16``: the paper's modified VGG-16 (:mod:`i2j.models.vgg16`).
 - ``densenet121``, ``densenet201``, ``inception_v3``, ``efficientnet_b0``, ``mobilenet_v2``: the
   paper's comparison backbones, through torchvision when it is installed (:mod:`i2j.models.backbones`).
@@ -14,11 +15,12 @@ from __future__ import annotations
 from i2j.errors import ArchitectureError
 from i2j.models.backbones import BACKBONES, BackboneJoints
 from i2j.models.base import JointNet
+from i2j.models.ensemble import EnsembleJoints
 from i2j.models.fast import FastJoints
 from i2j.models.vgg16 import VGG16Joints
 from i2j.preprocess import Preprocess
 
-ARCHITECTURES = ("fast", "vgg16") + tuple(BACKBONES)
+ARCHITECTURES = ("fast", "fast_ensemble", "vgg16") + tuple(BACKBONES)
 # The paper calls MobileNet what torchvision ships as mobilenet_v2 (v1 is not in torchvision).
 ALIASES = {"mobilenet": "mobilenet_v2", "inceptionv3": "inception_v3", "efficientnetb0": "efficientnet_b0"}
 
@@ -33,7 +35,7 @@ def canonical_arch(arch: str) -> str:
 def default_preprocess(arch: str) -> Preprocess:
     """The input settings an architecture is trained with unless told otherwise."""
     arch = canonical_arch(arch)
-    if arch == "fast":
+    if arch in ("fast", "fast_ensemble"):
         return Preprocess(128, 96, "area", None, "bgr")
     if arch == "vgg16":
         return Preprocess(300, 300, "nearest", None, "rgb")  # the paper's
@@ -48,10 +50,12 @@ def build_model(arch: str, n_joints: int, preprocess: Preprocess | None = None, 
     size = (pre.width, pre.height)
     if arch == "fast":
         return FastJoints(n_joints, size, **options)
+    if arch == "fast_ensemble":
+        return EnsembleJoints(n_joints, size, **options)
     if arch == "vgg16":
         return VGG16Joints(n_joints, size, **options)
     return BackboneJoints(arch, n_joints, size, **options)
 
 
 __all__ = ["ARCHITECTURES", "build_model", "canonical_arch", "default_preprocess", "JointNet",
-           "FastJoints", "VGG16Joints", "BackboneJoints"]
+           "FastJoints", "EnsembleJoints", "VGG16Joints", "BackboneJoints"]
