@@ -44,15 +44,19 @@ def time_sensor(sensor: JointSensor, frames: list[np.ndarray], n: int, warmup: i
             "mean_ms": float(ms.mean()), "n": n}
 
 
-def bench_sensor(quick: bool = False, threads: int = 2) -> dict:
+def bench_sensor(quick: bool = False, threads: int = 2, model: str | None = None) -> dict:
+    """``model``: a checkpoint path or shipped name to time as the default (None: shipped ``sim``)."""
     torch.set_num_threads(threads)
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, (330, 480, 3), dtype=np.uint8) for _ in range(8)]
-    fast, fast_src = _sensor("fast", "sim")
+    if model:
+        fast, fast_src = JointSensor.load(model), str(model)
+    else:
+        fast, fast_src = _sensor("fast", "sim")
     vgg, vgg_src = _sensor("vgg16", None)
     r_fast = time_sensor(fast, frames, 40 if quick else 400, 5 if quick else 30)
     r_vgg = time_sensor(vgg, frames, 3 if quick else 20, 1 if quick else 3)
-    r_fast.update(arch="fast", weights=fast_src, input=[fast.preprocess.width, fast.preprocess.height],
+    r_fast.update(arch=fast.arch, weights=fast_src, input=[fast.preprocess.width, fast.preprocess.height],
                   run=fast.compiled)
     r_vgg.update(arch="vgg16", weights=vgg_src, input=[vgg.preprocess.width, vgg.preprocess.height], run=vgg.compiled)
     return {"models": {"fast": r_fast, "vgg16": r_vgg},
@@ -63,4 +67,4 @@ def bench_sensor(quick: bool = False, threads: int = 2) -> dict:
 
 
 def cli(args: argparse.Namespace) -> dict:
-    return bench_sensor(quick=bool(getattr(args, "quick", False)))
+    return bench_sensor(quick=bool(getattr(args, "quick", False)), model=getattr(args, "model", None))
