@@ -200,6 +200,14 @@ def cli(args: argparse.Namespace) -> dict:
     kw = dict(model=getattr(args, "model", None) or "sim", targets=8 if quick else 50, perturbed=3 if quick else 12,
               seed=int(getattr(args, "seed", 0) or 0))
     calib = getattr(args, "calib", None)
-    out = run_bench(calib=calib, **kw)
+    if calib:
+        # Side by side on the same targets and seeds: the calibrated figures on top, the
+        # uncalibrated ones beside them.
+        both = compare(calib, **kw)
+        out = both["calibrated"]
+        keys = ("targets", "reached", "median_settle_ratio", "median_final_error", "max_overshoot", "max_error", "p99_ms")
+        out["without_calibration"] = {k: both["nominal"][k] for k in keys}
+    else:
+        out = run_bench(calib=None, **kw)
     out["quick"] = quick
     return out
