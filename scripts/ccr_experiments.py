@@ -2,8 +2,8 @@
 
 Usage (outside the checkout for the data; minutes per row on 2 CPU cores):
 
-    i2j dataset import --format ccr PATH/TO/ccr-real --out /tmp/ccr-real
-    nice -n 5 python scripts/ccr_experiments.py --data /tmp/ccr-real --cache /tmp/i2j-cache [--only NAME,...]
+    i2j dataset import --format ccr PATH/TO/ccr-real --out WORK/ccr-real
+    nice -n 5 python scripts/ccr_experiments.py --data WORK/ccr-real [--cache DIR] [--only NAME,...] [--forward]
 
 Each row: MAE of joint b on 700–799, the share of errors inside 2σ (σ uncalibrated, and
 calibrated by the scale factor fitted on the forward split 0–599 → 600–699 where that row
@@ -17,6 +17,7 @@ import argparse
 import hashlib
 import json
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -198,7 +199,8 @@ def forward_row(name, ds, Y, cache, epochs, seed):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", required=True)
-    ap.add_argument("--cache", default="/tmp/i2j-cache")
+    ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "i2j-cache"),
+                    help="preprocessed inputs and trained models (reused: a rerun only scores)")
     ap.add_argument("--only")
     ap.add_argument("--epochs", type=int, default=40)
     ap.add_argument("--seeds", default="0")

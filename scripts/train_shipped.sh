@@ -4,17 +4,17 @@
 #   scripts/train_shipped.sh CCR_SRC [WORK]
 #
 # CCR_SRC: the publisher's photographs (folder with imgs/ and labels.csv); WORK: a scratch folder
-# outside the checkout (default /tmp/i2j-shipped). About 10 + 25 minutes on 2 shared CPU cores.
+# outside the checkout (default $TMPDIR/i2j-shipped). About 2 + 15 minutes at low load, several times that on 2 shared CPU cores.
 set -euo pipefail
 SRC=${1:?usage: scripts/train_shipped.sh CCR_SRC [WORK]}
-WORK=${2:-/tmp/i2j-shipped}
+WORK=${2:-${TMPDIR:-/tmp}/i2j-shipped}
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
 mkdir -p "$WORK"
 
 # ccr-real: the recipe chosen on the split 0:700 / 700:800 (docs/sensor.md), trained on all 800.
 [ -d "$WORK/ccr-real" ] || i2j dataset import --format ccr "$SRC" --out "$WORK/ccr-real"
 i2j train --data "$WORK/ccr-real" --out "$WORK/ccr-real.pt" --train-range 0:800 \
-    --input 64x48 --crop 0.25,0,1,0.8 --halflife 150 --augment none --epochs 30 \
+    --input 64x48 --crop 0.25,0,1,0.8 --halflife 150 --augment none --jitter 0 --epochs 30 \
     --forward-block 100 --threads 1 --seed 0
 python -c "from i2j.checkpoint import strip_training_state as s; s('$WORK/ccr-real.pt', '$ROOT/i2j/weights/ccr-real.pt')"
 
