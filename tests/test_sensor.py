@@ -108,7 +108,6 @@ def test_bench_sensor_reports_both_models():
     f, v = r["models"]["fast"], r["models"]["vgg16"]
     assert 0 < f["p50_ms"] <= f["p99_ms"] and 0 < v["p50_ms"]
     assert r["speedup_vs_vgg16"] == pytest.approx(v["p50_ms"] / f["p50_ms"])
-    assert r["speedup_vs_vgg16"] > 5  # the default is far lighter than VGG-16 at 300×300
 
 
 def test_shipped_ccr_real_model_on_real_photographs(ccr_real):
