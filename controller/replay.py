@@ -273,7 +273,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     import logging
 
     from controller.calibration import load_calibration
-    from controller.servo_loop import LoopStopped, build_loop
+    from controller.servo_loop import LOOP_FILTER_TUNING, LoopStopped, build_loop
     from estimation import JointFilter
     from estimation.smoother import smooth
     from rig.errors import CameraError, RecordingError
@@ -391,7 +391,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     smap = _static_map(commands, readings, joints)
     commands = [(tc, {n: smap[n][0] + smap[n][1] * v for n, v in u.items()}) for tc, u in commands]
     params = _filter_params_like_loop(cfg, joints, calib)
-    f = JointFilter(joints, params)
+    f = JointFilter(joints, params, **LOOP_FILTER_TUNING)  # as the live loop tuned it
     est = {n: np.full(len(frames), np.nan) for n in joints}
     ms = [readings.get(int(fr)) for fr in frames]
     ci = 0
@@ -411,7 +411,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     smoothed = {n: np.full(len(frames), np.nan) for n in joints}
     smoothed_sigma = {n: np.full(len(frames), np.nan) for n in joints}
     if usable:
-        sm = smooth(joints, usable, commands, params)
+        sm = smooth(joints, usable, commands, params, **LOOP_FILTER_TUNING)
         pos = {float(m.t): i for i, m in enumerate(ms) if m is not None}
         idx = np.array([pos.get(float(x), -1) for x in sm.t])
         ok = idx >= 0

@@ -508,6 +508,12 @@ def _recorder_keywords(recorder) -> set[str]:
 
 COMPUTE_BUDGET = 0.015  # s: the loop's compute bound (sensor + filter + control + telemetry), p99
 
+# The filter's unmodelled rate d is held tighter than its generic defaults (accel 3, tau_d 0.5 s):
+# the sensor's errors are correlated over neighbouring frames (the same pose, the same slack), so
+# in the loop a free d learns a rate from them and runs the estimate ahead of a move (measured on
+# the shipped sim model: an estimate 1.2 rad ahead, then stale). Replay uses the same tuning.
+LOOP_FILTER_TUNING = {"accel": 1.0, "tau_d": 0.2}
+
 
 def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, filter_kw: dict | None = None,
                law_kw: dict | None = None, camera=None, **loop_kw) -> ServoLoop:
@@ -522,7 +528,7 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
       plus the compute budget as the loop delay.
     - Filter: ``estimation.JointFilter`` over the rig's joints with the plants' lag, dead time and
       speed, and an ideal static map (the loop tells it joint-space goals; see ``ServoLoop``);
-      ``filter_kw`` overrides its settings (defaults here: accel 1.0, tau_d 0.2 s).
+      ``filter_kw`` overrides its settings (defaults here: ``LOOP_FILTER_TUNING``).
 
     ``camera`` replaces the rig's camera (e.g. a perturbing wrapper); the rest of ``loop_kw`` goes
     to :class:`ServoLoop`.
@@ -578,11 +584,7 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
                            loop_delay=vision_latency + COMPUTE_BUDGET, **(law_kw or {}))
     params = {n: {"tau": p.tau, "dead_time": p.dead_time, "max_speed": abs(p.gain) * p.max_speed,
                   "deadband": abs(p.gain) * p.deadband} for n, p in plants.items()}
-    # The filter's unmodelled rate d is held tighter than its generic defaults (accel 3, tau_d
-    # 0.5 s): the sensor's errors are correlated over neighbouring frames (the same pose, the same
-    # slack), so in the loop a free d learns a rate from them and runs the estimate ahead of a
-    # move (measured on the shipped sim model: an estimate 1.2 rad ahead, then stale).
-    filt = JointFilter(joints, params, **{"accel": 1.0, "tau_d": 0.2, **(filter_kw or {})})
+    filt = JointFilter(joints, params, **{**LOOP_FILTER_TUNING, **(filter_kw or {})})
     return ServoLoop(camera, sensor, filt, servos, limits, law, recorder, rig.clock,
                      truth=rig.truth if rig.truth() is not None else None, **loop_kw)
 
