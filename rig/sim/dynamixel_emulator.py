@@ -27,9 +27,9 @@ import os
 import select
 import threading
 import time
-import tty
 from typing import Any, Protocol
 
+from rig.sim.pty_device import PtyDevice
 from rig.dynamixel_tables import (
     MODELS, P2_ALERT, X_MODE_EXTENDED_POSITION, X_MODE_POSITION, X_MODE_VELOCITY, Register, model_spec,
 )
@@ -295,7 +295,7 @@ class EmulatedServo:
         return 0
 
 
-class DynamixelEmulator:
+class DynamixelEmulator(PtyDevice):
     """Emulated servos behind one pseudo-terminal.
 
     Args:
@@ -312,15 +312,9 @@ class DynamixelEmulator:
         self.reply_delay = reply_delay
         self._faults: dict[int, list[dict]] = {}
         self._lock = threading.RLock()
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        tty.setraw(self._master)
-        self.port = os.ttyname(self._slave)
         self.packets = 0            # instruction packets received
         self.bad_packets = 0        # instruction packets with a wrong checksum
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"dxl-emulator {self.port}", daemon=True)
-        self._thread.start()
+        super().__init__("dxl-emulator")
 
     # -- setup and inspection
     def add(self, servo: EmulatedServo) -> EmulatedServo:
@@ -556,22 +550,6 @@ class DynamixelEmulator:
     def _ping_params(s: EmulatedServo) -> bytes:
         m = s.get("model_number")
         return bytes([m & 0xFF, m >> 8, s.get("firmware_version")])
-
-    # -- lifetime
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-
-    def __enter__(self) -> "DynamixelEmulator":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def __repr__(self) -> str:
         ids = {i: s.spec.name for i, s in sorted(self.servos.items())}

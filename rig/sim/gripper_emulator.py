@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import os
 import select
-import threading
 import time
-import tty
+
+from rig.sim.pty_device import PtyDevice
 
 
-class GripperEmulator:
+class GripperEmulator(PtyDevice):
     def __init__(self, *, boot_delay: float = 0.0, reply_delay: float = 0.0):
         self.on = False
         self.silent = False
@@ -22,13 +22,7 @@ class GripperEmulator:
         self.boot_delay, self.reply_delay = boot_delay, reply_delay
         self.commands: list[str] = []
         self._booted_at = time.monotonic() + boot_delay
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        tty.setraw(self._master)
-        self.port = os.ttyname(self._slave)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"gripper-emulator {self.port}", daemon=True)
-        self._thread.start()
+        super().__init__("gripper-emulator")
 
     def _answer(self, line: str) -> str | None:
         if line == "G1":
@@ -67,17 +61,3 @@ class GripperEmulator:
                 except OSError:
                     return
 
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-
-    def __enter__(self) -> "GripperEmulator":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
