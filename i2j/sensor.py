@@ -4,7 +4,7 @@
 settings it was trained with; any frame size is accepted (the checkpoint's crop is in fractions
 of the frame). σ is the network's own σ times the calibration scale fitted on held-out residuals
 (:func:`i2j.train.calibrate`), so it is large where the image cannot tell the joint (tendon
-slack) and honest on average.
+slack) and honest on average; it never goes below the checkpoint's per-joint ``sigma_floor``.
 
 Fast path: inference mode, channels-last memory, and — only where it measurably helps on this
 machine — a traced and frozen TorchScript form (batch norm folded into the convolutions), timed
@@ -28,6 +28,10 @@ from i2j.checkpoint import load_checkpoint, model_from_checkpoint
 from i2j.errors import CheckpointError, SensorError
 from i2j.models import JointNet
 from i2j.preprocess import Preprocess, check_image
+
+#: The least σ any joint reports, rad: about one Dynamixel encoder tick (2π/4096 ≈ 1.5e-3 rad).
+#: Checkpoints carry a larger per-joint ``sigma_floor`` (see i2j.train SIGMA_FLOOR_FRACTION).
+SIGMA_FLOOR_RAD = 1e-3
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 SHIPPED = ("sim", "ccr-real")
@@ -79,6 +83,8 @@ class JointSensor:
         self.preprocess = Preprocess.from_dict(checkpoint["preprocess"])
         cal = checkpoint.get("calibration") or {}
         self.sigma_scale = np.array([float((cal.get(j) or {}).get("sigma_scale", 1.0)) for j in self.joints])
+        # σ never collapses: a checkpoint's own floor (i2j.train SIGMA_FLOOR_*), else one encoder tick
+        self.sigma_floor = np.array([float((cal.get(j) or {}).get("sigma_floor", SIGMA_FLOOR_RAD)) for j in self.joints])
         self.model = self.model.to(memory_format=torch.channels_last)
         self._run = self.model
         self.compiled = "plain"
@@ -153,7 +159,7 @@ class JointSensor:
         with torch.inference_mode():
             v, ls = self._run(x)
         values = v.double().numpy()
-        sigma = torch.exp(ls).double().numpy() * self.sigma_scale
+        sigma = np.maximum(torch.exp(ls).double().numpy() * self.sigma_scale, self.sigma_floor)
         return values, sigma
 
     def measure(self, frame) -> Measurement:

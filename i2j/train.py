@@ -24,6 +24,7 @@ import math
 import os
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -36,6 +37,7 @@ from i2j.checkpoint import read_checkpoint, model_from_checkpoint, save_checkpoi
 from i2j.errors import TrainError
 from i2j.models import JointNet, build_model, canonical_arch, default_preprocess
 from i2j.preprocess import Preprocess
+from i2j.sensor import SIGMA_FLOOR_RAD
 
 PRESETS: dict[str, dict[str, Any]] = {
     # the paper: VGG-16, frozen convs then fine-tuning, MSE, Adam, batch 16, 150 epochs
@@ -533,13 +535,26 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
         return TrainResult(out_path, None, history, {}, time.time() - t_start)
     fb = int(config.forward_block or 0)
     if fb and len(train_idx) >= 2 * fb:
-        calibration = _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx)
+        calibration = _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx,
+                                       val=(Xv, Yv, val_idx))
     elif len(Xv):
         v, s = predict_arrays(model, pre, Xv)
         calibration = calibrate(v, s, Yv, joints, on=f"validation {_ranges(val_idx)}")
+        flat = [j for j in range(len(joints)) if flat_block(Yv[:, j], Y[:, j])]
+        if flat:  # a joint held constant over the validation set cannot calibrate its σ there
+            vt, st = predict_arrays(model, pre, X)
+            for j in flat:
+                on = "training residuals (in-sample: optimistic)"
+                msg = (f"joint {joints[j]}: its labels barely vary in the validation set {_ranges(val_idx)}: "
+                       f"σ scale from {on}")
+                warnings.warn(msg, stacklevel=2)
+                provenance.setdefault("warnings", []).append(msg)
+                calibration[joints[j]] = dict(calibrate(vt[:, [j]], st[:, [j]], Y[:, [j]], [joints[j]], on=on)[joints[j]],
+                                              val_flat=True, val_mae=calibration[joints[j]]["mae"])
     else:
         v, s = predict_arrays(model, pre, X)
         calibration = calibrate(v, s, Y, joints, on="training residuals (no validation set: optimistic)")
+    _apply_sigma_floor(model, pre, X, Y, joints, calibration)
     final = pack(history, calibration, {"epoch": len(history), "stage": history[-1]["stage"] if history else "",
                                         "optimizer": None, "history": history})
     if out_path is not None and rank == 0:
@@ -564,8 +579,39 @@ def _fit_model(model, pre, X, Y, config, val=None, progress=True, state=None, on
     return history
 
 
-def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx) -> dict:
-    """Fit the one-block drift on a forward split and apply it to ``model`` (see ``forward_block``)."""
+#: A block whose labels of one joint spread less than this fraction of the joint's training spread
+#: (or less than SIGMA_FLOOR_RAD) cannot show a drift line or a σ scale for that joint: a constant
+#: label is trivially "read", its residuals say nothing about other set-points (the real
+#: photographs hold joint a constant over their whole last 400 samples).
+FLAT_BLOCK_FRACTION = 0.1
+#: σ never goes below this fraction of the median |error| of the final model on its own training
+#: samples (an in-sample, optimistic error: a reading cannot honestly claim to be better than that).
+SIGMA_FLOOR_FRACTION = 0.5
+
+
+def flat_block(block: np.ndarray, train: np.ndarray) -> bool:
+    """True where the labels ``block [n]`` (rad) barely vary against ``train [N]`` (see FLAT_BLOCK_FRACTION)."""
+    spread = float(np.std(block)) if len(block) else 0.0
+    return spread < max(FLAT_BLOCK_FRACTION * float(np.std(train)), SIGMA_FLOOR_RAD)
+
+
+def _apply_sigma_floor(model, pre, X, Y, joints, calibration: dict) -> None:
+    """Store each joint's σ floor (rad) in ``calibration``: see SIGMA_FLOOR_RAD, SIGMA_FLOOR_FRACTION."""
+    v, _ = predict_arrays(model, pre, X)
+    for j, name in enumerate(joints):
+        med = float(np.median(np.abs(v[:, j] - Y[:, j]))) if len(v) else 0.0
+        c = calibration.setdefault(name, {"sigma_scale": 1.0})
+        c["sigma_floor"] = max(SIGMA_FLOOR_RAD, SIGMA_FLOOR_FRACTION * med)
+        c["train_median_abs_err"] = med
+
+
+def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx, val=None) -> dict:
+    """Fit the one-block drift on a forward split and apply it to ``model`` (see ``forward_block``).
+
+    A joint whose labels barely vary in the forward block (:func:`flat_block`) keeps the identity
+    (no drift line) and takes its σ scale from the validation set, or else from the final model's
+    training residuals (in-sample, optimistic); a warning and ``provenance["warnings"]`` say so.
+    """
     torch.manual_seed(config.seed)
     fwd = build_model(config.arch, len(joints), pre, **config.model_options)
     if progress:
@@ -575,10 +621,31 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
     yf = Y[-fb:]
     off = model.out_offset.numpy().astype(float).copy()
     sc = model.out_scale.numpy().astype(float).copy()
+    block = _ranges(train_idx[-fb:])
     cal = {}
+    Xv, Yv, val_idx = val if val is not None else (np.zeros((0,)), np.zeros((0, len(joints))), [])
+    residuals = {}  # "val" / "train": the final model's (values, σ, labels, description), computed once
+
+    def fallback(j):
+        key = "val" if len(Xv) and not flat_block(Yv[:, j], Y[:, j]) else "train"
+        if key not in residuals:
+            residuals[key] = (predict_arrays(model, pre, Xv) + (Yv, f"validation {_ranges(val_idx)}") if key == "val"
+                              else predict_arrays(model, pre, X) + (Y, "training residuals (in-sample: optimistic)"))
+        return residuals[key]
+
     for j, name in enumerate(joints):
         from i2j.adapt import fit_affine
 
+        if flat_block(yf[:, j], Y[:, j]):
+            v, s_, y, on = fallback(j)
+            c = calibrate(v[:, [j]], s_[:, [j]], y[:, [j]], [name], on=on)[name]
+            msg = (f"joint {name}: its labels barely vary in the forward block {block} (spread "
+                   f"{float(np.std(yf[:, j])):.3g} rad): no drift line (identity gain), σ scale from {on}")
+            warnings.warn(msg, stacklevel=2)
+            provenance.setdefault("warnings", []).append(msg)
+            cal[name] = dict(c, drift_gain=1.0, drift_offset=0.0, forward_flat=True,
+                             forward_mae=float(np.abs(vf[:, j] - yf[:, j]).mean()))
+            continue
         # the drift of one block is a modest change of gain: a weak prior towards the identity
         # and bounds keep a degenerate forward split (few samples, flat predictions) harmless
         a, k = fit_affine(vf[:, j], yf[:, j], prior=1.0)
@@ -590,9 +657,9 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
         cal[name] = {"sigma_scale": s, "mae": float(err.mean()), "mae_corrected": float(corrected.mean()),
                      "cover_1s": float(np.mean(err <= s * sf[:, j])), "cover_2s": float(np.mean(err <= 2 * s * sf[:, j])),
                      "n": int(fb), "drift_gain": float(k), "drift_offset": float(a),
-                     "on": f"forward split: trained without samples {_ranges(train_idx[-fb:])}, scored on them"}
+                     "on": f"forward split: trained without samples {block}, scored on them"}
     model.set_output_affine(off, sc)
-    provenance["forward_block"] = _ranges(train_idx[-fb:])
+    provenance["forward_block"] = block
     return cal
 
 

@@ -73,6 +73,51 @@ def test_forward_split_measures_the_drift_and_calibrates_on_it(tmp_path):
     assert d["provenance"]["forward_block"] == "40:60"
 
 
+def _flat_a_dataset(root, n=60, flat_from=40, a_flat=0.3, seed=4):
+    """Joint a uniform in [-1, 1] rad, then held at ``a_flat`` from sample ``flat_from`` on (as the
+    real photographs hold a constant over their newest blocks); joint b uniform throughout."""
+    from net_helpers import bar_image
+    from rig.dataset import DatasetWriter
+
+    rng = np.random.default_rng(seed)
+    with DatasetWriter(root, ["a", "b"], {"rig": "synthetic bars, a flat at the end"}, fsync=False) as wr:
+        for i in range(n):
+            qa, qb = rng.uniform(-1, 1, 2)
+            qa = a_flat if i >= flat_from else qa
+            wr.append(bar_image(qa, qb, 64, 48, seed * 1000 + i), {"a": qa, "b": qb}, t=i * 0.1)
+    return Dataset(root)
+
+
+def test_a_joint_constant_in_the_forward_block_gets_no_drift_line_and_its_sigma_does_not_collapse(tmp_path):
+    ds = _flat_a_dataset(tmp_path / "flat")
+    cfg = TrainConfig.from_preset("default", epochs=20, seed=0, jitter=0.0, recency_halflife=None,
+                                  forward_block=20, **SMALL)
+    with pytest.warns(UserWarning, match="joint a: its labels barely vary in the forward block 40:60"):
+        res = train(ds, range(60), None, cfg, tmp_path / "f.pt", progress=False)
+    cal = res.calibration
+    # a constant block says nothing about a's gain: identity, and σ from residuals that vary
+    assert cal["a"]["drift_gain"] == 1.0 and cal["a"]["forward_flat"] is True
+    assert cal["a"]["on"].startswith("training residuals")
+    assert cal["b"]["on"].startswith("forward split") and "forward_flat" not in cal["b"]
+    _, d = load_checkpoint(tmp_path / "f.pt")
+    assert any("joint a" in w for w in d["provenance"]["warnings"])
+    # σ of a on the samples where a varies: never below the floor, and it covers the errors
+    v, s = res.sensor.predict([ds.image(i) for i in range(40)])
+    err = np.abs(v[:, 0] - ds.labels()[:40, 0])
+    floor = d["calibration"]["a"]["sigma_floor"]
+    assert floor >= 1e-3 and (s[:, 0] >= floor - 1e-12).all()
+    assert np.mean(err <= 2 * s[:, 0]) >= 0.8, (np.mean(err <= 2 * s[:, 0]), np.median(s[:, 0]), np.median(err))
+
+
+def test_a_flat_validation_set_does_not_calibrate_sigma(tmp_path):
+    ds = _flat_a_dataset(tmp_path / "flatval")
+    cfg = TrainConfig.from_preset("default", epochs=8, seed=0, jitter=0.0, recency_halflife=None, **SMALL)
+    with pytest.warns(UserWarning, match="joint a: its labels barely vary in the validation set 40:60"):
+        res = train(ds, range(40), range(40, 60), cfg, None, progress=False)
+    assert res.calibration["a"]["val_flat"] is True and res.calibration["a"]["on"].startswith("training residuals")
+    assert res.calibration["b"]["on"] == "validation 40:60"
+
+
 def test_presets_and_bad_input(bars, tmp_path):
     p = TrainConfig.from_preset("paper")
     assert (p.arch, p.epochs, p.batch_size, p.optimizer) == ("vgg16", 150, 16, "adam")
