@@ -85,6 +85,8 @@ class JointSensor:
         self.sigma_scale = np.array([float((cal.get(j) or {}).get("sigma_scale", 1.0)) for j in self.joints])
         # σ never collapses: a checkpoint's own floor (i2j.train SIGMA_FLOOR_*), else one encoder tick
         self.sigma_floor = np.array([float((cal.get(j) or {}).get("sigma_floor", SIGMA_FLOOR_RAD)) for j in self.joints])
+        # per band of the predicted value (i2j.train.calibrate bins): large where the joint is unreadable
+        self.sigma_bins = [(cal.get(j) or {}).get("sigma_bins") for j in self.joints]
         self.model = self.model.to(memory_format=torch.channels_last)
         self._run = self.model
         self.compiled = "plain"
@@ -159,7 +161,11 @@ class JointSensor:
         with torch.inference_mode():
             v, ls = self._run(x)
         values = v.double().numpy()
-        sigma = np.maximum(torch.exp(ls).double().numpy() * self.sigma_scale, self.sigma_floor)
+        sigma = torch.exp(ls).double().numpy() * self.sigma_scale
+        for j, bins in enumerate(self.sigma_bins):
+            if bins:
+                sigma[:, j] *= np.asarray(bins["factor"], float)[np.searchsorted(bins["edges"], values[:, j])]
+        sigma = np.maximum(sigma, self.sigma_floor)
         return values, sigma
 
     def measure(self, frame) -> Measurement:

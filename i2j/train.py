@@ -83,6 +83,8 @@ class TrainConfig:
             ``true ≈ a + k·predicted`` fitted there (how the rig drifted over one block) is applied
             to the final model, and σ is calibrated on those forward residuals — what a model
             meets on the *next* block, not on data like its own.
+        sigma_bins: σ calibrated per band of the predicted value as well (0: one scale per joint;
+            validation set only): see :func:`calibrate`.
     """
 
     arch: str = "fast"
@@ -107,6 +109,7 @@ class TrainConfig:
     threads: int = 0
     labels: str = "label"
     forward_block: int = 0
+    sigma_bins: int = 0
 
     @classmethod
     def from_preset(cls, preset: str = "default", **overrides) -> "TrainConfig":
@@ -250,9 +253,17 @@ def predict_arrays(model: JointNet, pre: Preprocess, X: np.ndarray, batch: int =
     return np.concatenate(vs).astype(np.float64), np.concatenate(ss).astype(np.float64)
 
 
+#: Validation samples per band of the predicted value that a band's σ factor needs (see calibrate).
+SIGMA_BIN_MIN = 30
+
+
 def calibrate(values: np.ndarray, sigmas: np.ndarray, truth: np.ndarray, joints: Sequence[str],
-              cover: float = 0.94, on: str = "validation") -> dict:
+              cover: float = 0.94, on: str = "validation", bins: int = 0) -> dict:
     """One σ scale per joint so that ``cover`` of held-out errors lie inside 2σ.
+
+    ``bins`` > 0 (and at least ``SIGMA_BIN_MIN`` samples a band): also ``sigma_bins`` — inner edges
+    of ``bins`` equal-count bands of the predicted value (rad) and a factor per band on top of the
+    scale, fitted the same way inside each band (:class:`i2j.sensor.JointSensor` applies them).
 
     Returns ``{joint: {"sigma_scale", "mae", "cover_1s", "cover_2s", "n", "on"}}`` (coverages
     after scaling, on the same residuals: an in-sample figure; report coverage on other data).
@@ -264,9 +275,20 @@ def calibrate(values: np.ndarray, sigmas: np.ndarray, truth: np.ndarray, joints:
         s = float(np.quantile(z, cover) / 2.0) if len(z) else 1.0
         s = max(s, 1e-3)
         out[name] = {"sigma_scale": s, "mae": float(err.mean()) if len(err) else float("nan"),
-                     "cover_1s": float(np.mean(z / s <= 1)) if len(z) else float("nan"),
-                     "cover_2s": float(np.mean(z / s <= 2)) if len(z) else float("nan"),
                      "n": int(len(z)), "on": on}
+        zs = z / s
+        if bins and len(z) >= bins * SIGMA_BIN_MIN:
+            # one more factor per band of the *predicted* value (equal counts): where the picture
+            # cannot tell the joint (tendon slack) the reading sits in a few bands with large
+            # errors; a single scale would be too small there and too large everywhere else
+            edges = np.quantile(values[:, j], np.linspace(0, 1, bins + 1))[1:-1]
+            k = np.searchsorted(edges, values[:, j])
+            f = np.array([max(float(np.quantile(zs[k == b], cover) / 2.0), 1e-3) if np.any(k == b) else 1.0
+                          for b in range(bins)])
+            out[name]["sigma_bins"] = {"edges": [float(e) for e in edges], "factor": [float(x) for x in f]}
+            zs = zs / f[k]
+        out[name].update(cover_1s=float(np.mean(zs <= 1)) if len(z) else float("nan"),
+                         cover_2s=float(np.mean(zs <= 2)) if len(z) else float("nan"))
     return out
 
 
@@ -539,7 +561,7 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
                                        val=(Xv, Yv, val_idx))
     elif len(Xv):
         v, s = predict_arrays(model, pre, Xv)
-        calibration = calibrate(v, s, Yv, joints, on=f"validation {_ranges(val_idx)}")
+        calibration = calibrate(v, s, Yv, joints, on=f"validation {_ranges(val_idx)}", bins=config.sigma_bins)
         flat = [j for j in range(len(joints)) if flat_block(Yv[:, j], Y[:, j])]
         if flat:  # a joint held constant over the validation set cannot calibrate its σ there
             vt, st = predict_arrays(model, pre, X)
@@ -693,7 +715,7 @@ def cli(args: argparse.Namespace) -> dict:
     for k in ("epochs", "seed", "weights"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
-    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "jitter"):
+    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "jitter", "sigma_bins"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     if getattr(args, "augment", None) is not None:

@@ -118,6 +118,44 @@ def test_a_flat_validation_set_does_not_calibrate_sigma(tmp_path):
     assert res.calibration["b"]["on"] == "validation 40:60"
 
 
+def test_sigma_bands_widen_sigma_where_the_reading_is_ambiguous_and_narrow_it_elsewhere(bars, tmp_path):
+    from i2j.sensor import JointSensor
+    from i2j.train import calibrate
+
+    rng = np.random.default_rng(0)
+    # a joint read well (error σ 0.05) except where the prediction sits near 0.5 (a "slack zone":
+    # error σ 0.5), with a network σ that does not tell the two apart
+    pred = rng.uniform(-3, 3, 800)
+    bad = np.abs(pred - 0.5) < 0.75
+    truth = pred + rng.normal(0, 1, 800) * np.where(bad, 0.5, 0.05)
+    raw = np.full(800, 0.2)
+    one = calibrate(pred[:400, None], raw[:400, None], truth[:400, None], ["b"])["b"]
+    banded = calibrate(pred[:400, None], raw[:400, None], truth[:400, None], ["b"], bins=8)["b"]
+    assert "sigma_bins" not in one and len(banded["sigma_bins"]["factor"]) == 8
+    # out of sample (the other 400): a single scale over-covers the good stretch; bands are honest on both
+    def sig(c, v):
+        f = np.asarray(c["sigma_bins"]["factor"])[np.searchsorted(c["sigma_bins"]["edges"], v)] if "sigma_bins" in c else 1.0
+        return raw[400:] * c["sigma_scale"] * f
+    e = np.abs(truth[400:] - pred[400:])
+    good = ~bad[400:]
+    assert np.mean(e[good] <= 2 * sig(one, pred[400:])[good]) > 0.99
+    cov_good = np.mean(e[good] <= 2 * sig(banded, pred[400:])[good])
+    cov_bad = np.mean(e[~good] <= 2 * sig(banded, pred[400:])[~good])
+    assert 0.85 < cov_good < 0.99 and cov_bad > 0.8, (cov_good, cov_bad)
+    assert np.median(sig(banded, pred[400:])[good]) < 0.5 * np.median(sig(one, pred[400:])[good])
+    # JointSensor applies the bands of a checkpoint
+    cfg = TrainConfig.from_preset("default", epochs=2, seed=0, **SMALL)
+    res = train(bars, range(24), range(24, 32), cfg, tmp_path / "m.pt", progress=False)
+    _, d = load_checkpoint(tmp_path / "m.pt")
+    imgs = [bars.image(i) for i in range(8)]
+    v0, s0 = JointSensor.from_checkpoint(d).predict(imgs)
+    d["calibration"]["b"]["sigma_bins"] = {"edges": [float(np.median(v0[:, 1]))], "factor": [1.0, 3.0]}
+    v1, s1 = JointSensor.from_checkpoint(d).predict(imgs)
+    hi = v0[:, 1] > np.median(v0[:, 1])
+    assert np.allclose(v0, v1) and np.allclose(s1[~hi, 1], s0[~hi, 1]) and np.allclose(s1[hi, 1], 3 * s0[hi, 1])
+    assert np.allclose(s1[:, 0], s0[:, 0])
+
+
 def test_presets_and_bad_input(bars, tmp_path):
     p = TrainConfig.from_preset("paper")
     assert (p.arch, p.epochs, p.batch_size, p.optimizer) == ("vgg16", 150, 16, "adam")
