@@ -15,18 +15,22 @@ import numpy as np
 
 
 class MockSensor:
-    """Stand-in for ``i2j.JointSensor`` where no trained model is installed: truth + N(0, noise²),
-    σ = noise; inside the slack of joint b it reads 0 with σ = 0.5 rad."""
+    """Stand-in for ``i2j.JointSensor`` (used where no trained model is installed, and by the
+    calibration tests): the simulator's true joint plus white noise of σ ``noise``; blind (0, with
+    σ 0.5 rad) where joint b's tendon is slack, as the camera is. It reads the truth, so it is no
+    test of vision."""
 
     joints = ["a", "b"]
 
-    def __init__(self, truth, noise: float = 0.03, seed: int = 0) -> None:
+    def __init__(self, truth, noise: float = 0.03, seed: int = 0, at_exposure=None) -> None:
         self.truth, self.noise, self.rng = truth, noise, np.random.default_rng(seed)
+        self.at_exposure = at_exposure  # optional: image time (s) -> the truth the camera exposed
+        self.name = "mock"
 
     def measure(self, frame):
         from rig.sim.arm import in_slack
 
-        q = self.truth()
+        q = self.at_exposure(frame.t) if self.at_exposure else self.truth()
         out, s = {}, {}
         for n, v in q.items():
             blind = n == "b" and in_slack(q)

@@ -13,6 +13,7 @@ from controller.calibrate import (ExcitationPlan, ExcitationRecord, choose_windo
 from controller.calibration import (CalibrationError, Compensator, compensate, load_calibration, new_calibration,
                                     process_model, save_calibration)
 from controller.servo_response import ServoResponse, simulate, static_map
+from replay_helpers import MockSensor  # truth + noise: no test of vision
 
 TRUE = ServoResponse(offset=0.1, gain=1.05, backlash=0.12, deadband=0.03, tau=0.08, dead_time=0.02)
 
@@ -154,32 +155,6 @@ def injected_rig(width=96, height=66, **over):
     b = {"name": "b", "servo": "sim", "min": -5.24, "max": 5.24} | INJECTED | over
     return parse_rig({"camera": {"source": "sim", "width": width, "height": height, "fps": 30},
                       "joint": [{"name": "a", "servo": "sim", "min": 9.4, "max": 11.2}, b]}, "injected.toml")
-
-
-class MockSensor:
-    """Stand-in for ``i2j.JointSensor`` (used where no trained ``sim`` model is installed): the
-    simulator's true joint plus white noise of σ ``noise``; blind (a constant, σ 0.5 rad) where
-    the arm's tendon is slack, as the camera is. It reads the truth, so it is no test of vision."""
-
-    joints = ["a", "b"]
-
-    def __init__(self, truth, noise=0.03, seed=0, at_exposure=None):
-        self.truth, self.noise, self.rng = truth, noise, np.random.default_rng(seed)
-        self.at_exposure = at_exposure  # optional: image time (s) -> the truth the camera exposed
-        self.name = "mock"
-
-    def measure(self, frame):
-        from types import SimpleNamespace
-
-        from rig.sim.arm import in_slack
-
-        q = self.at_exposure(frame.t) if self.at_exposure else self.truth()
-        out, s = {}, {}
-        for n, v in q.items():
-            blind = n == "b" and in_slack(q)
-            s[n] = 0.5 if blind else self.noise
-            out[n] = (0.0 if blind else v) + self.rng.normal(0, 0.01 if blind else self.noise)
-        return SimpleNamespace(t=frame.t, q=out, sigma=s, frame_index=frame.index, latency=0.0)
 
 
 def test_recovers_injected_parameters_on_the_simulated_rig(tmp_path):
