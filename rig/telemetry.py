@@ -456,13 +456,13 @@ def read_recording(path: str | os.PathLike) -> Recording:
     size = p.stat().st_size
     tmp = None
     source = p
-    if truncated and good < size:
-        # The last message is incomplete: read a copy of the complete part.
-        fd, tmp = tempfile.mkstemp(suffix=".rrd", prefix="i2j-trunc-")
-        with os.fdopen(fd, "wb") as out, open(p, "rb") as src:
-            out.write(src.read(good))
-        source = Path(tmp)
     try:
+        if truncated and good < size:
+            # The last message is incomplete: read a copy of the complete part.
+            fd, tmp = tempfile.mkstemp(suffix=".rrd", prefix="i2j-trunc-")
+            with os.fdopen(fd, "wb") as out, open(p, "rb") as src:
+                out.write(src.read(good))
+            source = Path(tmp)
         return _read(source, p, truncated, vtext)
     finally:
         if tmp is not None:
