@@ -517,6 +517,14 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
             raise TrainError(f"--resume: {out_path} has no training state (a shipped or stripped file)")
         if d["arch"] != config.arch:
             raise TrainError(f"--resume: {out_path} holds a {d['arch']!r} model, the run asks for {config.arch!r}")
+        # the data are loaded with this run's input settings and labelled in this data set's joint
+        # order: a checkpoint trained otherwise would resume on inputs or labels it never saw
+        for what, theirs, ours in (("joints", list(d["joints"]), joints),
+                                   ("input settings", Preprocess.from_dict(d["preprocess"]).to_dict(), pre.to_dict()),
+                                   ("model options", dict(d.get("model_options") or {}), dict(config.model_options))):
+            if theirs != ours:
+                raise TrainError(f"--resume: {out_path} was trained with {what} {theirs}, the run asks for {ours}: "
+                                 "resume with the same options, or train afresh into another --out")
         model = model_from_checkpoint(d, str(out_path))
         state = d["train_state"]
     if config.labels not in ("label", "true"):

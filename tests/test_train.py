@@ -61,6 +61,15 @@ def test_training_is_deterministic_and_resumes_exactly(bars, tmp_path):
     assert [e["train_loss"] for e in c.history] == [e["train_loss"] for e in a.history]
 
 
+def test_resume_refuses_a_checkpoint_trained_with_other_inputs(bars, tmp_path):
+    cfg = TrainConfig.from_preset("default", epochs=4, seed=3, **SMALL)
+    train(bars, range(24), None, cfg, tmp_path / "r.pt", progress=False, stop_after=1)
+    crop = dict(SMALL["input"], crop=[0.0, 0.0, 0.5, 1.0])  # same size, another region of the frame
+    other = TrainConfig.from_preset("default", epochs=4, seed=3, **dict(SMALL, input=crop))
+    with pytest.raises(TrainError, match="input settings"):
+        train(bars, range(24), None, other, tmp_path / "r.pt", progress=False, resume=True)
+
+
 def test_forward_split_measures_the_drift_and_calibrates_on_it(tmp_path):
     ds = Dataset(make_bar_dataset(tmp_path / "drift", n=60, seed=2, drift=0.8))
     cfg = TrainConfig.from_preset("default", epochs=20, seed=0, jitter=0.0, recency_halflife=None,
