@@ -15,6 +15,7 @@ and a **watchdog** that stops the servos when
   ``staleness``) — the servos hold where they are (a position servo holds its goal; the goal is
   set to the encoder's reading where there is one, so a move in progress stops);
 - the camera raises ``CameraError`` — the same hold;
+- the law computes a command that is not a number (NaN passes any clip) — the same hold;
 - a servo raises ``ServoError`` — torque off on every servo (a silent servo cannot be trusted
   to hold, and the others must not pull against it);
 
@@ -104,7 +105,7 @@ class SectionTimer:
 
 
 class LoopStopped(RuntimeError):
-    """The watchdog stopped the loop (``reason``: "stale", "camera", "servo")."""
+    """The watchdog stopped the loop (``reason``: "stale", "camera", "servo", "command")."""
 
     def __init__(self, reason: str, text: str) -> None:
         super().__init__(text)
@@ -350,13 +351,16 @@ class ServoLoop:
         out = {}
         for n, u in cmd.items():
             lim = self.limits[n]
+            # A NaN passes min/max untouched (every comparison is False): it would reach the
+            # servo through the limits. A law that computes one is broken; hold, do not send it.
+            if not math.isfinite(u):
+                raise LoopStopped("command", f"joint {n}: the control law computed a command of {u} rad")
             v = lim.clip(u)
             if self._t_cmd is not None and n in self.command and math.isfinite(lim.rate):
                 step = lim.rate * max(now - self._t_cmd, 1e-3)
                 v = min(max(v, self.command[n] - step), self.command[n] + step)
-            if abs(v - lim.clip(u)) > 1e-9 or lim.clip(u) != u:
-                if lim.clip(u) != u:
-                    self.event(f"joint {n}: command {u:.3f} rad clipped to the limit [{lim.lo:g}, {lim.hi:g}]", "warn", now)
+            if lim.clip(u) != u:
+                self.event(f"joint {n}: command {u:.3f} rad clipped to the limit [{lim.lo:g}, {lim.hi:g}]", "warn", now)
             out[n] = v
         return out
 
