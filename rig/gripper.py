@@ -29,6 +29,13 @@ from rig.errors import HardwareError
 
 log = logging.getLogger(__name__)
 
+try:  # pyserial's POSIX port lets termios.error (not an OSError) through from reset_input_buffer
+    import termios
+
+    _PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, termios.error)
+except ImportError:  # Windows
+    _PORT_ERRORS = (serial.SerialException, OSError)
+
 
 class GripperError(HardwareError):
     """The gripper's Arduino is missing, silent, or refused a command."""
@@ -70,11 +77,11 @@ class Gripper:
             try:
                 self.on = self._ask("?", "STATE", tries=1, timeout=0.25)
                 break
-            except GripperError:
+            except GripperError as e:
                 if time.monotonic() > deadline:
                     self._ser.close()
                     raise GripperError(f"gripper on {port} does not answer '?' within {boot_timeout:g} s: is the "
-                                       f"i2j gripper sketch loaded, and at {self.baudrate} baud?") from None
+                                       f"i2j gripper sketch loaded, and at {self.baudrate} baud? (last: {e})") from None
 
     @classmethod
     def from_config(cls, cfg, **kw) -> "Gripper":
@@ -85,15 +92,25 @@ class Gripper:
         tries = tries or self.retries
         timeout = self.timeout if timeout is None else timeout
         last = "no answer"
+        if self._ser is None:
+            raise GripperError(f"gripper on {self.port} is closed")
         with self._lock:
             for attempt in range(1, tries + 1):
-                self._ser.reset_input_buffer()
-                self._ser.write((command + "\n").encode())
-                self._ser.flush()
-                deadline = time.monotonic() + timeout
                 buf = b""
+                try:
+                    self._ser.reset_input_buffer()
+                    self._ser.write((command + "\n").encode())
+                    self._ser.flush()
+                except _PORT_ERRORS as e:  # unplugged: a GripperError, not a traceback
+                    raise GripperError(f"gripper on {self.port}: sending {command!r} failed ({e}); check the USB "
+                                       "cable") from None
+                deadline = time.monotonic() + timeout
                 while time.monotonic() < deadline:
-                    buf += self._ser.read(64)
+                    try:
+                        buf += self._ser.read(64)
+                    except _PORT_ERRORS as e:
+                        raise GripperError(f"gripper on {self.port}: reading the answer to {command!r} failed ({e}); "
+                                           "check the USB cable") from None
                     while b"\n" in buf:
                         line, buf = buf.split(b"\n", 1)
                         text = line.decode(errors="replace").strip()
