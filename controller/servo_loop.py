@@ -255,7 +255,9 @@ class ServoLoop:
                 log.warning("recording the event failed: %s", e)
 
     def _hold(self) -> None:
-        """Stop where the joints are: goal := encoder position (or the last command)."""
+        """Stop where the joints are: goal := encoder position (or the last command). A joint
+        that cannot be held means torque off on every servo, as for a servo fault in the loop
+        (the others must not pull against a joint that has gone limp)."""
         for n, s in self.servos.items():
             try:
                 q = s.read()
@@ -264,13 +266,12 @@ class ServoLoop:
                     s.command(q)
                     self.command[n] = q
             except Exception as e:
-                self.event(f"joint {n}: could not hold ({e}); torque off", "error")
-                self._torque_off(only=n)
+                self.event(f"joint {n}: could not hold ({e}); torque off on every servo", "error")
+                self._torque_off()
+                return
 
-    def _torque_off(self, only: str | None = None) -> None:
+    def _torque_off(self) -> None:
         for n, s in self.servos.items():
-            if only is not None and n != only:
-                continue
             try:
                 s.torque(False)
             except Exception as e:
