@@ -35,7 +35,7 @@ def _err(e: BaseException) -> str:
 def _check_dynamixel(joints: list[JointConfig]) -> dict[str, dict]:
     """Every Dynamixel joint, port by port; a port that fails marks its joints missing, the rest go on."""
     from rig.dynamixel import DynamixelBus
-    from rig.dynamixel_tables import decode, model_name, model_spec
+    from rig.dynamixel_tables import model_name, model_spec
 
     out: dict[str, dict] = {}
     by_port: dict[str, list[JointConfig]] = {}
@@ -74,9 +74,10 @@ def _check_dynamixel(joints: list[JointConfig]) -> dict[str, dict]:
                     r["torque"] = bool(bus.read(j.id, "torque_enable"))
                 except I2JError as e:
                     r["error"] = _err(e)
-            # Checking must not change the rig: leave the torque as it was.
-            bus.models.clear()
         finally:
+            # Checking must not change the rig: leave the torque as it was (close() turns it off on
+            # every attached id, so detach them first, also when the check itself failed).
+            bus.models.clear()
             bus.close()
     return out
 
