@@ -155,12 +155,13 @@ class OpenCVCamera(Camera):
                         self._failure = f"camera device {self.source} stopped delivering frames (read failed {fails} times)"
                         self._cond.notify_all()
                         return
-                    time.sleep(0.01)
+                else:
+                    fails = 0
+                    self._slot = (img, t, self._index)
+                    self._index += 1
+                    self._cond.notify_all()
                     continue
-                fails = 0
-                self._slot = (img, t, self._index)
-                self._index += 1
-                self._cond.notify_all()
+            time.sleep(0.01)  # after a failed read; outside the lock, so read() and close() are not held up
 
     def read(self) -> Frame:
         """The newest frame not yet returned; CameraError at the end of a file or on a lost device."""
