@@ -130,6 +130,7 @@ def acquire(rig, out: str | Path, n: int, *, seed: int = 0, targets: Targets | N
         raise DatasetError(f"--n {n}: the number of samples must be ≥ 0")
     targets = targets or random_targets(rig.cfg, seed)
     writer = DatasetWriter(out, rig.joints, meta, fsync=fsync)
+    bar = None
     try:
         start = len(writer)
         t_base = 0.0
@@ -139,7 +140,6 @@ def acquire(rig, out: str | Path, n: int, *, seed: int = 0, targets: Targets | N
             ts = Dataset(out, check_images=False).times()
             ts = ts[np.isfinite(ts)]
             t_base = float(ts.max()) + 1.0 if len(ts) else 0.0
-        bar = None
         if progress and start < n:
             from tqdm import tqdm
 
@@ -157,11 +157,11 @@ def acquire(rig, out: str | Path, n: int, *, seed: int = 0, targets: Targets | N
             writer.append(frame.image, q, truth, t_base + frame.t)
             if bar is not None:
                 bar.update(1)
-        if bar is not None:
-            bar.close()
         return {"out": str(out), "count": len(writer), "new": len(writer) - start, "joints": list(rig.joints),
                 "settle_s_mean": float(np.mean(waits)) if waits else math.nan}
     finally:
+        if bar is not None:  # also on a servo or camera error, so the error line is not drawn into the bar
+            bar.close()
         writer.close()
 
 
