@@ -27,7 +27,7 @@ import torch
 from i2j.checkpoint import load_checkpoint, model_from_checkpoint
 from i2j.errors import CheckpointError, SensorError
 from i2j.models import JointNet
-from i2j.preprocess import Preprocess, check_image
+from i2j.preprocess import Preprocess
 
 #: The least σ any joint reports, rad: about one Dynamixel encoder tick (2π/4096 ≈ 1.5e-3 rad).
 #: Checkpoints carry a larger per-joint ``sigma_floor`` (see i2j.train SIGMA_FLOOR_FRACTION).
@@ -87,6 +87,23 @@ class JointSensor:
         self.sigma_floor = np.array([float((cal.get(j) or {}).get("sigma_floor", SIGMA_FLOOR_RAD)) for j in self.joints])
         # per band of the predicted value (i2j.train.calibrate bins): large where the joint is unreadable
         self.sigma_bins = [(cal.get(j) or {}).get("sigma_bins") for j in self.joints]
+        # as arrays once, checked here rather than on every frame: [(joint column, inner edges [B-1] rad, factors [B])]
+        self._bands = []
+        for k, (j, bins) in enumerate(zip(self.joints, self.sigma_bins)):
+            if not bins:
+                continue
+            edges, factor = np.asarray(bins["edges"], float), np.asarray(bins["factor"], float)
+            if (edges.ndim != 1 or factor.shape != (len(edges) + 1,) or np.any(np.diff(edges) < 0)
+                    or not np.all(np.isfinite(factor) & (factor > 0))):
+                raise CheckpointError(f"{path or 'checkpoint'}: joint {j}'s sigma_bins are malformed ({len(edges)} "
+                                      f"edges, {factor.size} factors; need sorted edges and one more positive "
+                                      "factor): the file is damaged or not from 'i2j train'")
+            self._bands.append((k, edges, factor))
+        bad = [j for j, s, f in zip(self.joints, self.sigma_scale, self.sigma_floor)
+               if not (np.isfinite(s) and s > 0 and np.isfinite(f) and f > 0)]
+        if bad:
+            raise CheckpointError(f"{path or 'checkpoint'}: joint(s) {bad} have a sigma_scale or sigma_floor that "
+                                  "is not a positive number: the file is damaged or not from 'i2j train'")
         self.model = self.model.to(memory_format=torch.channels_last)
         self._run = self.model
         self.compiled = "plain"
@@ -152,19 +169,16 @@ class JointSensor:
         """BGR uint8 frames [H, W, 3] (any size) → ``(values [N, J], sigma [N, J])``, rad."""
         if isinstance(images, np.ndarray) and images.ndim == 3:
             raise SensorError("predict takes a list of frames; for one frame pass [frame] or use measure(frame)")
-        for i, im in enumerate(images):
-            check_image(im, f"image {i}")
         if len(images) == 0:
             j = len(self.joints)
             return np.zeros((0, j)), np.zeros((0, j))
-        x = self.preprocess(images)
+        x = self.preprocess(images)  # checks every frame (check_image) on the way
         with torch.inference_mode():
             v, ls = self._run(x)
         values = v.double().numpy()
         sigma = torch.exp(ls).double().numpy() * self.sigma_scale
-        for j, bins in enumerate(self.sigma_bins):
-            if bins:
-                sigma[:, j] *= np.asarray(bins["factor"], float)[np.searchsorted(bins["edges"], values[:, j])]
+        for j, edges, factor in self._bands:
+            sigma[:, j] *= factor[np.searchsorted(edges, values[:, j])]
         sigma = np.maximum(sigma, self.sigma_floor)
         return values, sigma
 

@@ -123,3 +123,19 @@ def test_shipped_ccr_real_model_on_real_photographs(ccr_real):
     assert v.shape == (3, 2) and np.isfinite(v).all() and (sig > 0).all()
     # trained on these photographs: it reads joint b to within a rad on them
     assert np.abs(v[:, 1] - ds.labels()[[0, 400, 799], 1]).mean() < 1.0
+
+
+@pytest.mark.parametrize("cal, msg", [
+    ({"sigma_bins": {"edges": [0.1, 0.2], "factor": [1.0, 2.0]}}, "sigma_bins are malformed"),
+    ({"sigma_bins": {"edges": [0.2, 0.1], "factor": [1.0, 2.0, 1.0]}}, "sigma_bins are malformed"),
+    ({"sigma_bins": {"edges": [0.1], "factor": [1.0, 0.0]}}, "sigma_bins are malformed"),
+    ({"sigma_scale": 0.0}, "not a positive number"),
+    ({"sigma_floor": float("nan")}, "not a positive number"),
+])
+def test_a_damaged_sigma_calibration_is_refused_at_load(tmp_path, cal, msg):
+    p, _ = _ckpt(tmp_path)
+    d = torch.load(p, weights_only=True)
+    d["calibration"]["b"].update(cal)
+    save_checkpoint(p, d)
+    with pytest.raises(CheckpointError, match=msg):
+        JointSensor.load(p)
