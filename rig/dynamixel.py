@@ -262,10 +262,13 @@ class DynamixelBus:
     def _where(self, id: int, what: str) -> str:
         return f"servo id {id} on {self.port} ({what})"
 
+    def _check_open(self, where: str) -> None:
+        if not self.is_open:
+            raise PortOpenError(f"{where}: the port is closed")
+
     def _transact(self, id: int, what: str, fn):
         """Run ``fn() -> (value, comm_result, error)`` under the lock, with retries; value or raise."""
-        if not self.is_open:
-            raise PortOpenError(f"{self._where(id, what)}: the port is closed")
+        self._check_open(self._where(id, what))
         last = (None, sdk.COMM_TX_FAIL, 0)
         with self._lock:
             for attempt in range(1, self.retries + 1):
@@ -367,6 +370,7 @@ class DynamixelBus:
         """One register of several servos: a sync read on Protocol 2.0, one read each on Protocol 1.0."""
         ids = list(ids)
         if self.protocol == 2.0 and len(ids) > 1:
+            self._check_open(f"sync read of {register} from ids {ids} on {self.port}")
             reg = self._spec(ids[0]).register(register)
             with self._lock:
                 group = sdk.GroupSyncRead(self._ph, self._pk, reg.address, reg.size)
@@ -386,6 +390,7 @@ class DynamixelBus:
         if not values:
             return
         ids = list(values)
+        self._check_open(f"sync write of {register} to ids {ids} on {self.port}")
         reg = self._spec(ids[0]).register(register)
         with self._lock:
             group = sdk.GroupSyncWrite(self._ph, self._pk, reg.address, reg.size)
