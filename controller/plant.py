@@ -31,6 +31,8 @@ from typing import Mapping
 import control
 import numpy as np
 
+from controller.servo_response import advance
+
 # AX-12A: about 59 rpm unloaded at 12 V, i.e. 6.2 rad/s at the horn; 1024 steps over 300°.
 AX12A_SPEED = 6.2  # rad/s at the servo horn
 SERVO_STEP = 0.005113  # rad per tick at the servo horn (300° / 1024)
@@ -209,14 +211,6 @@ class NominalServo:
         return self.q
 
     def _integrate(self, h: float) -> None:
+        # The servo response of the calibration model without its dead band (one closed form).
         p = self.plant
-        err = self._u - self.x
-        band = p.linear_band
-        if abs(err) > band:  # ramp at the speed limit until inside the linear band
-            t_ramp = (abs(err) - band) / p.max_speed
-            if h <= t_ramp:
-                self.x += math.copysign(p.max_speed * h, err)
-                return
-            self.x += math.copysign(p.max_speed * t_ramp, err)
-            h -= t_ramp
-        self.x = self._u - (self._u - self.x) * math.exp(-h / p.tau)
+        self.x = advance(self.x, self._u, h, p.tau, p.max_speed, 0.0)

@@ -67,8 +67,10 @@ class ServoResponse:
             raise ValueError(f"servo response needs tau > 0 and max_speed > 0, got tau={self.tau}, max_speed={self.max_speed}")
 
 
-def _advance(p: float, goal: float, dt: float, tau: float, vmax: float, db: float) -> float:
-    """Servo position (rad) after ``dt`` s toward ``goal`` from ``p`` (closed form)."""
+def advance(p: float, goal: float, dt: float, tau: float, vmax: float, db: float) -> float:
+    """Servo position (rad) after ``dt`` s toward ``goal`` from ``p`` (closed form): speed-limited
+    first order, resting inside the dead band ``db`` (``db = 0``: the plain lag of
+    ``controller.plant.NominalServo``)."""
     e = goal - p
     E = abs(e)
     if E <= db or dt <= 0:
@@ -127,7 +129,7 @@ def simulate(params: ServoResponse, t_cmd, u_cmd, t_eval, *, p0: float | None = 
             nxt = tc[k + 1] if k + 1 < len(tc) else math.inf
             t_to = min(te, nxt)
             if t_to > t:
-                p_new = _advance(p, goal, t_to - t, tau, vmax, db)
+                p_new = advance(p, goal, t_to - t, tau, vmax, db)
                 # p moves monotonically inside one goal segment: the play is exact at its end
                 if p_new - x > h:
                     x = p_new - h
