@@ -530,6 +530,7 @@ class DynamixelServo(Servo):
         self._owns_bus = owns_bus
         self._closed = False
         self._torque: bool | None = None
+        self._velocity_limit: int | None = None   # X-series wheel mode, velocity units
         if handshake:
             bus.handshake({self.id: self.spec.name})
         else:
@@ -672,7 +673,10 @@ class DynamixelServo(Servo):
             mag = min(1023, abs(units))
             self.bus.write(self.id, "moving_speed", mag | (0x400 if units < 0 else 0))
         else:
-            limit = self.bus.read(self.id, "velocity_limit")
+            if self._velocity_limit is None:
+                # EEPROM, locked while torque is on: read once, not one more transaction per command.
+                self._velocity_limit = self.bus.read(self.id, "velocity_limit")
+            limit = self._velocity_limit
             self.bus.write(self.id, "goal_velocity", max(-limit, min(limit, units)))
 
     def read_ticks(self) -> int:
