@@ -106,10 +106,13 @@ def _finetune_all(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray
 
 
 def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
-                config: AdaptConfig | None = None, sigma_scale: Sequence[float] | None = None) -> tuple[JointNet, dict]:
+                config: AdaptConfig | None = None, sigma_scale: Sequence[float] | None = None,
+                sigma_bins: Sequence[dict | None] | None = None) -> tuple[JointNet, dict]:
     """Adapted copy of ``model`` from uint8 inputs ``X [N,H,W,3]`` and labels ``Y [N,J]`` (rad).
 
-    Returns ``(model, info)``; ``info`` has per joint the fitted ``gain``/``offset``, the
+    ``sigma_bins`` (per joint, the checkpoint's ``{"edges", "factor"}`` or None): the sensor
+    multiplies σ by these band factors on top of the scale, so the new scale is fitted on top of
+    them too. Returns ``(model, info)``; ``info`` has per joint the fitted ``gain``/``offset``, the
     adaptation frames' MAE before and after, and the new ``sigma_scale``.
     """
     from i2j.train import predict_arrays
@@ -117,6 +120,9 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
     cfg = config or AdaptConfig()
     if len(X) < 2:
         raise TrainError(f"adaptation needs at least 2 labelled frames, got {len(X)}")
+    if cfg.head_steps > 0 and not hasattr(model, "head"):
+        raise TrainError(f"--head-steps needs a model with one head; a {model.arch!r} model has none "
+                         "(use the default fine-tune, --full-steps)")
     model = copy.deepcopy(model).eval()
     if cfg.full_steps > 0:
         _finetune_all(model, pre, X, Y, cfg)
@@ -132,9 +138,6 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
         info["joints"][j] = {"gain": k, "offset": a, "mae_before": float(np.abs(v0[:, j] - Y[:, j]).mean())}
     model.set_output_affine(off, sc)
 
-    if cfg.head_steps > 0 and not hasattr(model, "head"):
-        raise TrainError(f"--head-steps needs a model with one head; a {model.arch!r} model has none "
-                         "(use the default fine-tune, --full-steps)")
     if cfg.head_steps > 0:
         torch.manual_seed(cfg.seed)
         with torch.no_grad():
@@ -162,6 +165,9 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
         else:
             res = np.abs(loo_affine_residuals(v0[:, j], Y[:, j], cfg.prior))
         z = res / np.maximum(s1[:, j], 1e-9)
+        bins = sigma_bins[j] if sigma_bins is not None else None
+        if bins:
+            z = z / np.asarray(bins["factor"], float)[np.searchsorted(np.asarray(bins["edges"], float), v1[:, j])]
         s_new = float(np.quantile(z, cfg.cover) / 2.0)
         if sigma_scale is not None:  # a few frames are weak evidence: they may widen σ, never narrow it
             s_new = max(s_new, float(sigma_scale[j]))
@@ -197,7 +203,8 @@ def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: A
     Y = ds.labels()[indices][:, cols]
     X = load_inputs(ds, indices, pre)
     old_scale = [float((d.get("calibration") or {}).get(j, {}).get("sigma_scale", 1.0)) for j in joints]
-    new_model, info = adapt_model(model, pre, X, Y, config, sigma_scale=old_scale)
+    old_bins = [((d.get("calibration") or {}).get(j) or {}).get("sigma_bins") for j in joints]
+    new_model, info = adapt_model(model, pre, X, Y, config, sigma_scale=old_scale, sigma_bins=old_bins)
     cal = dict(d.get("calibration") or {})
     jinfo = {}
     for k, j in enumerate(joints):

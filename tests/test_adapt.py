@@ -79,3 +79,24 @@ def test_adapt_cli_and_bad_input(trained, tmp_path, capsys):
     assert s["n"] == 6 and set(s["joints"]) == {"a", "b"} and s["seconds"] < 30
     rc = main(["adapt", "--model", str(res.checkpoint_path), "--data", str(new), "--out", str(out), "--range", "0:1"])
     assert rc == 2 and "at least 2" in capsys.readouterr().err
+
+
+def test_adaptation_fits_sigma_on_top_of_the_checkpoints_bands(trained, tmp_path):
+    import torch
+
+    from i2j.checkpoint import save_checkpoint
+
+    root, res = trained
+    new = Dataset(make_bar_dataset(tmp_path / "new", n=12, seed=5, gain=1.25, offset=0.2))
+    d = torch.load(res.checkpoint_path, weights_only=True)
+    for j in ("a", "b"):  # bands that narrow σ everywhere: the sensor applies them after adaptation too
+        d["calibration"][j]["sigma_bins"] = {"edges": [0.0], "factor": [0.25, 0.25]}
+    save_checkpoint(tmp_path / "banded.pt", d)
+    adapt_checkpoint(str(tmp_path / "banded.pt"), new, range(12), tmp_path / "ad.pt", AdaptConfig(full_steps=0))
+    imgs = [new.image(i) for i in range(12)]
+    old, _ = JointSensor.load(res.checkpoint_path, fast=False).predict(imgs)
+    _, sig = JointSensor.load(tmp_path / "ad.pt", fast=False).predict(imgs)
+    y = new.labels()[:12]
+    for k in range(2):  # the served 2σ holds the share of leave-one-out errors adaptation aims at
+        r = np.abs(loo_affine_residuals(old[:, k], y[:, k], AdaptConfig().prior))
+        assert np.quantile(r / sig[:, k], AdaptConfig().cover) <= 2.0 * (1 + 1e-4)
