@@ -148,17 +148,18 @@ class LoopResult:
         ts = np.array([h.t for h in self.history]) if self.history else np.array([self.t_start])
         q0 = self.start[name]
         final = float(xs[-1])
-        inside = np.abs(xs - r) <= self.tolerance
-        settle = math.nan
-        if inside[-1]:
+
+        def settle_time(x: np.ndarray) -> float:
+            """s from the start to the last entry into the band; NaN when it ends outside."""
+            inside = np.abs(x - r) <= self.tolerance
+            if not inside[-1]:
+                return math.nan
             bad = np.flatnonzero(~inside)
-            settle = float((ts[bad[-1] + 1] if len(bad) else ts[0]) - self.t_start) if len(bad) else 0.0
+            return float(ts[bad[-1] + 1] - self.t_start) if len(bad) else 0.0
+
+        settle = settle_time(xs)
         est = np.array([h.estimate[name] for h in self.history]) if self.history else np.array([q0])
-        inside_est = np.abs(est - r) <= self.tolerance
-        settle_est = math.nan
-        if inside_est[-1]:
-            bad = np.flatnonzero(~inside_est)
-            settle_est = float(ts[bad[-1] + 1] - self.t_start) if len(bad) else 0.0
+        settle_est = settle_time(est)
         direction = np.sign(r - q0) if abs(r - q0) > 1e-9 else 0.0
         overshoot = float(max(0.0, np.max((xs - r) * direction))) if direction else float(np.max(np.abs(xs - r)))
         return {"target": r, "start": float(q0), "final": final, "error": final - r, "settle_s": settle,
