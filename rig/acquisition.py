@@ -88,7 +88,10 @@ def settle(rig, *, min_wait: float = 0.3, window: float = 0.2, poll: float = 0.0
             return elapsed
         if len(reading) == len(rig.servos):
             history.append((now, reading))
-            history = [(t, r) for t, r in history if t >= now - window - 1e-9]
+            # Keep the newest sample at least ``window`` old as the first one: in real time no poll
+            # lands exactly ``window`` before now, so cutting at now - window would never span it.
+            while len(history) > 1 and history[1][0] <= now - window + 1e-9:
+                history.pop(0)
             if elapsed >= min_wait and history[0][0] <= now - window + 1e-9:
                 if all(max(r[n] for _, r in history) - min(r[n] for _, r in history) <= steps[n] + 1e-12
                        for n in rig.servos):
