@@ -466,15 +466,15 @@ def _filter_params_like_loop(cfg, joints, calib) -> dict:
     """``estimation.JointFilter`` parameters per joint as ``build_loop`` gives the live loop."""
     from controller.calibration import plant_figures
     from controller.plant import ServoPlant
+    from controller.servo_loop import loop_filter_params
 
-    params = {}
+    plants = {}
     for n in joints:
         p = ServoPlant.nominal(cfg.joint(n))
         if calib and n in calib["joint"]:
             p = p.calibrated(plant_figures(calib, n))
-        params[n] = {"tau": p.tau, "dead_time": p.dead_time, "max_speed": abs(p.gain) * p.max_speed,
-                     "deadband": abs(p.gain) * p.deadband}
-    return params
+        plants[n] = p
+    return loop_filter_params(plants)
 
 
 def write_report(res: ReplayResult, out) -> list[Path]:

@@ -521,6 +521,14 @@ COMPUTE_BUDGET = 0.015  # s: the loop's compute bound (sensor + filter + control
 LOOP_FILTER_TUNING = {"accel": 1.0, "tau_d": 0.2}
 
 
+def loop_filter_params(plants: Mapping) -> dict[str, dict[str, float]]:
+    """``estimation.JointFilter(params=)`` for the loop's plants (``{joint: ServoPlant}``): their
+    lag, dead time, and speed and dead band in joint rad, with an ideal static map (the loop tells
+    the filter joint-space goals). Replay builds its filter with the same."""
+    return {n: {"tau": p.tau, "dead_time": p.dead_time, "max_speed": abs(p.gain) * p.max_speed,
+                "deadband": abs(p.gain) * p.deadband} for n, p in plants.items()}
+
+
 def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, filter_kw: dict | None = None,
                law_kw: dict | None = None, camera=None, **loop_kw) -> ServoLoop:
     """A :class:`ServoLoop` for an open ``rig.assembly.Rig`` and a joint sensor.
@@ -588,9 +596,7 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
                 limits[j.name] = JointLimits(j.name, lo, hi, lim.rate)
     law = ControlLaw.build(plants, {n: (lim.lo, lim.hi) for n, lim in limits.items()}, dt=1.0 / fps,
                            loop_delay=vision_latency + COMPUTE_BUDGET, **(law_kw or {}))
-    params = {n: {"tau": p.tau, "dead_time": p.dead_time, "max_speed": abs(p.gain) * p.max_speed,
-                  "deadband": abs(p.gain) * p.deadband} for n, p in plants.items()}
-    filt = JointFilter(joints, params, **{**LOOP_FILTER_TUNING, **(filter_kw or {})})
+    filt = JointFilter(joints, loop_filter_params(plants), **{**LOOP_FILTER_TUNING, **(filter_kw or {})})
     return ServoLoop(camera, sensor, filt, servos, limits, law, recorder, rig.clock,
                      truth=rig.truth if rig.truth() is not None else None, **loop_kw)
 
