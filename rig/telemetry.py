@@ -106,7 +106,8 @@ def viewer_can_run() -> bool:
 _OPEN: "weakref.WeakSet[Recorder]" = weakref.WeakSet()
 _HANDLERS_LOCK = threading.Lock()
 _PREVIOUS: dict[int, object] = {}
-_INSTALLED = False
+_INSTALLED = False           # the exit hook
+_SIGNALS_INSTALLED = False   # the SIGTERM/SIGINT handlers
 
 
 def _close_all() -> None:
@@ -144,19 +145,22 @@ def _on_signal(signum, frame) -> None:
 
 
 def _install_handlers() -> None:
-    global _INSTALLED
+    global _INSTALLED, _SIGNALS_INSTALLED
     with _HANDLERS_LOCK:
-        if _INSTALLED:
+        if not _INSTALLED:
+            atexit.register(_close_all)
+            _INSTALLED = True
+        # Signal handlers can be set from the main thread only: a first recorder made in another
+        # thread leaves them to the next one made in the main thread.
+        if _SIGNALS_INSTALLED or threading.current_thread() is not threading.main_thread():
             return
-        atexit.register(_close_all)
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                prev = signal.getsignal(sig)
-                if prev is signal.SIG_IGN or (sig == signal.SIGINT and prev is signal.SIG_DFL):
-                    continue  # ignored on purpose (nohup, background jobs): leave it so
-                _PREVIOUS[sig] = prev
-                signal.signal(sig, _on_signal)
-        _INSTALLED = True
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            prev = signal.getsignal(sig)
+            if prev is signal.SIG_IGN or (sig == signal.SIGINT and prev is signal.SIG_DFL):
+                continue  # ignored on purpose (nohup, background jobs): leave it so
+            _PREVIOUS[sig] = prev
+            signal.signal(sig, _on_signal)
+        _SIGNALS_INSTALLED = True
 
 
 class Recorder:
