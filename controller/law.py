@@ -139,9 +139,7 @@ class JointLaw:
         new = self.plant.command_for(tgt)
         delta = new - old
         self.ref.plant = self.plant
-        self.ref.x += delta
-        self.ref._u += delta
-        self.ref._pending = type(self.ref._pending)((t, u + delta) for t, u in self.ref._pending)
+        self.ref.shift(delta)
         self.u_ff_prev += delta
         self.x_i -= delta
         c1, c2 = self.plant.command_for(self.q_min), self.plant.command_for(self.q_max)
@@ -208,7 +206,7 @@ class JointLaw:
             self.x_i += d.ki * h * e
         if d.kd:
             self.x_d = self._a_d * self.x_d + self._b_d * e_fb
-        at_rest = u_ff == u_ff_goal and abs(u_ff_goal - self.ref.x) < 5e-3 and not self.ref._pending_after(t)
+        at_rest = u_ff == u_ff_goal and abs(u_ff_goal - self.ref.x) < 5e-3 and not self.ref.pending()
         if not at_rest:
             self._rest_since = None
         elif self._rest_since is None:

@@ -189,9 +189,17 @@ class NominalServo:
         self.advance(t)
         self._pending.append((t + self.plant.dead_time, float(u)))
 
-    def _pending_after(self, t: float) -> bool:
-        """A command issued but not yet acting at ``t``, whose goal differs from the present one."""
+    def pending(self) -> bool:
+        """A command issued but not yet acting (within its dead time) whose goal differs from the
+        present one."""
         return any(abs(u - self._u) > 1e-9 for _, u in self._pending)
+
+    def shift(self, delta: float) -> None:
+        """Move the servo's position, its goal and every pending command by ``delta`` (command
+        rad): the same motion under a static map whose command for each joint value moved."""
+        self.x += delta
+        self._u += delta
+        self._pending = deque((t, u + delta) for t, u in self._pending)
 
     def advance(self, t: float) -> float:
         """Advance to time ``t`` (s); returns the joint position, rad."""
