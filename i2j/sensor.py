@@ -82,6 +82,13 @@ class JointSensor:
         self.arch: str = str(checkpoint["arch"])
         self.preprocess = Preprocess.from_dict(checkpoint["preprocess"])
         cal = checkpoint.get("calibration") or {}
+        if checkpoint.get("train_state") and not cal:
+            # written after an epoch of a run that has not finished: σ is the network's raw σ,
+            # uncalibrated and floored at one tick, so its readings would look surer than they are
+            ts = checkpoint["train_state"]
+            total = (checkpoint.get("config") or {}).get("epochs", "?")
+            raise CheckpointError(f"{path or 'checkpoint'} is from an unfinished training (epoch {ts.get('epoch', '?')} "
+                                  f"of {total}; σ not calibrated yet): finish it with 'i2j train ... --resume'")
         self.sigma_scale = np.array([float((cal.get(j) or {}).get("sigma_scale", 1.0)) for j in self.joints])
         # σ never collapses: a checkpoint's own floor (i2j.train SIGMA_FLOOR_*), else one encoder tick
         self.sigma_floor = np.array([float((cal.get(j) or {}).get("sigma_floor", SIGMA_FLOOR_RAD)) for j in self.joints])

@@ -12,7 +12,8 @@ import torch
 
 from i2j.checkpoint import load_checkpoint
 from i2j.cli import main
-from i2j.errors import TrainError
+from i2j.errors import CheckpointError, TrainError
+from i2j.sensor import JointSensor
 from i2j.train import PRESETS, TrainConfig, parse_range, recency_weights, train
 from net_helpers import make_bar_dataset
 from rig.dataset import Dataset
@@ -64,6 +65,8 @@ def test_training_is_deterministic_and_resumes_exactly(bars, tmp_path):
 def test_resume_refuses_a_checkpoint_trained_with_other_inputs(bars, tmp_path):
     cfg = TrainConfig.from_preset("default", epochs=4, seed=3, **SMALL)
     train(bars, range(24), None, cfg, tmp_path / "r.pt", progress=False, stop_after=1)
+    with pytest.raises(CheckpointError, match="unfinished training"):  # σ not calibrated yet
+        JointSensor.load(tmp_path / "r.pt")
     crop = dict(SMALL["input"], crop=[0.0, 0.0, 0.5, 1.0])  # same size, another region of the frame
     other = TrainConfig.from_preset("default", epochs=4, seed=3, **dict(SMALL, input=crop))
     with pytest.raises(TrainError, match="input settings"):
