@@ -716,7 +716,8 @@ def cli(args: argparse.Namespace) -> dict:
     tr = parse_range(args.train_range, n, "--train-range")
     va = parse_range(args.val_range, n, "--val-range")
     if tr is None:
-        tr = list(range(n)) if va is None else [i for i in range(n) if i not in set(va)]
+        held = set(va or [])
+        tr = [i for i in range(n) if i not in held]
     over: dict[str, Any] = {}
     if args.arch:
         over["arch"] = canonical_arch(args.arch)
