@@ -10,6 +10,7 @@ open closes the parts opened before it.
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 from rig.camera import Camera
@@ -17,6 +18,8 @@ from rig.errors import RigFileError
 from rig.rigfile import RigConfig
 from rig.servo import Servo
 from rig.sim.clock import SimClock
+
+log = logging.getLogger(__name__)
 
 SIM_JOINTS = ("a", "b")   # the joints the simulated camera can draw
 
@@ -67,8 +70,14 @@ class Rig:
     def __enter__(self) -> "Rig":
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            self.close()
+        except Exception as e:
+            if exc_type is None:
+                raise
+            # The error that ended the run is the one to report; a failed release after it is logged.
+            log.warning("closing the rig after %s also failed: %s", exc_type.__name__, e)
 
 
 def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize: bool = False,
