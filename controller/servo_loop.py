@@ -592,8 +592,14 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
             ends = sorted(float(c["offset"]) + float(c["gain"]) * u for u in (j.min + slack, j.max - slack))
             lim = limits[j.name]
             lo, hi = max(lim.lo, ends[0]), min(lim.hi, ends[1])
-            if lo < hi:
-                limits[j.name] = JointLimits(j.name, lo, hi, lim.rate)
+            if not lo < hi:  # no joint value the servo can reach through this compensation
+                from controller.calibration import CalibrationError
+
+                raise CalibrationError(
+                    f"calibration of joint {j.name!r}: offset {float(c['offset']):g} rad, gain {float(c['gain']):g} "
+                    f"and slack {slack:g} rad leave no range inside the servo's limits [{j.min:g}, {j.max:g}] rad; "
+                    "check the rig file's limits or run `i2j calibrate` again")
+            limits[j.name] = JointLimits(j.name, lo, hi, lim.rate)
     law = ControlLaw.build(plants, {n: (lim.lo, lim.hi) for n, lim in limits.items()}, dt=1.0 / fps,
                            loop_delay=vision_latency + COMPUTE_BUDGET, **(law_kw or {}))
     filt = JointFilter(joints, loop_filter_params(plants), **{**LOOP_FILTER_TUNING, **(filter_kw or {})})
