@@ -65,6 +65,8 @@ class Rig:
                 except Exception as e:
                     errors.append(e)
         if errors:
+            for e in errors[1:]:  # only the first is raised; the others would vanish unseen
+                log.warning("closing the rig: %s: %s", type(e).__name__, e)
             raise errors[0]
 
     def __enter__(self) -> "Rig":
