@@ -115,8 +115,9 @@ class JointFilter:
             v = _num(v, k)
             if math.isnan(v) or v < 0 or (k in ("sigma0", "tau_d", "bias_tau") and v <= 0) or (
                     math.isinf(v) and k != "tau_d"):
-                raise EstimationError(f"JointFilter: {k} = {v!r} must be a finite number ≥ 0"
-                                      + (" (> 0; inf allowed)" if k == "tau_d" else ""))
+                raise EstimationError(f"JointFilter: {k} = {v!r} must be a number "
+                                      + ("> 0 (inf allowed)" if k == "tau_d" else
+                                         "> 0, finite" if k in ("sigma0", "bias_tau") else "≥ 0, finite"))
         for k, v in (("gate", gate), ("gate_after_reject", gate_after_reject)):
             if not 0.0 < v < 1.0:
                 raise EstimationError(f"JointFilter: {k} = {v} is a probability, 0 < {k} < 1")
@@ -164,7 +165,7 @@ class JointFilter:
                     raise EstimationError(f"q0[{n!r}] = {v} must be finite (rad)")
                 self._s[i][_Q] = v
         self._t: float | None = None
-        # Offline smoothing traces the composite transition since the last event, [f00, f01, f11].
+        # Offline smoothing traces the composite transition since the last event, [f00, f01, f11, f22].
         self._trace: list[list[float]] | None = None
         # Command log per joint: times (s) and the servo targets q* (rad) from then on.
         self._cmd_t: list[list[float]] = [[] for _ in self.joints]
