@@ -680,14 +680,11 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
         # and bounds keep a degenerate forward split (few samples, flat predictions) harmless
         a, k = fit_affine(vf[:, j], yf[:, j], prior=1.0)
         k = float(np.clip(k, 0.5, 2.0))
-        err = np.abs(vf[:, j] - yf[:, j])
-        s = max(float(np.quantile(err / np.maximum(sf[:, j], 1e-9), 0.94) / 2.0), 1e-3)
         corrected = np.abs(a + k * vf[:, j] - yf[:, j])
         off[j], sc[j] = a + k * off[j], k * sc[j]
-        cal[name] = {"sigma_scale": s, "mae": float(err.mean()), "mae_corrected": float(corrected.mean()),
-                     "cover_1s": float(np.mean(err <= s * sf[:, j])), "cover_2s": float(np.mean(err <= 2 * s * sf[:, j])),
-                     "n": int(fb), "drift_gain": float(k), "drift_offset": float(a),
-                     "on": f"forward split: trained without samples {block}, scored on them"}
+        c = calibrate(vf[:, [j]], sf[:, [j]], yf[:, [j]], [name],
+                      on=f"forward split: trained without samples {block}, scored on them")[name]
+        cal[name] = dict(c, mae_corrected=float(corrected.mean()), drift_gain=float(k), drift_offset=float(a))
     model.set_output_affine(off, sc)
     provenance["forward_block"] = block
     return cal
