@@ -893,7 +893,13 @@ def cli(args) -> dict:
     plan = ExcitationPlan(seed=int(getattr(args, "seed", 0) or 0))
     span = None
     if getattr(args, "span", None):
-        lo, hi = (float(x) for x in str(args.span).split(":"))
+        try:
+            lo, hi = (float(x) for x in str(args.span).split(":"))
+        except ValueError:
+            raise CalibrationError(f"--span {args.span!r}: write the command window as LO:HI in rad "
+                                   "(--span=-1.2:-0.9 for a negative LO)") from None
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise CalibrationError(f"--span {args.span!r}: LO and HI must be finite with LO < HI (rad)")
         span = (lo, hi)
     joints = [j.strip() for j in args.joints.split(",")] if getattr(args, "joints", None) else None
     quiet = getattr(args, "json", False)
