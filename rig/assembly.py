@@ -131,7 +131,8 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
         else:
             from rig.camera import OpenCVCamera
 
-            camera = OpenCVCamera.from_config(cfg.camera)
+            # Frame times on the rig's clock: the loop and calibration compare them with clock.now().
+            camera = OpenCVCamera.from_config(cfg.camera, time_origin=clock.origin)
         opened.append(camera)
         gripper = None
         if cfg.gripper is not None:

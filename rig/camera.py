@@ -34,7 +34,7 @@ class OpenCVCamera(Camera):
 
     A device is read by a grabber thread that keeps only the newest frame, so a slow consumer gets
     the latest image rather than a queue of old ones (latency does not pile up; ``Frame.index``
-    counts the frames skipped). ``Frame.t`` is ``time.monotonic()`` at capture.
+    counts the frames skipped). ``Frame.t`` is ``time.monotonic()`` at capture, less ``time_origin``.
 
     A video file is read either as fast as ``read`` is called, every frame in order (``pace=False``,
     the default; ``Frame.t`` = frame number / the file's fps, s), or paced at the file's fps like a
@@ -50,11 +50,13 @@ class OpenCVCamera(Camera):
         timeout: s without a new frame before ``read`` raises :class:`rig.errors.CameraError`.
         fourcc: pixel format asked of a device (``"MJPG"``: what webcams need for 720p at 30 fps;
             None leaves the driver's choice).
+        time_origin: s subtracted from ``time.monotonic()`` for ``Frame.t`` (``rig.assembly`` passes
+            its clock's ``origin``, so frame times and ``rig.clock.now()`` share one time base).
     """
 
     def __init__(self, source: int | str, *, width: int | None = None, height: int | None = None,
                  fps: float | None = None, autofocus: bool = False, pace: bool = False, timeout: float = 2.0,
-                 fourcc: str | None = "MJPG", backend: int | None = None):
+                 fourcc: str | None = "MJPG", backend: int | None = None, time_origin: float = 0.0):
         import os
         import threading
 
@@ -68,6 +70,7 @@ class OpenCVCamera(Camera):
         self.source = source
         self.is_file = not isinstance(source, int)
         self.timeout = float(timeout)
+        self.time_origin = float(time_origin)
         self.pace = bool(pace) and self.is_file
         if self.is_file:
             if not os.path.isfile(str(source)):
@@ -141,7 +144,7 @@ class OpenCVCamera(Camera):
                     time.sleep(delay)
                 t_next = max(t_next + period, time.monotonic() - period)  # never try to catch up
             ok, img = self._cap.read()
-            t = time.monotonic()
+            t = time.monotonic() - self.time_origin
             with self._cond:
                 if self._closed:
                     return

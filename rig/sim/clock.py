@@ -36,6 +36,12 @@ class SimClock:
         self._in_event: float | None = None
 
     # -- time ----------------------------------------------------------------------------------
+    @property
+    def origin(self) -> float:
+        """The ``time.monotonic()`` value (s) at which a real-time clock reads 0: subtract it from a
+        monotonic timestamp (a real camera's frame time) to put it on this clock."""
+        return self._t0
+
     def _raw(self) -> float:
         return (time.monotonic() - self._t0) if self.realtime else self._sim
 
