@@ -20,7 +20,7 @@ from typing import Iterable
 import numpy as np
 
 from estimation.errors import EstimationError
-from estimation.joint_filter import JointFilter
+from estimation.joint_filter import _B, _D, _P00, _P01, _P02, _P11, _P12, _P22, _Q, JointFilter
 
 
 def rts_smooth(xs, Ps, x_priors, P_priors, Fs) -> tuple[np.ndarray, np.ndarray]:
@@ -87,9 +87,9 @@ def smooth(joints: Iterable[str], measurements, commands: Iterable = (), params:
     ts = np.zeros(N)
 
     def grab(x, P, k):
-        for j, s in enumerate(f._s):  # [q, d, b, p00, p01, p02, p11, p12, p22, ...]
-            x[j, k] = s[0:3]
-            P[j, k] = ((s[3], s[4], s[5]), (s[4], s[6], s[7]), (s[5], s[7], s[8]))
+        for j, s in enumerate(f._s):  # the filter's flat state list, read by its own indices
+            x[j, k] = (s[_Q], s[_D], s[_B])
+            P[j, k] = ((s[_P00], s[_P01], s[_P02]), (s[_P01], s[_P11], s[_P12]), (s[_P02], s[_P12], s[_P22]))
 
     for k, m in enumerate(ms):
         f._trace = [[1.0, 0.0, 1.0, 1.0] for _ in joints]
