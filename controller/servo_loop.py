@@ -444,7 +444,12 @@ class ServoLoop:
             dec = getattr(self.filter, "last_decision", {})
             rejected = [n for n, d in dec.items() if d == "rejected"] if isinstance(dec, dict) else []
             if rejected:
-                self.recorder.event(f"frame {frame.index}: reading of {', '.join(rejected)} rejected by the gate", "debug")
+                try:
+                    self.recorder.event(f"frame {frame.index}: reading of {', '.join(rejected)} rejected by the gate",
+                                        "debug")
+                except Exception as e:  # as for log_frame: a telemetry fault must not stop the loop
+                    self.event(f"telemetry failed ({e}); recording off", "error")
+                    self.recorder = None
 
     # ------------------------------------------------------------------ a run
     def run(self, targets: Mapping[str, float], timeout: float = 10.0) -> LoopResult:
@@ -514,8 +519,8 @@ def _recorder_keywords(recorder) -> set[str]:
 
 COMPUTE_BUDGET = 0.015  # s: the loop's compute bound (sensor + filter + control + telemetry), p99
 
-# The filter's unmodelled rate d is held tighter than its generic defaults (accel 3, tau_d 0.5 s):
-# the sensor's errors are correlated over neighbouring frames (the same pose, the same slack), so
+# The filter's unmodelled rate d is tied back hard (tau_d 0.2 s; JointFilter's default, inf, makes
+# d a random walk), its noise accel 1.0 rad/s^1.5 (default 0.3): the sensor's errors are correlated over neighbouring frames (the same pose, the same slack), so
 # in the loop a free d learns a rate from them and runs the estimate ahead of a move (measured on
 # the shipped sim model: an estimate 1.2 rad ahead, then stale). Replay uses the same tuning.
 LOOP_FILTER_TUNING = {"accel": 1.0, "tau_d": 0.2}
