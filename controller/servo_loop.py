@@ -520,9 +520,10 @@ def _recorder_keywords(recorder) -> set[str]:
 COMPUTE_BUDGET = 0.015  # s: the loop's compute bound (sensor + filter + control + telemetry), p99
 
 # The filter's unmodelled rate d is tied back hard (tau_d 0.2 s; JointFilter's default, inf, makes
-# d a random walk), its noise accel 1.0 rad/s^1.5 (default 0.3): the sensor's errors are correlated over neighbouring frames (the same pose, the same slack), so
-# in the loop a free d learns a rate from them and runs the estimate ahead of a move (measured on
-# the shipped sim model: an estimate 1.2 rad ahead, then stale). Replay uses the same tuning.
+# d a random walk), its noise accel 1.0 rad/s^1.5 (default 0.3): the sensor's errors are
+# correlated over neighbouring frames (the same pose, the same slack), so in the loop a free d
+# learns a rate from them and runs the estimate ahead of a move (measured on the shipped sim
+# model: an estimate 1.2 rad ahead, then stale). Replay uses the same tuning.
 LOOP_FILTER_TUNING = {"accel": 1.0, "tau_d": 0.2}
 
 
