@@ -44,6 +44,12 @@ from rig.errors import RigFileError
 
 SERVO_KINDS = ("dynamixel", "sim")
 SERVO_MODELS = ("ax-12a", "xl430", "xm430")
+# Per model: servo radians per tick and the centre tick, the defaults of rad_per_tick / zero_tick.
+MODEL_TICKS = {
+    "ax-12a": (0.005113, 512),   # 1024 steps over 300° in joint mode (DESIGN.md's figure)
+    "xl430": (2 * math.pi / 4096, 2048),
+    "xm430": (2 * math.pi / 4096, 2048),
+}
 
 # Hidden imperfections of a simulated joint, with their defaults (an ideal servo) and units.
 SIM_KEYS: dict[str, tuple[float, str]] = {
@@ -170,6 +176,13 @@ def _joint(where: str, t: dict, base: Path | None) -> JointConfig:
             setattr(j, k, _typed(where, k, t[k], kind))
     if j.model not in SERVO_MODELS:
         raise RigFileError(f"{where}: model = {j.model!r}; choose one of {SERVO_MODELS}")
+    # Unset tick scale and zero follow the model's encoder (the servo alone, no gear or spool):
+    # an X-series turn is 4096 ticks with its centre at 2048, not the AX-12A's 1024 over 300°.
+    tick_rad, tick_zero = MODEL_TICKS[j.model]
+    if "rad_per_tick" not in t:
+        j.rad_per_tick = tick_rad
+    if "zero_tick" not in t:
+        j.zero_tick = tick_zero
     if not 0 <= j.id <= 252:
         raise RigFileError(f"{where}: id = {j.id} is outside the Dynamixel range 0..252")
     if j.rad_per_tick == 0:

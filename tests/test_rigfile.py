@@ -76,3 +76,15 @@ def test_missing_and_broken_files(tmp_path):
     (tmp_path / "nojoint.toml").write_text("[camera]\nsource = 0\n")
     with pytest.raises(RigFileError, match="at least one"):
         load_rig(tmp_path / "nojoint.toml")
+
+
+def test_tick_defaults_follow_the_servo_model():
+    import math
+
+    ax = parse_rig({"joint": [{"name": "b", "servo": "sim", "model": "ax-12a"}]}).joint("b")
+    assert ax.rad_per_tick == pytest.approx(math.radians(300) / 1024, rel=1e-4) and ax.zero_tick == 512
+    x = parse_rig({"joint": [{"name": "b", "servo": "sim", "model": "xm430"}]}).joint("b")
+    assert x.rad_per_tick == pytest.approx(2 * math.pi / 4096) and x.zero_tick == 2048
+    given = parse_rig({"joint": [{"name": "b", "servo": "sim", "model": "xl430", "rad_per_tick": 0.003,
+                                  "zero_tick": 100}]}).joint("b")
+    assert given.rad_per_tick == 0.003 and given.zero_tick == 100
