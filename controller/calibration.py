@@ -53,10 +53,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10
-    import tomli as tomllib
+from rig.rigfile import read_toml
 
 FORMAT = 1
 #: The values each joint table must carry (rad, s).
@@ -170,15 +167,8 @@ def load_calibration(path: str | os.PathLike) -> dict:
     "tau", "dead_time", ["max_speed"], "sigma": {...}, "fit": {...}}}}`` (rad, s).
     """
     p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise CalibrationError(f"calibration file {p} does not exist; write one with "
-                               "`i2j calibrate --rig RIG --model MODEL --out CALIB.toml`") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise CalibrationError(f"calibration file {p} is not valid TOML: {e}") from None
+    data = read_toml(p, "calibration file", "write one with "
+                     "`i2j calibrate --rig RIG --model MODEL --out CALIB.toml`", CalibrationError)
     return validate(data, str(p))
 
 

@@ -243,13 +243,19 @@ def load_rig(source: str | os.PathLike) -> RigConfig:
 
         return default_rig()
     p = Path(source)
+    data = read_toml(p, "rig file", "pass --rig sim for the simulated rig, or write one "
+                     "(see the rig-file section of the README)", RigFileError)
+    return parse_rig(data, str(p))
+
+
+def read_toml(path: str | os.PathLike, what: str, missing_hint: str, error: type[Exception]) -> dict:
+    """Parse a TOML file; a missing or malformed one raises ``error`` naming ``what`` and the path."""
+    p = Path(path)
     try:
         text = p.read_text()
     except FileNotFoundError:
-        raise RigFileError(f"rig file {p} does not exist; pass --rig sim for the simulated rig, or write one "
-                           "(see the rig-file section of the README)") from None
+        raise error(f"{what} {p} does not exist; {missing_hint}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise RigFileError(f"rig file {p} is not valid TOML: {e}") from None
-    return parse_rig(data, str(p))
+        raise error(f"{what} {p} is not valid TOML: {e}") from None
