@@ -72,6 +72,12 @@ class TrainConfig:
         recency_halflife: samples are drawn with weight 2^-(age / halflife), age counted in
             samples back from the newest training sample (None: uniform).
         sigma_weight: weight of the σ head's NLL term.
+        value_loss: ``mse`` (the value by mean squared error, σ by an NLL on the detached value)
+            or ``beta_nll`` (value and σ together by the β-NLL of Seitzer et al. 2022, β = 0.5:
+            each sample's Gaussian NLL weighted by its own detached σ, so the value's gradient is
+            error / σ). Where the image cannot tell the joint apart (tendon slack) a sample's
+            error is irreducible; under MSE those samples dominate the gradient noise and blur
+            the value elsewhere, under β-NLL their large σ turns them down.
         input: input settings (``Preprocess`` dict) or None for the architecture's default.
         weights: a local torchvision VGG-16 weights file (``--weights``), or None.
         model_options: extra constructor options of the model.
@@ -103,6 +109,7 @@ class TrainConfig:
     jitter: float = 1.0
     recency_halflife: float | None = 150.0
     sigma_weight: float = 0.5
+    value_loss: str = "mse"
     input: dict | None = None
     weights: str | None = None
     model_options: dict = field(default_factory=dict)
@@ -389,8 +396,12 @@ def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: 
                 err = (value - yb) / scale_t
                 mse = (err ** 2).mean()
                 ls_n = log_sigma - torch.log(scale_t)
-                nll = (ls_n + 0.5 * err.detach() ** 2 * torch.exp(-2 * ls_n)).mean()
-                loss = mse + config.sigma_weight * nll
+                if config.value_loss == "beta_nll":
+                    full = ls_n + 0.5 * err ** 2 * torch.exp(-2 * ls_n)
+                    loss = (torch.exp(ls_n).detach() * full).mean()  # β = 0.5: weight σ^(2β)
+                else:
+                    nll = (ls_n + 0.5 * err.detach() ** 2 * torch.exp(-2 * ls_n)).mean()
+                    loss = mse + config.sigma_weight * nll
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -529,6 +540,8 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
         state = d["train_state"]
     if config.labels not in ("label", "true"):
         raise TrainError(f"labels {config.labels!r}: use 'label' (commanded) or 'true'")
+    if config.value_loss not in ("mse", "beta_nll"):
+        raise TrainError(f"--value-loss {config.value_loss!r}: use 'mse' or 'beta_nll'")
     labels = ds.labels(true=config.labels == "true")
     used = np.concatenate([labels[train_idx], labels[val_idx]]) if val_idx else labels[train_idx]
     if not np.isfinite(used).all():
@@ -721,7 +734,7 @@ def cli(args: argparse.Namespace) -> dict:
     for k in ("epochs", "seed", "weights"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
-    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "jitter", "sigma_bins"):
+    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "jitter", "sigma_bins", "value_loss"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     if getattr(args, "augment", None) is not None:
