@@ -87,8 +87,14 @@ class TrainConfig:
         forward_block: drift extrapolation (0: off). The same recipe is trained once more without
             the newest ``forward_block`` training samples and scored on them; the per-joint line
             ``true ≈ a + k·predicted`` fitted there (how the rig drifted over one block) is applied
-            to the final model, and σ is calibrated on those forward residuals — what a model
-            meets on the *next* block, not on data like its own.
+            to the final model, and σ is calibrated on the forward block's residuals of the
+            *corrected* reading (its σ includes the line's gain k once, as served).
+        forward_sigma: which residuals of the corrected reading fit σ's scale with a forward block
+            (see :data:`FORWARD_SIGMA`): ``next`` (default) — a second forward split, the line of
+            the block before applied to the newest block, so the line's own extrapolation error is
+            in σ (one more training; needs 3 blocks, else ``cross``); ``cross`` — the block's two
+            halves, each scored with the line fitted on the other; ``in-sample`` — the line fitted
+            on the residuals it scores (optimistic about the next block).
         sigma_bins: σ calibrated per band of the predicted value as well (0: one scale per joint;
             validation set only): see :func:`calibrate`.
     """
@@ -116,6 +122,7 @@ class TrainConfig:
     threads: int = 0
     labels: str = "label"
     forward_block: int = 0
+    forward_sigma: str = "next"
     sigma_bins: int = 0
 
     @classmethod
@@ -264,6 +271,22 @@ def predict_arrays(model: JointNet, pre: Preprocess, X: np.ndarray, batch: int =
 SIGMA_BIN_MIN = 30
 
 
+def value_sigma_loss(err: torch.Tensor, log_sigma: torch.Tensor, config: "TrainConfig") -> torch.Tensor:
+    """The training loss of one batch from the normalised errors ``err`` [N, J] (value − label,
+    over the joint's label spread) and the normalised ``log_sigma`` [N, J] (the same units).
+
+    ``mse``: mean squared error for the value plus ``sigma_weight`` × a Gaussian NLL of σ on the
+    detached error (σ learns how wrong the value is without pulling it). ``beta_nll`` (β = 0.5):
+    mean of σ^(2β)·NLL with σ^(2β) detached, so a sample's value gradient is err / σ: samples
+    the network knows it cannot resolve weigh less.
+    """
+    if config.value_loss == "beta_nll":
+        full = log_sigma + 0.5 * err ** 2 * torch.exp(-2 * log_sigma)
+        return (torch.exp(log_sigma).detach() * full).mean()
+    nll = (log_sigma + 0.5 * err.detach() ** 2 * torch.exp(-2 * log_sigma)).mean()
+    return (err ** 2).mean() + config.sigma_weight * nll
+
+
 def calibrate(values: np.ndarray, sigmas: np.ndarray, truth: np.ndarray, joints: Sequence[str],
               cover: float = 0.94, on: str = "validation", bins: int = 0) -> dict:
     """One σ scale per joint so that ``cover`` of held-out errors lie inside 2σ.
@@ -395,13 +418,7 @@ def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: 
                 value, log_sigma = net(x)
                 err = (value - yb) / scale_t
                 mse = (err ** 2).mean()
-                ls_n = log_sigma - torch.log(scale_t)
-                if config.value_loss == "beta_nll":
-                    full = ls_n + 0.5 * err ** 2 * torch.exp(-2 * ls_n)
-                    loss = (torch.exp(ls_n).detach() * full).mean()  # β = 0.5: weight σ^(2β)
-                else:
-                    nll = (ls_n + 0.5 * err.detach() ** 2 * torch.exp(-2 * ls_n)).mean()
-                    loss = mse + config.sigma_weight * nll
+                loss = value_sigma_loss(err, log_sigma - torch.log(scale_t), config)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -648,23 +665,70 @@ def _apply_sigma_floor(model, pre, X, Y, joints, calibration: dict) -> None:
         c["train_median_abs_err"] = med
 
 
+#: How the σ scale of a forward split is fitted (``TrainConfig.forward_sigma``). Every method scores
+#: the *corrected* reading ``a + k·predicted`` with σ ``k·σ_net`` — what the sensor serves, the
+#: line's gain counted once — and they differ in where the line comes from:
+#: ``next``: from the block before (a model trained without the newest two blocks, scored on the
+#: second newest), applied to the forward model on the newest block: the line is judged on a block
+#: it never saw, so σ includes how far the drift line itself misses the next block;
+#: ``cross``: from the other half of the newest block (no extra training; the halves are closer in
+#: time than the next block is, so still somewhat optimistic);
+#: ``in-sample``: from the residuals it is scored on (optimistic: the line's error is not in σ).
+FORWARD_SIGMA = ("next", "cross", "in-sample")
+
+
+def _drift_line(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """``(a, k)`` of ``truth ≈ a + k·pred`` (rad) over one block, for one joint."""
+    from i2j.adapt import fit_affine
+
+    # the drift of one block is a modest change of gain: a weak prior towards the identity
+    # and bounds keep a degenerate forward split (few samples, flat predictions) harmless
+    a, k = fit_affine(pred, truth, prior=1.0)
+    return float(a), float(np.clip(k, 0.5, 2.0))
+
+
+def _forward_predict(pre, X, Y, config, joints, stop, block, progress):
+    """A model of ``config`` trained on samples ``[:stop]`` → its (values, raw σ) on ``X[block]``."""
+    torch.manual_seed(config.seed)
+    fwd = build_model(config.arch, len(joints), pre, **config.model_options)
+    _fit_model(fwd, pre, X[:stop], Y[:stop], replace(config, forward_block=0), progress=progress)
+    return predict_arrays(fwd, pre, X[block])
+
+
 def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx, val=None) -> dict:
     """Fit the one-block drift on a forward split and apply it to ``model`` (see ``forward_block``).
 
+    The line ``true ≈ a + k·predicted`` fitted on the newest block (by a model trained without
+    it) is folded into ``model``'s output map; σ's scale is fitted per ``config.forward_sigma``
+    (:data:`FORWARD_SIGMA`) so that 2σ of the served σ holds 94 % of the corrected residuals.
     A joint whose labels barely vary in the forward block (:func:`flat_block`) keeps the identity
     (no drift line) and takes its σ scale from the validation set, or else from the final model's
     training residuals (in-sample, optimistic); a warning and ``provenance["warnings"]`` say so.
     """
-    torch.manual_seed(config.seed)
-    fwd = build_model(config.arch, len(joints), pre, **config.model_options)
+    method = config.forward_sigma
+    if method not in FORWARD_SIGMA:
+        raise TrainError(f"forward_sigma {method!r}: choose one of {', '.join(FORWARD_SIGMA)}")
+    n = len(X)
+    if method == "next" and n < 3 * fb:
+        msg = (f"forward_sigma 'next' needs 3 forward blocks of {fb} training samples, there are {n}: "
+               "σ from the block's two halves cross-fitted ('cross') instead")
+        warnings.warn(msg, stacklevel=2)
+        provenance.setdefault("warnings", []).append(msg)
+        method = "cross"
+    block = _ranges(train_idx[-fb:])
     if progress:
         print(f"forward split: training without the newest {fb} samples, scoring on them", file=sys.stderr)
-    _fit_model(fwd, pre, X[:-fb], Y[:-fb], replace(config, forward_block=0), progress=progress)
-    vf, sf = predict_arrays(fwd, pre, X[-fb:])
+    vf, sf = _forward_predict(pre, X, Y, config, joints, n - fb, slice(n - fb, n), progress)
     yf = Y[-fb:]
+    if method == "next":
+        prev = _ranges(train_idx[-2 * fb:-fb])
+        if progress:
+            print(f"forward split 2: training without the newest {2 * fb} samples, its drift line on {prev} "
+                  f"judged on {block}", file=sys.stderr)
+        vp, _ = _forward_predict(pre, X, Y, config, joints, n - 2 * fb, slice(n - 2 * fb, n - fb), progress)
+        yp = Y[-2 * fb:-fb]
     off = model.out_offset.numpy().astype(float).copy()
     sc = model.out_scale.numpy().astype(float).copy()
-    block = _ranges(train_idx[-fb:])
     cal = {}
     Xv, Yv, val_idx = val if val is not None else (np.zeros((0,)), np.zeros((0, len(joints))), [])
     residuals = {}  # "val" / "train": the final model's (values, σ, labels, description), computed once
@@ -677,8 +741,6 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
         return residuals[key]
 
     for j, name in enumerate(joints):
-        from i2j.adapt import fit_affine
-
         if flat_block(yf[:, j], Y[:, j]):
             v, s_, y, on = fallback(j)
             c = calibrate(v[:, [j]], s_[:, [j]], y[:, [j]], [name], on=on)[name]
@@ -689,17 +751,41 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
             cal[name] = dict(c, drift_gain=1.0, drift_offset=0.0, forward_flat=True,
                              forward_mae=float(np.abs(vf[:, j] - yf[:, j]).mean()))
             continue
-        # the drift of one block is a modest change of gain: a weak prior towards the identity
-        # and bounds keep a degenerate forward split (few samples, flat predictions) harmless
-        a, k = fit_affine(vf[:, j], yf[:, j], prior=1.0)
-        k = float(np.clip(k, 0.5, 2.0))
-        corrected = np.abs(a + k * vf[:, j] - yf[:, j])
+        a, k = _drift_line(vf[:, j], yf[:, j])
+        extra: dict = {}
+        # (line offset [fb], line gain [fb]) used to score each sample of the newest block
+        if method == "in-sample":
+            la, lk = np.full(fb, a), np.full(fb, k)
+            on = (f"forward split: trained without samples {block}, scored on them after the line fitted "
+                  "on the same residuals (in-sample: optimistic about the next block)")
+        elif method == "cross":
+            la, lk = np.empty(fb), np.empty(fb)
+            halves = (np.arange(fb) < fb // 2, np.arange(fb) >= fb // 2)
+            for fit_on, score in (halves, halves[::-1]):
+                la[score], lk[score] = _drift_line(vf[fit_on, j], yf[fit_on, j])
+            on = (f"forward split: trained without samples {block}, scored on them, each half after the line "
+                  "fitted on the other half (cross-fitted)")
+        else:
+            if flat_block(yp[:, j], Y[:, j]):  # the block before shows no line: judge the identity
+                ap, kp = 0.0, 1.0
+                extra["prev_flat"] = True
+            else:
+                ap, kp = _drift_line(vp[:, j], yp[:, j])
+            la, lk = np.full(fb, ap), np.full(fb, kp)
+            extra.update(prev_block=prev, prev_drift_gain=kp, prev_drift_offset=ap,
+                         prev_mae_uncorrected=float(np.abs(vp[:, j] - yp[:, j]).mean()))
+            on = (f"forward split: trained without samples {block}, scored on them after the drift line of the "
+                  f"block before ({prev}, from a model trained without it): out of sample for the line")
+        # σ of the corrected reading is k·σ_net (the gain is folded into the output map, which
+        # scales σ too): calibrate exactly that, so the served σ is the calibrated one
+        c = calibrate((la + lk * vf[:, j])[:, None], (lk * sf[:, j])[:, None], yf[:, [j]], [name], on=on)[name]
+        cal[name] = dict(c, sigma_method=method, drift_gain=k, drift_offset=a,
+                         forward_mae=float(np.abs(vf[:, j] - yf[:, j]).mean()),
+                         mae_corrected=float(np.abs(a + k * vf[:, j] - yf[:, j]).mean()), **extra)
         off[j], sc[j] = a + k * off[j], k * sc[j]
-        c = calibrate(vf[:, [j]], sf[:, [j]], yf[:, [j]], [name],
-                      on=f"forward split: trained without samples {block}, scored on them")[name]
-        cal[name] = dict(c, mae_corrected=float(corrected.mean()), drift_gain=float(k), drift_offset=float(a))
     model.set_output_affine(off, sc)
     provenance["forward_block"] = block
+    provenance["forward_sigma"] = method
     return cal
 
 
@@ -734,7 +820,7 @@ def cli(args: argparse.Namespace) -> dict:
     for k in ("epochs", "seed", "weights"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
-    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "jitter", "sigma_bins", "value_loss"):
+    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "forward_sigma", "jitter", "sigma_bins", "value_loss"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     if getattr(args, "augment", None) is not None:

@@ -261,3 +261,21 @@ def test_ensemble_trains_members_apart_and_refuses_resume(bars, tmp_path):
     assert np.isfinite(v).all() and (s > 0).all()
     with pytest.raises(TrainError, match="single models"):
         train(bars, range(24), None, cfg, tmp_path / "e.pt", progress=False, resume=True)
+
+
+def test_beta_nll_turns_down_samples_with_a_large_sigma_and_trains(bars, tmp_path):
+    from i2j.train import value_sigma_loss
+
+    err = torch.tensor([[0.5], [0.5]], requires_grad=True)
+    ls = torch.log(torch.tensor([[0.1], [1.0]]))  # sample 0 sure (σ 0.1), sample 1 unsure (σ 1)
+    for loss, ratio in (("mse", 1.0), ("beta_nll", 10.0)):
+        err.grad = None
+        value_sigma_loss(err, ls, TrainConfig(value_loss=loss)).backward()
+        g = err.grad[:, 0].numpy()
+        assert g[0] / g[1] == pytest.approx(ratio, rel=1e-6), loss
+    cfg = TrainConfig.from_preset("default", epochs=20, seed=0, jitter=0.0, value_loss="beta_nll", **SMALL)
+    h = train(bars, range(24), range(24, 32), cfg, None, progress=False).history
+    assert np.mean([e["train_loss"] for e in h[-3:]]) < 0.5 * np.mean([e["train_loss"] for e in h[:2]])
+    with pytest.raises(TrainError, match="--value-loss"):
+        train(bars, range(24), None, TrainConfig.from_preset("default", epochs=1, value_loss="l7", **SMALL), None,
+              progress=False)
