@@ -201,25 +201,77 @@ class BatchedReplayCamera:
 
     Every ``read()`` returns the next recorded frame (``rig.Frame``: decoded BGR image, recorded
     ``time`` and ``frame`` number), first letting ``clock`` run to its time. With a ``sensor``
-    (an ``i2j.JointSensor``) it decodes ``batch`` frames at a time and runs
-    ``sensor.predict`` on them together (several times faster per frame than one at a time), and
-    files each reading under its frame number in ``readings``, which a :class:`RecordedSensor`
-    then serves to the loop. Without a sensor the readings are the recorded ones (``readings``
-    given) and the images are not decoded (``Frame.image`` is an empty array): nothing looks at them.
+    (an ``i2j.JointSensor``) it decodes ``batch`` frames at a time, prepares them for the network
+    (``sensor.preprocess.batch_uint8``) and runs ``sensor.predict_prepared`` on them together
+    (several times faster per frame than one at a time), and files each reading under its frame
+    number in ``readings``, which a :class:`RecordedSensor` then serves to the loop. With
+    ``prefetch`` (default) one worker thread decodes and prepares the *next* batch while the
+    network and the loop work on this one (OpenCV releases the GIL); the batches, and so the
+    readings, are the same as without it. A frame that does not decode raises the same
+    ``rig.errors.RecordingError`` (naming its row) at the same ``read()`` as without prefetch.
+    Without a sensor the readings are the recorded ones (``readings`` given) and the images are
+    not decoded (``Frame.image`` is an empty array): nothing looks at them.
     Raises ``rig.errors.CameraError`` at the end of the recording, as ``ReplayCamera`` does.
+    ``close()`` stops the worker.
+
+    Timing (s): ``sensor_s`` the time ``read()`` spent on the sensor (waiting for a prepared
+    batch, or preparing it, and the network); ``prepare_s`` the time spent decoding and
+    preparing, in whichever thread did it.
     """
 
     def __init__(self, stream, clock, joints: list[str], readings: dict, sensor=None, batch: int = 32,
-                 latency: float | None = None, truncated: bool = False) -> None:
+                 latency: float | None = None, truncated: bool = False, prefetch: bool = True) -> None:
         self.stream, self.clock, self.joints, self.readings = stream, clock, list(joints), readings
         self.sensor, self.batch = sensor, max(1, int(batch))
+        self.prefetch = bool(prefetch) and sensor is not None
         self.latency = latency  # s, the live camera's (for the loop's design); None: unknown
         self.fps = 30.0
         self.truncated = truncated
         self.count = 0
         self._buf: list = []
         self.sensor_s = 0.0
+        self.prepare_s = 0.0
         self._empty = np.zeros((0, 0, 3), np.uint8)
+        self._pool = None            # concurrent.futures executor, made on first use
+        self._ahead = None           # (lo, hi, Future) of the batch being prepared in the worker
+        self._closed = False
+
+    def _prepare(self, lo: int, hi: int) -> tuple[list, np.ndarray, float]:
+        """Rows ``lo..hi-1``: the decoded BGR frames, the network's uint8 input [n, h, w, 3], seconds."""
+        from rig.errors import RecordingError
+
+        t0 = time.perf_counter()
+        s, ims = self.stream, []
+        for i in range(lo, hi):
+            try:
+                ims.append(s.image(i))
+            except RecordingError as e:
+                raise RecordingError(f"{e} (frame {int(s.frames[i])}, t = {float(s.times[i]):.3f} s): the recording is "
+                                     "damaged there; replay without --model uses its recorded readings") from e
+        x = self.sensor.preprocess.batch_uint8(ims)
+        return ims, x, time.perf_counter() - t0
+
+    def _take(self, lo: int, hi: int) -> tuple[list, np.ndarray]:
+        """Rows ``lo..hi-1`` prepared: the worker's result where it was asked ahead (its error,
+        a frame that does not decode, is raised here, as the sequential path raises it), else
+        made here; then the worker is asked for the batch after."""
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and ahead[:2] == (lo, hi):
+            ims, x, dt = ahead[2].result()
+        else:
+            if ahead is not None:
+                ahead[2].cancel()
+            ims, x, dt = self._prepare(lo, hi)
+        self.prepare_s += dt
+        n = len(self.stream)
+        if self.prefetch and not self._closed and hi < n:
+            if self._pool is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="replay-decode")
+            nhi = min(n, hi + self.batch)
+            self._ahead = (hi, nhi, self._pool.submit(self._prepare, hi, nhi))
+        return ims, x
 
     def _fill(self) -> None:
         from rig.frame import Frame
@@ -230,8 +282,8 @@ class BatchedReplayCamera:
             self._buf = [Frame(self._empty, float(s.times[i]), int(s.frames[i])) for i in range(lo, hi)]
             return
         t0 = time.perf_counter()
-        ims = [s.image(i) for i in range(lo, hi)]
-        v, sg = self.sensor.predict(ims)
+        ims, x = self._take(lo, hi)
+        v, sg = self.sensor.predict_prepared(x)
         col = [self.sensor.joints.index(j) for j in self.joints]
         for k, i in enumerate(range(lo, hi)):
             f = int(s.frames[i])
@@ -255,20 +307,35 @@ class BatchedReplayCamera:
         return frame
 
     def close(self) -> None:
+        """Drop the buffered frames and stop the worker (waits for a batch it is decoding, < 0.1 s)."""
+        self._closed = True
         self._buf = []
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            ahead[2].cancel()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
 
 def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dict | None = None,
-           batch: int = 32, camera_latency: float | None = None, progress=None) -> ReplayResult:
+           batch: int = 32, camera_latency: float | None = None, progress=None, prefetch: bool = True,
+           threads: int | None = 1) -> ReplayResult:
     """Replay the recording at ``path`` (see the module docstring).
 
     Args:
-        model: a checkpoint path or shipped name to re-run the sensor with; None: the recorded readings.
+        model: a checkpoint path or shipped name to re-run the sensor with, or a loaded
+            ``i2j.JointSensor``; None: the recorded readings.
         rig: the rig file (or ``"sim"``) the run was made on: joint limits and nominal plants of the loop.
         calib: a ``CALIB.toml`` path or loaded dict: the filter's and the loop's process model.
         batch: images per sensor batch.
         camera_latency: s, the live camera's latency the loop was designed for (default: 0 for
             the simulated rig's camera, else unknown: one frame period, as ``build_loop`` assumes).
+        prefetch: with ``model``, decode and prepare the next batch of images in a worker thread
+            while the network runs on this one (same readings; False: one after the other).
+        threads: with ``model``, torch intra-op threads for the network during the replay
+            (default 1, as the live loop runs it; restored afterwards); None: torch's setting as it is.
+            The thread count changes the network's float32 rounding (~1e-7 rad), prefetch does not.
     """
     import logging
 
@@ -311,10 +378,14 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         from i2j.sensor import JointSensor
 
         t_load0 = time.perf_counter()
-        sensor = JointSensor.load(model)
+        if hasattr(model, "predict_prepared"):
+            # an already loaded sensor: JointSensor.load times a traced form against the plain one and
+            # keeps the faster, so two loads of one model can read ~1e-6 rad apart; one object reads alike
+            sensor, model_name = model, str(getattr(model, "path", None) or model)
+        else:
+            sensor, model_name = JointSensor.load(model), str(model)
         t_load = time.perf_counter() - t_load0
         joints = [n for n in (joints or sensor.joints) if n in sensor.joints]
-        model_name = str(model)
     else:
         if "sensor/q" not in rec:
             raise RecordingError(f"recording {path} has no sensor readings (sensor/q); pass --model to compute them")
@@ -336,7 +407,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         clock.sleep_until(float(t[0]) - 1e-6)
     mem = MemoryRecorder()
     cam = BatchedReplayCamera(img, clock, joints, readings, sensor=sensor, batch=batch, latency=camera_latency,
-                              truncated=rec.truncated)
+                              truncated=rec.truncated, prefetch=prefetch)
     rrig = ReplayRig(cfg, joints, cam, clock)
     servos = rrig.servos
     loop = build_loop(rrig, RecordedSensor(joints, readings), calib=calib, recorder=mem, log_images=False)
@@ -347,6 +418,16 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     level = quiet.level
     quiet.setLevel(logging.ERROR)  # the replayed loop's events are collected, not printed
     start_frames = 0
+    threads_before = net_threads = None
+    if sensor is not None:
+        import torch
+
+        # one network thread, as the live loop (servo_loop.loop_threads): a 2-thread intra-op region
+        # stalls whenever the other core is busy, and here the decode worker keeps it busy
+        threads_before = torch.get_num_threads()
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        net_threads = torch.get_num_threads()
     try:
         loop.start()
         start_frames = cam.count  # frames the loop took to accept a first reading (as live)
@@ -370,6 +451,8 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     finally:
         quiet.setLevel(level)
         cam.close()
+        if threads_before is not None:
+            torch.set_num_threads(threads_before)
     t_loop = time.perf_counter() - t0 - cam.sensor_s
     if sensor is not None:
         say(f"sensor: {len(readings)} frames in {cam.sensor_s:.2f} s")
@@ -427,7 +510,10 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
     work = wall - t_load  # loading (and tracing) a model is once per process, not per frame
     timing = {"wall_s": wall, "recording_s": duration, "speedup": duration / work if work > 0 else math.inf,
-              "model_load_s": t_load, "cpu_s": cpu, "read_s": t_read, "sensor_s": cam.sensor_s, "filter_s": t_filter, "loop_s": t_loop,
+              "model_load_s": t_load, "cpu_s": cpu, "read_s": t_read, "sensor_s": cam.sensor_s,
+              "sensor_prepare_s": cam.prepare_s, "sensor_prefetch": cam.prefetch,
+              "sensor_threads": net_threads,
+              "filter_s": t_filter, "loop_s": t_loop,
               "loop_compute_p50_ms": loop.timing().get("compute", {}).get("p50_ms"), "loop_start_frames": start_frames}
     new = {"sensor": new_sensor, "sigma": new_sigma, "estimate": est, "smoothed": smoothed,
            "smoothed_sigma": smoothed_sigma}

@@ -179,7 +179,24 @@ class JointSensor:
         if len(images) == 0:
             j = len(self.joints)
             return np.zeros((0, j)), np.zeros((0, j))
-        x = self.preprocess(images)  # checks every frame (check_image) on the way
+        # checks every frame (check_image) on the way
+        return self.predict_prepared(self.preprocess.batch_uint8(images))
+
+    def predict_prepared(self, batch_uint8: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Frames already through ``self.preprocess.batch_uint8`` (uint8 ``[N, height, width, 3]``,
+        cropped, resized and in the network's channel order) → ``(values [N, J], sigma [N, J])``,
+        rad, exactly as :meth:`predict` gives for the original frames (``predict`` calls this).
+        Lets a caller prepare the next batch elsewhere (another thread) while the network runs."""
+        b = batch_uint8
+        want = (self.preprocess.height, self.preprocess.width, 3)
+        if not isinstance(b, np.ndarray) or b.dtype != np.uint8 or b.ndim != 4 or b.shape[1:] != want:
+            got = f"{b.dtype} {b.shape}" if isinstance(b, np.ndarray) else type(b).__name__
+            raise SensorError(f"predict_prepared takes uint8 [N, {want[0]}, {want[1]}, 3] as preprocess.batch_uint8 "
+                              f"returns, got {got}: pass the raw frames to predict instead")
+        if len(b) == 0:
+            j = len(self.joints)
+            return np.zeros((0, j)), np.zeros((0, j))
+        x = self.preprocess.tensor(b)
         with torch.inference_mode():
             v, ls = self._run(x)
         values = v.double().numpy()

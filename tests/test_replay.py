@@ -138,3 +138,77 @@ def test_not_a_recording_is_refused(tmp_path):
     bad.write_text("hello")
     with pytest.raises(RecordingError, match="not a Rerun recording"):
         replay(bad)
+
+
+def _sim_sensor_or_skip(info):
+    if info["sensor"] != "sim":
+        pytest.skip("the shipped sim model is not installed: nothing to re-run")
+    from i2j.sensor import JointSensor
+
+    return JointSensor.load("sim", fast=False)  # the plain module: no tracing to time at load
+
+
+def _decode_threads():
+    import threading
+
+    return [t for t in threading.enumerate() if t.name.startswith("replay-decode")]
+
+
+def test_prefetch_gives_the_readings_of_the_sequential_path(run_rrd):
+    from controller.replay import BatchedReplayCamera
+    from rig.errors import CameraError
+    from rig.sim.clock import SimClock
+    from rig.telemetry import IMAGE_PATH, read_recording
+
+    path, info = run_rrd
+    sens = _sim_sensor_or_skip(info)  # one object: a second load may pick the traced form or not
+    stream = read_recording(path)[IMAGE_PATH]
+    got = {}
+    for pf in (False, True):
+        readings, images = {}, []
+        cam = BatchedReplayCamera(stream, SimClock(), ["a", "b"], readings, sensor=sens, batch=8, prefetch=pf)
+        try:
+            while True:
+                images.append(cam.read().image)
+        except CameraError:
+            pass
+        if pf:
+            assert _decode_threads() and cam.prepare_s > 0  # the worker did run
+        cam.close()
+        assert not _decode_threads()  # close() stopped the worker
+        got[pf] = readings, images
+    (r0, i0), (r1, i1) = got[False], got[True]
+    assert len(r0) == len(stream) == len(i1)
+    assert r0 == r1  # bit for bit: same batches through the same network
+    assert i1[0].shape == stream.image(0).shape  # the loop sees the decoded full frames
+    assert all(np.array_equal(a, b) for a, b in zip(i0, i1))
+    # and the whole replay: readings, filter, smoother and the replayed loop's commands alike
+    a, b = (replay(path, model=sens, prefetch=pf) for pf in (False, True))
+    assert a.timing["sensor_prefetch"] is False and b.timing["sensor_prefetch"] is True
+    for k in ("sensor", "sigma", "estimate", "smoothed"):
+        for n in ("a", "b"):
+            assert np.array_equal(a.new[k][n], b.new[k][n], equal_nan=True), (k, n)
+    for n in ("a", "b"):
+        assert all(np.array_equal(u, v) for u, v in zip(a.loop_commands[n], b.loop_commands[n]))
+
+
+def test_a_frame_that_does_not_decode_is_named_with_or_without_prefetch(run_rrd):
+    from controller.replay import BatchedReplayCamera
+    from rig.sim.clock import SimClock
+    from rig.telemetry import IMAGE_PATH, read_recording
+
+    path, info = run_rrd
+    sens = _sim_sensor_or_skip(info)
+    stream = read_recording(path)[IMAGE_PATH]
+    bad = 11  # in the second batch of 8: the worker meets it while the first is handed out
+    stream.values[bad] = b"\xff\xd8 not a jpeg"
+    for pf in (False, True):
+        cam = BatchedReplayCamera(stream, SimClock(), ["a", "b"], {}, sensor=sens, batch=8, prefetch=pf)
+        n = 0
+        with pytest.raises(RecordingError, match=rf"row {bad}: the image does not decode \(frame {int(stream.frames[bad])}"):
+            while True:
+                cam.read()
+                n += 1
+        assert n == 8  # the first batch's frames came through, as without prefetch
+        cam.close()
+        assert not _decode_threads()

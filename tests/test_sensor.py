@@ -139,3 +139,18 @@ def test_a_damaged_sigma_calibration_is_refused_at_load(tmp_path, cal, msg):
     save_checkpoint(p, d)
     with pytest.raises(CheckpointError, match=msg):
         JointSensor.load(p)
+
+
+def test_predict_prepared_is_predict_on_frames_prepared_elsewhere(tmp_path):
+    p, _ = _ckpt(tmp_path)
+    s = JointSensor.load(p, fast=False)
+    ims = [make_image(k, 480, 330) for k in range(3)]
+    x = s.preprocess.batch_uint8(ims)  # what a worker thread prepares ahead (i2j replay)
+    v, sig = s.predict_prepared(x)
+    v2, sig2 = s.predict(ims)
+    assert np.array_equal(v, v2) and np.array_equal(sig, sig2) and v.shape == (3, 2)
+    assert s.predict_prepared(x[:0])[0].shape == (0, 2)
+    with pytest.raises(SensorError, match="preprocess.batch_uint8"):
+        s.predict_prepared(np.stack(ims))  # raw frames: not the network's input size
+    with pytest.raises(SensorError, match="preprocess.batch_uint8"):
+        s.predict_prepared(x.astype(np.float32))
