@@ -205,10 +205,12 @@ class BatchedReplayCamera:
     (``sensor.preprocess.batch_uint8``) and runs ``sensor.predict_prepared`` on them together
     (several times faster per frame than one at a time), and files each reading under its frame
     number in ``readings``, which a :class:`RecordedSensor` then serves to the loop. With
-    ``prefetch`` (default) one worker thread decodes and prepares the *next* batch while the
-    network and the loop work on this one (OpenCV releases the GIL); the batches, and so the
-    readings, are the same as without it. A frame that does not decode raises the same
-    ``rig.errors.RecordingError`` (naming its row) at the same ``read()`` as without prefetch.
+    ``prefetch`` (default) ``workers`` threads (default 1; with more, each takes a slice) decode
+    and prepare the *next* batch while the network and the loop work on this one (OpenCV releases
+    the GIL); the batches, and so the readings, are bit for bit those without it. That gains only
+    where a core is free: on fully busy cores it is as fast as without (docs/replay.md). A frame
+    that does not decode raises ``rig.errors.RecordingError`` naming its row, frame number and
+    time, at the same ``read()`` with or without prefetch.
     Without a sensor the readings are the recorded ones (``readings`` given) and the images are
     not decoded (``Frame.image`` is an empty array): nothing looks at them.
     Raises ``rig.errors.CameraError`` at the end of the recording, as ``ReplayCamera`` does.
@@ -220,10 +222,12 @@ class BatchedReplayCamera:
     """
 
     def __init__(self, stream, clock, joints: list[str], readings: dict, sensor=None, batch: int = 32,
-                 latency: float | None = None, truncated: bool = False, prefetch: bool = True) -> None:
+                 latency: float | None = None, truncated: bool = False, prefetch: bool = True,
+                 workers: int = 1) -> None:
         self.stream, self.clock, self.joints, self.readings = stream, clock, list(joints), readings
         self.sensor, self.batch = sensor, max(1, int(batch))
         self.prefetch = bool(prefetch) and sensor is not None
+        self.workers = max(1, int(workers))
         self.latency = latency  # s, the live camera's (for the loop's design); None: unknown
         self.fps = 30.0
         self.truncated = truncated
@@ -233,7 +237,7 @@ class BatchedReplayCamera:
         self.prepare_s = 0.0
         self._empty = np.zeros((0, 0, 3), np.uint8)
         self._pool = None            # concurrent.futures executor, made on first use
-        self._ahead = None           # (lo, hi, Future) of the batch being prepared in the worker
+        self._ahead = None           # (lo, hi, [Future per slice]) of the batch being prepared ahead
         self._closed = False
 
     def _prepare(self, lo: int, hi: int) -> tuple[list, np.ndarray, float]:
@@ -257,21 +261,31 @@ class BatchedReplayCamera:
         made here; then the worker is asked for the batch after."""
         ahead, self._ahead = self._ahead, None
         if ahead is not None and ahead[:2] == (lo, hi):
-            ims, x, dt = ahead[2].result()
+            parts = [f.result() for f in ahead[2]]  # in row order: the first bad frame is the one named
+            ims = [im for p in parts for im in p[0]]
+            x = parts[0][1] if len(parts) == 1 else np.concatenate([p[1] for p in parts])
+            self.prepare_s += sum(p[2] for p in parts)
         else:
-            if ahead is not None:
-                ahead[2].cancel()
+            self._cancel(ahead)
             ims, x, dt = self._prepare(lo, hi)
-        self.prepare_s += dt
+            self.prepare_s += dt
         n = len(self.stream)
         if self.prefetch and not self._closed and hi < n:
             if self._pool is None:
                 from concurrent.futures import ThreadPoolExecutor
 
-                self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="replay-decode")
+                self._pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="replay-decode")
             nhi = min(n, hi + self.batch)
-            self._ahead = (hi, nhi, self._pool.submit(self._prepare, hi, nhi))
+            # the next batch in `workers` consecutive slices, one per worker (per-frame work: the
+            # slices stacked are the batch prepared in one piece, bit for bit)
+            cuts = np.linspace(hi, nhi, min(self.workers, nhi - hi) + 1).round().astype(int)
+            self._ahead = (hi, nhi, [self._pool.submit(self._prepare, int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])])
         return ims, x
+
+    @staticmethod
+    def _cancel(ahead) -> None:
+        for f in (ahead[2] if ahead is not None else ()):
+            f.cancel()
 
     def _fill(self) -> None:
         from rig.frame import Frame
@@ -311,8 +325,7 @@ class BatchedReplayCamera:
         self._closed = True
         self._buf = []
         ahead, self._ahead = self._ahead, None
-        if ahead is not None:
-            ahead[2].cancel()
+        self._cancel(ahead)
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
@@ -320,7 +333,7 @@ class BatchedReplayCamera:
 
 def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dict | None = None,
            batch: int = 32, camera_latency: float | None = None, progress=None, prefetch: bool = True,
-           threads: int | None = 1) -> ReplayResult:
+           workers: int = 1, threads: int | None = 1) -> ReplayResult:
     """Replay the recording at ``path`` (see the module docstring).
 
     Args:
@@ -333,6 +346,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
             the simulated rig's camera, else unknown: one frame period, as ``build_loop`` assumes).
         prefetch: with ``model``, decode and prepare the next batch of images in a worker thread
             while the network runs on this one (same readings; False: one after the other).
+        workers: decode threads for ``prefetch``.
         threads: with ``model``, torch intra-op threads for the network during the replay
             (default 1, as the live loop runs it; restored afterwards); None: torch's setting as it is.
             The thread count changes the network's float32 rounding (~1e-7 rad), prefetch does not.
@@ -407,7 +421,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         clock.sleep_until(float(t[0]) - 1e-6)
     mem = MemoryRecorder()
     cam = BatchedReplayCamera(img, clock, joints, readings, sensor=sensor, batch=batch, latency=camera_latency,
-                              truncated=rec.truncated, prefetch=prefetch)
+                              truncated=rec.truncated, prefetch=prefetch, workers=workers)
     rrig = ReplayRig(cfg, joints, cam, clock)
     servos = rrig.servos
     loop = build_loop(rrig, RecordedSensor(joints, readings), calib=calib, recorder=mem, log_images=False)

@@ -164,24 +164,27 @@ def test_prefetch_gives_the_readings_of_the_sequential_path(run_rrd):
     sens = _sim_sensor_or_skip(info)  # one object: a second load may pick the traced form or not
     stream = read_recording(path)[IMAGE_PATH]
     got = {}
-    for pf in (False, True):
+    for pf, workers in ((False, 1), (True, 1), (True, 2)):
         readings, images = {}, []
-        cam = BatchedReplayCamera(stream, SimClock(), ["a", "b"], readings, sensor=sens, batch=8, prefetch=pf)
+        cam = BatchedReplayCamera(stream, SimClock(), ["a", "b"], readings, sensor=sens, batch=8, prefetch=pf,
+                                  workers=workers)
         try:
             while True:
                 images.append(cam.read().image)
         except CameraError:
             pass
         if pf:
-            assert _decode_threads() and cam.prepare_s > 0  # the worker did run
+            assert len(_decode_threads()) == workers and cam.prepare_s > 0  # the workers did run
         cam.close()
-        assert not _decode_threads()  # close() stopped the worker
-        got[pf] = readings, images
-    (r0, i0), (r1, i1) = got[False], got[True]
-    assert len(r0) == len(stream) == len(i1)
-    assert r0 == r1  # bit for bit: same batches through the same network
-    assert i1[0].shape == stream.image(0).shape  # the loop sees the decoded full frames
-    assert all(np.array_equal(a, b) for a, b in zip(i0, i1))
+        assert not _decode_threads()  # close() stopped them
+        got[pf, workers] = readings, images
+    r0, i0 = got[False, 1]
+    assert len(r0) == len(stream) == len(i0)
+    assert i0[0].shape == stream.image(0).shape  # the loop sees the decoded full frames
+    for key in ((True, 1), (True, 2)):
+        r1, i1 = got[key]
+        assert r0 == r1, key  # bit for bit: same batches through the same network
+        assert all(np.array_equal(a, b) for a, b in zip(i0, i1)), key
     # and the whole replay: readings, filter, smoother and the replayed loop's commands alike
     a, b = (replay(path, model=sens, prefetch=pf) for pf in (False, True))
     assert a.timing["sensor_prefetch"] is False and b.timing["sensor_prefetch"] is True
