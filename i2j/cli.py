@@ -62,7 +62,7 @@ def _dataset_show(args: argparse.Namespace) -> dict:
 
 def _bench_all(args: argparse.Namespace) -> dict:
     out: dict[str, Any] = {}
-    for name in ("sim", "sensor", "filter", "loop"):
+    for name in ("sim", "sensor", "filter", "loop", "replay"):
         sub = argparse.Namespace(**{**vars(args), "what": name})
         try:
             out[name] = _call(BENCH[name], sub)
@@ -76,6 +76,7 @@ BENCH = {
     "sensor": "i2j.bench:cli",
     "filter": "controller.bench_filter:cli",
     "loop": "controller.bench_loop:cli",
+    "replay": "controller.bench_replay:cli",
 }
 
 
@@ -232,10 +233,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the joint to arrive (default 5)")
     p.add_argument("--hold", action="store_true", help="leave torque on at exit (default: torque off)")
 
-    p = _add(sub, "bench", None, "benchmarks: sim | sensor | filter | loop | all")
-    p.add_argument("what", choices=["sim", "sensor", "filter", "loop", "all"])
+    p = _add(sub, "bench", None, "benchmarks: sim | sensor | filter | loop | replay | all")
+    p.add_argument("what", choices=["sim", "sensor", "filter", "loop", "replay", "all"])
     p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, not a figure to report)")
-    p.add_argument("--model", help="model for sensor/loop benches (default: the shipped sim model)")
+    p.add_argument("--model", help="model for sensor/loop/replay benches (default: the shipped sim model)")
     p.add_argument("--calib", help="loop: also run with this CALIB.toml, side by side with the uncalibrated loop")
     p.add_argument("--seed", type=int, default=0)
     return ap
