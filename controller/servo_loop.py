@@ -520,11 +520,18 @@ def _recorder_keywords(recorder) -> set[str]:
 COMPUTE_BUDGET = 0.015  # s: the loop's compute bound (sensor + filter + control + telemetry), p99
 
 # The filter's unmodelled rate d is tied back hard (tau_d 0.2 s; JointFilter's default, inf, makes
-# d a random walk), its noise accel 1.0 rad/s^1.5 (default 0.3): the sensor's errors are
-# correlated over neighbouring frames (the same pose, the same slack), so in the loop a free d
-# learns a rate from them and runs the estimate ahead of a move (measured on the shipped sim
-# model: an estimate 1.2 rad ahead, then stale). Replay uses the same tuning.
-LOOP_FILTER_TUNING = {"accel": 1.0, "tau_d": 0.2}
+# d a random walk): the sensor's errors are correlated over neighbouring frames (the same pose, the
+# same slack), so in the loop a free d learns a rate from them and runs the estimate ahead of a
+# move (measured on the shipped sim model: an estimate 1.2 rad ahead, then stale). Its noise accel
+# 3.0 rad/s^1.5 (default 0.3): the nominal plant of an uncalibrated servo runs ahead of the real
+# one during a move, and with a sharp sensor (σ 0.01 rad) a smaller accel leaves the estimate on
+# the plant's side of the readings (a truth-reading stand-in: final errors up to 0.06 rad at
+# accel 1, 0.02 at 3; `i2j bench loop`: 24 → 29 of 50 targets with the shipped model).
+# reset_after 0.2 s, below the watchdog's stale_after (0.3 s): readings rejected for 6 frames in a
+# row mean the model is wrong, not the sensor (isolated outliers do not last 6 frames); with the
+# filter's default 1.5 s the watchdog stopped the loop first whenever the gate locked out a sharp
+# sensor. Replay uses the same tuning.
+LOOP_FILTER_TUNING = {"accel": 3.0, "tau_d": 0.2, "reset_after": 0.2}
 
 
 def loop_filter_params(plants: Mapping) -> dict[str, dict[str, float]]:
