@@ -5,7 +5,9 @@ the shipped model (or ``--model``), a Rerun recording with the camera's 480×330
 ``i2j servo --record`` writes it; joint a held at 10.68 rad, ``targets`` random targets of joint b
 in [-3.0, -0.4] rad, 3 s each at most — to a temporary ``.rrd``, then replays it in this process
 (``controller.replay.replay``): with the recorded readings, and with the sensor re-run on the
-images (``--model``) prefetched and sequential, side by side. One warm-up replay each (imports,
+images (``--model``) as ``i2j replay`` runs it (prefetch where a core is free), prefetched,
+sequential (all three on one torch thread), and sequential on torch's own thread count (the path
+before prefetch), side by side. One warm-up replay each (imports,
 first-call costs), then ``repeats`` each, interleaved; the figures are the medians. ``speedup`` is
 the recording's duration over the replay's work (a model's load is once per process and not
 counted, as in ``i2j replay``). The load average is reported beside: the figures are only as
@@ -60,8 +62,12 @@ def run_bench(model: str = "sim", targets: int = 20, repeats: int = 3, seed: int
     with tempfile.TemporaryDirectory(prefix="i2j-bench-replay-") as tmp:
         path = Path(tmp) / "run.rrd"
         info = record_bench_run(path, model, targets, seed, sensor=sensor)
-        cases = {"recorded_readings": dict(model=None), "model": dict(model=sensor, prefetch=True),
-                 "model_sequential": dict(model=sensor, prefetch=False)}
+        cases = {"recorded_readings": dict(model=None),
+                 "model": dict(model=sensor),  # as `i2j replay --model` runs: prefetch where a core is free
+                 "model_prefetch": dict(model=sensor, prefetch=True),
+                 "model_sequential": dict(model=sensor, prefetch=False),
+                 # the path before prefetch: one batch after the other, the network on torch's own threads
+                 "model_sequential_torch_threads": dict(model=sensor, prefetch=False, threads=None)}
         runs: dict[str, list[dict]] = {k: [] for k in cases}
         load = []
         for k, kw in cases.items():
@@ -81,7 +87,8 @@ def run_bench(model: str = "sim", targets: int = 20, repeats: int = 3, seed: int
                   "sensor_s": med("sensor_s"), "loop_s": med("loop_s"), "filter_s": med("filter_s"),
                   "cpu_s": med("cpu_s")}
         if k != "recorded_readings":
-            out[k].update(prefetch=rs[0]["sensor_prefetch"], threads=rs[0]["sensor_threads"])
+            out[k].update(prefetch=[r["sensor_prefetch"] for r in rs], threads=rs[0]["sensor_threads"],
+                          prepare_cpu_s=med("sensor_prepare_cpu_s"))
     out["meets_target"] = bool(out["model"]["speedup"] >= TARGET and out["recorded_readings"]["speedup"] >= TARGET)
     out["load_average"] = {"min": min(load), "max": max(load)}
     out["cpus"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()

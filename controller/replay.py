@@ -37,7 +37,7 @@ import numpy as np
 
 from rig.servo import Servo
 
-__all__ = ["RecordingServo", "RecordedSensor", "BatchedReplayCamera", "MemoryRecorder", "ReplayRig", "replay", "cli", "ReplayResult"]
+__all__ = ["RecordingServo", "RecordedSensor", "BatchedReplayCamera", "free_core", "MemoryRecorder", "ReplayRig", "replay", "cli", "ReplayResult"]
 
 
 class RecordingServo(Servo):
@@ -195,6 +195,19 @@ class ReplayRig:
             s.close()
 
 
+def free_core() -> bool:
+    """Whether the machine has a core to spare for a decode worker: the 1-minute load average
+    (runnable threads, this process's among them) below the usable cores less one, the one the
+    replay's own thread takes. False where the load average is not known."""
+    import os
+
+    try:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        return os.getloadavg()[0] < cores - 1
+    except OSError:
+        return False
+
+
 class BatchedReplayCamera:
     """The recorded image stream as camera frames, on a simulated clock that follows the recorded
     image times, with the sensor run ahead in batches.
@@ -205,10 +218,12 @@ class BatchedReplayCamera:
     (``sensor.preprocess.batch_uint8``) and runs ``sensor.predict_prepared`` on them together
     (several times faster per frame than one at a time), and files each reading under its frame
     number in ``readings``, which a :class:`RecordedSensor` then serves to the loop. With
-    ``prefetch`` (default) ``workers`` threads (default 1; with more, each takes a slice) decode
-    and prepare the *next* batch while the network and the loop work on this one (OpenCV releases
-    the GIL); the batches, and so the readings, are bit for bit those without it. That gains only
-    where a core is free: on fully busy cores it is as fast as without (docs/replay.md). A frame
+    ``prefetch`` ``workers`` threads (default 1; with more, each takes a slice) decode and
+    prepare the *next* batch while the network and the loop work on this one (OpenCV releases the
+    GIL); the batches, and so the readings, are bit for bit those without it. That can gain only
+    where a core is free; on cores busy with other work it measured slower than without
+    (docs/replay.md), so ``prefetch=None`` (default) turns it on only where the 1-minute load
+    average leaves a core free for the worker (:func:`free_core`). A frame
     that does not decode raises ``rig.errors.RecordingError`` naming its row, frame number and
     time, at the same ``read()`` with or without prefetch.
     Without a sensor the readings are the recorded ones (``readings`` given) and the images are
@@ -218,15 +233,15 @@ class BatchedReplayCamera:
 
     Timing (s): ``sensor_s`` the time ``read()`` spent on the sensor (waiting for a prepared
     batch, or preparing it, and the network); ``prepare_s`` the time spent decoding and
-    preparing, in whichever thread did it.
+    preparing, in whichever thread did it, ``prepare_cpu_s`` the CPU time that took.
     """
 
     def __init__(self, stream, clock, joints: list[str], readings: dict, sensor=None, batch: int = 32,
-                 latency: float | None = None, truncated: bool = False, prefetch: bool = True,
+                 latency: float | None = None, truncated: bool = False, prefetch: bool | None = None,
                  workers: int = 1) -> None:
         self.stream, self.clock, self.joints, self.readings = stream, clock, list(joints), readings
         self.sensor, self.batch = sensor, max(1, int(batch))
-        self.prefetch = bool(prefetch) and sensor is not None
+        self.prefetch = (free_core() if prefetch is None else bool(prefetch)) and sensor is not None
         self.workers = max(1, int(workers))
         self.latency = latency  # s, the live camera's (for the loop's design); None: unknown
         self.fps = 30.0
@@ -235,16 +250,18 @@ class BatchedReplayCamera:
         self._buf: list = []
         self.sensor_s = 0.0
         self.prepare_s = 0.0
+        self.prepare_cpu_s = 0.0
         self._empty = np.zeros((0, 0, 3), np.uint8)
         self._pool = None            # concurrent.futures executor, made on first use
         self._ahead = None           # (lo, hi, [Future per slice]) of the batch being prepared ahead
         self._closed = False
 
-    def _prepare(self, lo: int, hi: int) -> tuple[list, np.ndarray, float]:
-        """Rows ``lo..hi-1``: the decoded BGR frames, the network's uint8 input [n, h, w, 3], seconds."""
+    def _prepare(self, lo: int, hi: int) -> tuple[list, np.ndarray, float, float]:
+        """Rows ``lo..hi-1``: the decoded BGR frames, the network's uint8 input [n, h, w, 3], the
+        seconds it took and this thread's CPU seconds."""
         from rig.errors import RecordingError
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         s, ims = self.stream, []
         for i in range(lo, hi):
             try:
@@ -253,7 +270,7 @@ class BatchedReplayCamera:
                 raise RecordingError(f"{e} (frame {int(s.frames[i])}, t = {float(s.times[i]):.3f} s): the recording is "
                                      "damaged there; replay without --model uses its recorded readings") from e
         x = self.sensor.preprocess.batch_uint8(ims)
-        return ims, x, time.perf_counter() - t0
+        return ims, x, time.perf_counter() - t0, time.thread_time() - c0
 
     def _take(self, lo: int, hi: int) -> tuple[list, np.ndarray]:
         """Rows ``lo..hi-1`` prepared: the worker's result where it was asked ahead (its error,
@@ -265,10 +282,12 @@ class BatchedReplayCamera:
             ims = [im for p in parts for im in p[0]]
             x = parts[0][1] if len(parts) == 1 else np.concatenate([p[1] for p in parts])
             self.prepare_s += sum(p[2] for p in parts)
+            self.prepare_cpu_s += sum(p[3] for p in parts)
         else:
             self._cancel(ahead)
-            ims, x, dt = self._prepare(lo, hi)
+            ims, x, dt, dc = self._prepare(lo, hi)
             self.prepare_s += dt
+            self.prepare_cpu_s += dc
         n = len(self.stream)
         if self.prefetch and not self._closed and hi < n:
             if self._pool is None:
@@ -332,7 +351,7 @@ class BatchedReplayCamera:
 
 
 def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dict | None = None,
-           batch: int = 32, camera_latency: float | None = None, progress=None, prefetch: bool = True,
+           batch: int = 32, camera_latency: float | None = None, progress=None, prefetch: bool | None = None,
            workers: int = 1, threads: int | None = 1) -> ReplayResult:
     """Replay the recording at ``path`` (see the module docstring).
 
@@ -345,7 +364,8 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         camera_latency: s, the live camera's latency the loop was designed for (default: 0 for
             the simulated rig's camera, else unknown: one frame period, as ``build_loop`` assumes).
         prefetch: with ``model``, decode and prepare the next batch of images in a worker thread
-            while the network runs on this one (same readings; False: one after the other).
+            while the network runs on this one (same readings; False: one after the other; None,
+            the default: where a core is free, :func:`free_core`).
         workers: decode threads for ``prefetch``.
         threads: with ``model``, torch intra-op threads for the network during the replay
             (default 1, as the live loop runs it; restored afterwards); None: torch's setting as it is.
@@ -361,6 +381,13 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     from rig.rigfile import load_rig
     from rig.sim.clock import SimClock
     from rig.telemetry import IMAGE_PATH, read_recording
+
+    try:
+        # read_recording imports Rerun on first use (0.8 s on the 2-core machine): an import, once per
+        # process like the others above, not part of the replay's work
+        import rerun  # noqa: F401
+    except ImportError:
+        pass  # read_recording says what to do
 
     say = progress or (lambda s: None)
     t_wall0 = time.perf_counter()
@@ -389,9 +416,9 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     t_load = 0.0
     readings: dict[int, _Reading] = {}
     if model is not None:
+        t_load0 = time.perf_counter()  # the load counts importing torch with the sensor (2-3 s once)
         from i2j.sensor import JointSensor
 
-        t_load0 = time.perf_counter()
         if hasattr(model, "predict_prepared"):
             # an already loaded sensor: JointSensor.load times a traced form against the plain one and
             # keeps the faster, so two loads of one model can read ~1e-6 rad apart; one object reads alike
@@ -424,7 +451,9 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
                               truncated=rec.truncated, prefetch=prefetch, workers=workers)
     rrig = ReplayRig(cfg, joints, cam, clock)
     servos = rrig.servos
+    t_build0 = time.perf_counter()
     loop = build_loop(rrig, RecordedSensor(joints, readings), calib=calib, recorder=mem, log_images=False)
+    t_build = time.perf_counter() - t_build0  # the gain design: its first run in a process is the slow one
     limits = loop.limits
     tg = old["target"]
     events = []
@@ -525,9 +554,10 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     work = wall - t_load  # loading (and tracing) a model is once per process, not per frame
     timing = {"wall_s": wall, "recording_s": duration, "speedup": duration / work if work > 0 else math.inf,
               "model_load_s": t_load, "cpu_s": cpu, "read_s": t_read, "sensor_s": cam.sensor_s,
-              "sensor_prepare_s": cam.prepare_s, "sensor_prefetch": cam.prefetch,
+              "sensor_prepare_s": cam.prepare_s,
+              "sensor_prepare_cpu_s": cam.prepare_cpu_s, "sensor_prefetch": cam.prefetch,
               "sensor_threads": net_threads,
-              "filter_s": t_filter, "loop_s": t_loop,
+              "filter_s": t_filter, "loop_s": t_loop, "loop_build_s": t_build,
               "loop_compute_p50_ms": loop.timing().get("compute", {}).get("p50_ms"), "loop_start_frames": start_frames}
     new = {"sensor": new_sensor, "sigma": new_sigma, "estimate": est, "smoothed": smoothed,
            "smoothed_sigma": smoothed_sigma}
