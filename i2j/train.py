@@ -555,6 +555,8 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
                                  "resume with the same options, or train afresh into another --out")
         model = model_from_checkpoint(d, str(out_path))
         state = d["train_state"]
+    if config.forward_sigma not in FORWARD_SIGMA:
+        raise TrainError(f"forward_sigma {config.forward_sigma!r}: choose one of {', '.join(FORWARD_SIGMA)}")
     if config.labels not in ("label", "true"):
         raise TrainError(f"labels {config.labels!r}: use 'label' (commanded) or 'true'")
     if config.value_loss not in ("mse", "beta_nll"):
@@ -706,8 +708,6 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
     training residuals (in-sample, optimistic); a warning and ``provenance["warnings"]`` say so.
     """
     method = config.forward_sigma
-    if method not in FORWARD_SIGMA:
-        raise TrainError(f"forward_sigma {method!r}: choose one of {', '.join(FORWARD_SIGMA)}")
     n = len(X)
     if method == "next" and n < 3 * fb:
         msg = (f"forward_sigma 'next' needs 3 forward blocks of {fb} training samples, there are {n}: "
@@ -753,35 +753,38 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
             continue
         a, k = _drift_line(vf[:, j], yf[:, j])
         extra: dict = {}
-        # (line offset [fb], line gain [fb]) used to score each sample of the newest block
-        if method == "in-sample":
-            la, lk = np.full(fb, a), np.full(fb, k)
-            on = (f"forward split: trained without samples {block}, scored on them after the line fitted "
-                  "on the same residuals (in-sample: optimistic about the next block)")
-        elif method == "cross":
-            la, lk = np.empty(fb), np.empty(fb)
-            halves = (np.arange(fb) < fb // 2, np.arange(fb) >= fb // 2)
-            for fit_on, score in (halves, halves[::-1]):
-                la[score], lk[score] = _drift_line(vf[fit_on, j], yf[fit_on, j])
-            on = (f"forward split: trained without samples {block}, scored on them, each half after the line "
-                  "fitted on the other half (cross-fitted)")
-        else:
+        # per method, the (offset [fb], gain [fb]) of the line that scores each sample of the block
+        lines = {"in-sample": (np.full(fb, a), np.full(fb, k))}
+        la, lk = np.empty(fb), np.empty(fb)
+        halves = (np.arange(fb) < fb // 2, np.arange(fb) >= fb // 2)
+        for fit_on, score in (halves, halves[::-1]):
+            la[score], lk[score] = _drift_line(vf[fit_on, j], yf[fit_on, j])
+        lines["cross"] = (la, lk)
+        if method == "next":
             if flat_block(yp[:, j], Y[:, j]):  # the block before shows no line: judge the identity
                 ap, kp = 0.0, 1.0
                 extra["prev_flat"] = True
             else:
                 ap, kp = _drift_line(vp[:, j], yp[:, j])
-            la, lk = np.full(fb, ap), np.full(fb, kp)
+            lines["next"] = (np.full(fb, ap), np.full(fb, kp))
             extra.update(prev_block=prev, prev_drift_gain=kp, prev_drift_offset=ap,
                          prev_mae_uncorrected=float(np.abs(vp[:, j] - yp[:, j]).mean()))
-            on = (f"forward split: trained without samples {block}, scored on them after the drift line of the "
-                  f"block before ({prev}, from a model trained without it): out of sample for the line")
+        on = {"in-sample": (f"forward split: trained without samples {block}, scored on them after the line "
+                            "fitted on the same residuals (in-sample: optimistic about the next block)"),
+              "cross": (f"forward split: trained without samples {block}, scored on them, each half after the "
+                        "line fitted on the other half (cross-fitted)"),
+              "next": (f"forward split: trained without samples {block}, scored on them after the drift line of "
+                       f"the block before ({extra.get('prev_block')}, from a model trained without it): out of "
+                       "sample for the line")}
         # σ of the corrected reading is k·σ_net (the gain is folded into the output map, which
         # scales σ too): calibrate exactly that, so the served σ is the calibrated one
-        c = calibrate((la + lk * vf[:, j])[:, None], (lk * sf[:, j])[:, None], yf[:, [j]], [name], on=on)[name]
-        cal[name] = dict(c, sigma_method=method, drift_gain=k, drift_offset=a,
+        fitted = {m: calibrate((la_ + lk_ * vf[:, j])[:, None], (lk_ * sf[:, j])[:, None], yf[:, [j]], [name],
+                               on=on[m])[name] for m, (la_, lk_) in lines.items()}
+        cal[name] = dict(fitted[method], sigma_method=method, drift_gain=k, drift_offset=a,
                          forward_mae=float(np.abs(vf[:, j] - yf[:, j]).mean()),
-                         mae_corrected=float(np.abs(a + k * vf[:, j] - yf[:, j]).mean()), **extra)
+                         mae_corrected=float(np.abs(a + k * vf[:, j] - yf[:, j]).mean()),
+                         # the other methods' scales on the same block, for comparison only (not applied)
+                         sigma_scale_by_method={m: c["sigma_scale"] for m, c in fitted.items()}, **extra)
         off[j], sc[j] = a + k * off[j], k * sc[j]
     model.set_output_affine(off, sc)
     provenance["forward_block"] = block

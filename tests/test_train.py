@@ -5,6 +5,7 @@ import os
 import socket
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -83,6 +84,68 @@ def test_forward_split_measures_the_drift_and_calibrates_on_it(tmp_path):
     assert cal["drift_gain"] > 1.05  # the newest samples mean more angle for the same picture
     _, d = load_checkpoint(tmp_path / "f.pt")
     assert d["provenance"]["forward_block"] == "40:60"
+
+
+def _forward_setup(tmp_path, method, n=60, epochs=8):
+    from i2j.train import load_inputs
+
+    ds = Dataset(make_bar_dataset(tmp_path / "drift", n=n, seed=2, drift=0.8))
+    cfg = TrainConfig.from_preset("default", epochs=epochs, seed=0, jitter=0.0, recency_halflife=None,
+                                  forward_block=20, forward_sigma=method, **SMALL)
+    X = load_inputs(ds, range(n), cfg.preprocess())
+    return ds, cfg, X, ds.labels()
+
+
+def test_forward_sigma_serves_what_was_calibrated_with_the_drift_gain_counted_once(tmp_path):
+    from i2j.train import _forward_predict, predict_arrays
+
+    ds, cfg, X, Y = _forward_setup(tmp_path, "in-sample")
+    res = train(ds, range(60), None, cfg, None, progress=False)
+    c = res.calibration["b"]
+    a, k, s = c["drift_offset"], c["drift_gain"], c["sigma_scale"]
+    assert k > 1.05 and c["sigma_method"] == "in-sample"
+    # the forward model (trained on 0:40, the same seed) on the forward block 40:60
+    vf, sf = _forward_predict(cfg.preprocess(), X, Y, cfg, ["a", "b"], 40, slice(40, 60), False)
+    z = np.abs(Y[40:, 1] - (a + k * vf[:, 1])) / (k * sf[:, 1])
+    assert s == pytest.approx(np.quantile(z, 0.94) / 2, rel=1e-9)  # σ of the corrected reading: k·σ_net
+    assert np.mean(z <= 2 * s) == c["cover_2s"]
+    # end to end: the served σ is k·σ_net·scale of the uncorrected final model — k once, not twice
+    base = train(ds, range(60), None, replace(cfg, forward_block=0), None, progress=False)
+    v0, s0 = predict_arrays(base.sensor.model, cfg.preprocess(), X[40:])
+    v, sig = res.sensor.predict_prepared(X[40:])
+    assert v[:, 1] == pytest.approx(a + k * v0[:, 1], rel=1e-4, abs=1e-5)
+    floor = c["sigma_floor"]
+    assert sig[:, 1] == pytest.approx(np.maximum(k * s0[:, 1] * s, floor), rel=1e-4)
+
+
+def test_forward_sigma_next_judges_the_line_of_the_block_before_on_the_newest_block(tmp_path):
+    from i2j.train import _drift_line, _forward_predict
+
+    ds, cfg, X, Y = _forward_setup(tmp_path, "next")
+    res = train(ds, range(60), None, cfg, None, progress=False)
+    c = res.calibration["b"]
+    assert c["sigma_method"] == "next" and c["prev_block"] == "20:40" and "out of sample" in c["on"]
+    assert set(c["sigma_scale_by_method"]) == {"next", "cross", "in-sample"}
+    assert c["sigma_scale_by_method"]["next"] == c["sigma_scale"]
+    pre = cfg.preprocess()
+    vp, _ = _forward_predict(pre, X, Y, cfg, ["a", "b"], 20, slice(20, 40), False)
+    ap, kp = _drift_line(vp[:, 1], Y[20:40, 1])
+    assert (c["prev_drift_offset"], c["prev_drift_gain"]) == pytest.approx((ap, kp))
+    vf, sf = _forward_predict(pre, X, Y, cfg, ["a", "b"], 40, slice(40, 60), False)
+    z = np.abs(Y[40:, 1] - (ap + kp * vf[:, 1])) / (kp * sf[:, 1])
+    assert c["sigma_scale"] == pytest.approx(np.quantile(z, 0.94) / 2, rel=1e-9)
+    # the line served is still the newest block's own
+    assert (c["drift_offset"], c["drift_gain"]) == pytest.approx(_drift_line(vf[:, 1], Y[40:, 1]))
+    assert c["mae"] == pytest.approx(np.mean(np.abs(Y[40:, 1] - ap - kp * vf[:, 1])))
+
+
+def test_forward_sigma_next_without_three_blocks_cross_fits_and_says_so(tmp_path):
+    ds, cfg, X, Y = _forward_setup(tmp_path, "next", n=50, epochs=4)
+    with pytest.warns(UserWarning, match="needs 3 forward blocks of 20 training samples, there are 50"):
+        res = train(ds, range(50), None, cfg, None, progress=False)
+    assert res.calibration["b"]["sigma_method"] == "cross" and "cross-fitted" in res.calibration["b"]["on"]
+    with pytest.raises(TrainError, match="forward_sigma 'both'"):
+        train(ds, range(50), None, replace(cfg, forward_sigma="both"), None, progress=False)
 
 
 def _flat_a_dataset(root, n=60, flat_from=40, a_flat=0.3, seed=4):
