@@ -195,11 +195,48 @@ def compare(calib, **kw) -> dict:
     return {"nominal": run_bench(calib=None, **kw), "calibrated": run_bench(calib=calib, **kw)}
 
 
+def sensorless_calibration(model: str = "sim", seed: int = 0, sensor=None, out: str | None = None) -> tuple[str | None, dict]:
+    """``i2j calibrate`` on the bench's simulated rig with the bench's model, the camera as the only
+    measurement: ``(CALIB.toml path or None when refused, its summary)``. The summary carries the
+    fitted values, their σ, the injected (hidden) values and the errors (rad, s)."""
+    from controller.calibrate import calibrate, summary
+    from controller.calibration import save_calibration
+    from rig.rigfile import load_rig
+
+    if sensor is None:
+        from i2j.sensor import JointSensor
+
+        sensor = JointSensor.load(model)
+    cfg = load_rig("sim")
+    t0 = time.perf_counter()
+    res = calibrate(cfg, sensor, seed=seed)
+    summ = summary(res, cfg)
+    summ["wall_s"] = time.perf_counter() - t0
+    if not res["trusted"]:
+        return None, summ
+    if out is None:
+        fd, out = tempfile.mkstemp(prefix="i2j-bench-calib-", suffix=".toml")
+        os.close(fd)
+    save_calibration(res["calibration"], out)
+    summ["calibration"] = out
+    return out, summ
+
+
 def cli(args: argparse.Namespace) -> dict:
     quick = bool(getattr(args, "quick", False))
     kw = dict(model=getattr(args, "model", None) or "sim", targets=8 if quick else 50, perturbed=3 if quick else 12,
               seed=int(getattr(args, "seed", 0) or 0))
     calib = getattr(args, "calib", None)
+    cal_summary = None
+    if getattr(args, "calibrate", False) and not calib:
+        # The product's flow: calibrate the servos through the camera and the same model, then
+        # servo with that calibration; both loops side by side on the same targets.
+        calib, cal_summary = sensorless_calibration(kw["model"], seed=kw["seed"])
+        if calib is None:
+            out = run_bench(calib=None, **kw)
+            out["sensorless_calibration"] = cal_summary
+            out["quick"] = quick
+            return out
     if calib:
         # Side by side on the same targets and seeds: the calibrated figures on top, the
         # uncalibrated ones beside them.
@@ -207,6 +244,8 @@ def cli(args: argparse.Namespace) -> dict:
         out = both["calibrated"]
         keys = ("targets", "reached", "median_settle_ratio", "median_final_error", "max_overshoot", "max_error", "p99_ms")
         out["without_calibration"] = {k: both["nominal"][k] for k in keys}
+        if cal_summary is not None:
+            out["sensorless_calibration"] = cal_summary
     else:
         out = run_bench(calib=None, **kw)
     out["quick"] = quick

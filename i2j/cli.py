@@ -239,6 +239,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, not a figure to report)")
     p.add_argument("--model", help="model for sensor/loop/replay benches (default: the shipped sim model)")
     p.add_argument("--calib", help="loop: also run with this CALIB.toml, side by side with the uncalibrated loop")
+    p.add_argument("--calibrate", action="store_true", help="loop: first calibrate the simulated rig sensorlessly with the same model (i2j calibrate), then run with and without that calibration side by side")
     p.add_argument("--seed", type=int, default=0)
     return ap
 
