@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import copy
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -207,11 +208,17 @@ def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: A
     new_model, info = adapt_model(model, pre, X, Y, config, sigma_scale=old_scale, sigma_bins=old_bins)
     cal = dict(d.get("calibration") or {})
     jinfo = {}
+    prov = dict(d.get("provenance") or {})
     for k, j in enumerate(joints):
         ji = info["joints"][k]
         cal[j] = dict(cal.get(j) or {}, sigma_scale=ji["sigma_scale"], on=f"adaptation ({len(indices)} frames, leave-one-out)")
+        if cal[j].pop("value_map", None) is not None:
+            # the map corrected the old network's reading; the adapted line is fitted on the
+            # network's own output and replaces it (a map on top would correct twice)
+            msg = f"joint {j}: the value map of the model was dropped; the adaptation's line replaces it"
+            warnings.warn(msg, stacklevel=2)
+            prov["warnings"] = list(prov.get("warnings") or []) + [msg]
         jinfo[j] = {kk: ji[kk] for kk in ("gain", "offset", "mae_before", "mae_after", "sigma_scale")}
-    prov = dict(d.get("provenance") or {})
     prov["adapted_on"] = list(prov.get("adapted_on") or []) + [{
         "dataset": str(ds.root), "dataset_name": Path(str(ds.root)).name, "range": _ranges(indices),
         "n": len(indices), "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -28,6 +28,7 @@ from i2j.checkpoint import load_checkpoint, model_from_checkpoint
 from i2j.errors import CheckpointError, SensorError
 from i2j.models import JointNet
 from i2j.preprocess import Preprocess
+from i2j.value_map import apply_value_map, check_value_map
 
 #: The least σ any joint reports, rad: about one Dynamixel encoder tick (2π/4096 ≈ 1.5e-3 rad).
 #: Checkpoints carry a larger per-joint ``sigma_floor`` (see i2j.train SIGMA_FLOOR_FRACTION).
@@ -106,6 +107,9 @@ class JointSensor:
                                       f"edges, {factor.size} factors; need sorted edges and one more positive "
                                       "factor): the file is damaged or not from 'i2j train'")
             self._bands.append((k, edges, factor))
+        # the reading's monotone correction fitted on held-out frames (i2j.value_map), before the bands
+        self._maps = [(k, *check_value_map(cal[j]["value_map"], f"{path or 'checkpoint'}: joint {j}'s value_map"))
+                      for k, j in enumerate(self.joints) if (cal.get(j) or {}).get("value_map")]
         bad = [j for j, s, f in zip(self.joints, self.sigma_scale, self.sigma_floor)
                if not (np.isfinite(s) and s > 0 and np.isfinite(f) and f > 0)]
         if bad:
@@ -201,6 +205,8 @@ class JointSensor:
             v, ls = self._run(x)
         values = v.double().numpy()
         sigma = torch.exp(ls).double().numpy() * self.sigma_scale
+        for j, x, y in self._maps:
+            values[:, j] = apply_value_map(values[:, j], x, y)
         for j, edges, factor in self._bands:
             sigma[:, j] *= factor[np.searchsorted(edges, values[:, j])]
         sigma = np.maximum(sigma, self.sigma_floor)

@@ -97,6 +97,9 @@ class TrainConfig:
             on the residuals it scores (optimistic about the next block).
         sigma_bins: σ calibrated per band of the predicted value as well (0: one scale per joint;
             validation set only): see :func:`calibrate`.
+        value_map: knots of a monotone correction of each joint's reading fitted on the
+            validation set (:mod:`i2j.value_map`; 0: off). It removes the network's systematic
+            compression of the reading; σ is then calibrated on the corrected reading.
     """
 
     arch: str = "fast"
@@ -124,6 +127,7 @@ class TrainConfig:
     forward_block: int = 0
     forward_sigma: str = "next"
     sigma_bins: int = 0
+    value_map: int = 0
 
     @classmethod
     def from_preset(cls, preset: str = "default", **overrides) -> "TrainConfig":
@@ -561,6 +565,9 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
         raise TrainError(f"labels {config.labels!r}: use 'label' (commanded) or 'true'")
     if config.value_loss not in ("mse", "beta_nll"):
         raise TrainError(f"--value-loss {config.value_loss!r}: use 'mse' or 'beta_nll'")
+    if config.value_map and (not val_idx or config.forward_block):
+        raise TrainError("--value-map is fitted on a validation set: give --val-range (held-out frames with "
+                         "true labels) and no --forward-block")
     labels = ds.labels(true=config.labels == "true")
     used = np.concatenate([labels[train_idx], labels[val_idx]]) if val_idx else labels[train_idx]
     if not np.isfinite(used).all():
@@ -601,8 +608,19 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
                                        val=(Xv, Yv, val_idx))
     elif len(Xv):
         v, s = predict_arrays(model, pre, Xv)
-        calibration = calibrate(v, s, Yv, joints, on=f"validation {_ranges(val_idx)}", bins=config.sigma_bins)
         flat = [j for j in range(len(joints)) if flat_block(Yv[:, j], Y[:, j])]
+        maps = {}
+        if config.value_map:
+            from i2j.value_map import apply_value_map, fit_value_map
+
+            for j in range(len(joints)):
+                if j in flat:
+                    continue
+                maps[j] = fit_value_map(v[:, j], Yv[:, j], config.value_map)
+                v[:, j] = apply_value_map(v[:, j], np.asarray(maps[j]["x"]), np.asarray(maps[j]["y"]))
+        calibration = calibrate(v, s, Yv, joints, on=f"validation {_ranges(val_idx)}", bins=config.sigma_bins)
+        for j, m in maps.items():
+            calibration[joints[j]]["value_map"] = m
         if flat:  # a joint held constant over the validation set cannot calibrate its σ there
             vt, st = predict_arrays(model, pre, X)
             for j in flat:
@@ -661,8 +679,12 @@ def _apply_sigma_floor(model, pre, X, Y, joints, calibration: dict) -> None:
     """Store each joint's σ floor (rad) in ``calibration``: see SIGMA_FLOOR_RAD, SIGMA_FLOOR_FRACTION."""
     v, _ = predict_arrays(model, pre, X)
     for j, name in enumerate(joints):
-        med = float(np.median(np.abs(v[:, j] - Y[:, j]))) if len(v) else 0.0
         c = calibration.setdefault(name, {"sigma_scale": 1.0})
+        if c.get("value_map") and len(v):  # the reading as served
+            from i2j.value_map import apply_value_map
+
+            v[:, j] = apply_value_map(v[:, j], np.asarray(c["value_map"]["x"]), np.asarray(c["value_map"]["y"]))
+        med = float(np.median(np.abs(v[:, j] - Y[:, j]))) if len(v) else 0.0
         c["sigma_floor"] = max(SIGMA_FLOOR_RAD, SIGMA_FLOOR_FRACTION * med)
         c["train_median_abs_err"] = med
 

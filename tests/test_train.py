@@ -342,3 +342,45 @@ def test_beta_nll_turns_down_samples_with_a_large_sigma_and_trains(bars, tmp_pat
     with pytest.raises(TrainError, match="--value-loss"):
         train(bars, range(24), None, TrainConfig.from_preset("default", epochs=1, value_loss="l7", **SMALL), None,
               progress=False)
+
+
+def test_value_map_undoes_a_compressed_reading_and_the_sensor_serves_it(bars, tmp_path):
+    from i2j.checkpoint import save_checkpoint
+    from i2j.errors import CheckpointError
+    from i2j.value_map import apply_value_map, check_value_map, fit_value_map, isotonic
+
+    assert list(isotonic(np.array([1.0, 3.0, 2.0, 4.0]))) == [1.0, 2.5, 2.5, 4.0]
+    rng = np.random.default_rng(0)
+    truth = rng.uniform(-5, 5, 600)
+    pred = 4.0 * np.tanh(truth / 4.0) + rng.normal(0, 0.03, 600)  # compressed towards the middle near the ends
+    m = fit_value_map(pred[:300], truth[:300], 20)
+    x, y = check_value_map(m)
+    fixed = apply_value_map(pred[300:], x, y)
+    before, after = np.abs(pred[300:] - truth[300:]).mean(), np.abs(fixed - truth[300:]).mean()
+    assert after < 0.3 * before, (before, after)
+    assert apply_value_map(np.array([x[-1] + 1.0]), x, y)[0] == pytest.approx(y[-1] + 1.0)  # slope 1 beyond
+    with pytest.raises(TrainError, match="held-out samples"):
+        fit_value_map(pred[:5], truth[:5])
+    # through training: the map is fitted on the validation set, stored, and applied by JointSensor
+    cfg = TrainConfig.from_preset("default", epochs=3, seed=0, jitter=0.0, value_map=4, **SMALL)
+    with pytest.raises(TrainError, match="--val-range"):
+        train(bars, range(24), None, cfg, None, progress=False)
+    bars_val = Dataset(make_bar_dataset(tmp_path / "bv", n=64))
+    res = train(bars_val, range(40), range(40, 64), cfg, tmp_path / "m.pt", progress=False)
+    _, d = load_checkpoint(tmp_path / "m.pt")
+    vm = d["calibration"]["b"]["value_map"]
+    assert 2 <= len(vm["x"]) <= 4
+    imgs = [bars_val.image(i) for i in range(40, 64)]
+    v_map, _ = res.sensor.predict(imgs)
+    d2 = dict(d, calibration={j: {k: v for k, v in c.items() if k != "value_map"} for j, c in d["calibration"].items()})
+    v_raw, _ = JointSensor.from_checkpoint(d2).predict(imgs)
+    assert np.allclose(v_map[:, 1], apply_value_map(v_raw[:, 1], np.asarray(vm["x"]), np.asarray(vm["y"])), atol=1e-5)
+    from i2j.adapt import AdaptConfig, adapt_checkpoint
+
+    with pytest.warns(UserWarning, match="value map of the model was dropped"):  # adapting refits the line itself
+        adapt_checkpoint(str(tmp_path / "m.pt"), bars_val, range(40, 50), tmp_path / "ad.pt", AdaptConfig(full_steps=2))
+    assert all("value_map" not in c for c in load_checkpoint(tmp_path / "ad.pt")[1]["calibration"].values())
+    d["calibration"]["b"]["value_map"] = {"x": [1.0, 0.0], "y": [0.0, 1.0]}
+    save_checkpoint(tmp_path / "bad.pt", d)
+    with pytest.raises(CheckpointError, match="value_map"):
+        JointSensor.load(tmp_path / "bad.pt")
