@@ -845,7 +845,7 @@ def cli(args: argparse.Namespace) -> dict:
     for k in ("epochs", "seed", "weights"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
-    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "forward_sigma", "jitter", "sigma_bins", "value_loss"):
+    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "forward_sigma", "jitter", "sigma_bins", "value_loss", "value_map"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     if getattr(args, "augment", None) is not None:
@@ -854,10 +854,16 @@ def cli(args: argparse.Namespace) -> dict:
         over["recency_halflife"] = None if args.halflife <= 0 else args.halflife
     if getattr(args, "members", None) is not None:
         over["model_options"] = {"members": int(args.members)}
+    if getattr(args, "dropout", None) is not None:
+        if not 0.0 <= args.dropout < 1.0:
+            raise TrainError(f"--dropout {args.dropout}: give a probability in [0, 1)")
+        over["model_options"] = {**over.get("model_options", {}), "dropout": float(args.dropout)}
     preset = args.preset or "default"
     if preset == "paper" and "arch" in over and args.arch == "fast":
         over.pop("arch")  # --arch's default; the paper's preset means VGG-16
     cfg = TrainConfig.from_preset(preset, **over)
+    if getattr(args, "dropout", None) is not None and cfg.arch not in ("fast", "fast_ensemble"):
+        raise TrainError(f"--dropout is an option of the fast models, not of --arch {cfg.arch}")
     if getattr(args, "input", None) or getattr(args, "crop", None):
         base = default_preprocess(cfg.arch).to_dict()
         if args.input:

@@ -267,6 +267,19 @@ def test_cli_train(bars, tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["epochs"] == 2 and set(summary["joints"]) == {"a", "b"}
     assert load_checkpoint(out)[1]["preprocess"]["width"] == 64
+    # the sim model's options from the command line: no dropout, a value map on the validation set
+    out2 = tmp_path / "cli2.pt"
+    bars64 = make_bar_dataset(tmp_path / "b64", n=64)
+    rc = main(["train", "--data", str(bars64), "--out", str(out2), "--epochs", "2", "--train-range", "0:40",
+               "--val-range", "40:64", "--input", "64x48", "--augment", "none", "--threads", "1", "--no-progress",
+               "--dropout", "0", "--value-map", "4", "--json"])
+    assert rc == 0
+    capsys.readouterr()
+    d = load_checkpoint(out2)[1]
+    assert d["model_options"]["dropout"] == 0.0 and "value_map" in d["calibration"]["b"]
+    assert main(["train", "--data", str(bars64), "--out", str(tmp_path / "x.pt"), "--epochs", "1",
+                 "--dropout", "1.5", "--no-progress"]) == 2
+    assert "--dropout" in capsys.readouterr().err
 
 
 def _free_port() -> int:
