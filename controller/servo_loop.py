@@ -526,12 +526,15 @@ COMPUTE_BUDGET = 0.015  # s: the loop's compute bound (sensor + filter + control
 # 3.0 rad/s^1.5 (default 0.3): the nominal plant of an uncalibrated servo runs ahead of the real
 # one during a move, and with a sharp sensor (σ 0.01 rad) a smaller accel leaves the estimate on
 # the plant's side of the readings (a truth-reading stand-in: final errors up to 0.06 rad at
-# accel 1, 0.02 at 3; `i2j bench loop`: 24 → 29 of 50 targets with the shipped model).
-# reset_after 0.2 s, below the watchdog's stale_after (0.3 s): readings rejected for 6 frames in a
-# row mean the model is wrong, not the sensor (isolated outliers do not last 6 frames); with the
+# accel 1, 0.02 at 3; `i2j bench loop`: 24 → 29 of 50 targets with the earlier 96×64 sim model).
+# reset_after 0.1 s (3 frames), well below the watchdog's stale_after (0.3 s): readings rejected
+# for 3 frames in a row that agree with each other mean the model is wrong, not the sensor; with the
 # filter's default 1.5 s the watchdog stopped the loop first whenever the gate locked out a sharp
-# sensor. Replay uses the same tuning.
-LOOP_FILTER_TUNING = {"accel": 3.0, "tau_d": 0.2, "reset_after": 0.2}
+# sensor. Measured with the shipped sim model (144×96, value map): `i2j bench loop` 33 of 50
+# targets within 0.05 rad at 0.2 s, 37 at 0.1 s, the hostile camera 12/12 converged either way; a
+# fresh filter (replay) started on a reading in the slack locks out the sharp readings after it
+# for reset_after. Replay uses the same tuning.
+LOOP_FILTER_TUNING = {"accel": 3.0, "tau_d": 0.2, "reset_after": 0.1}
 
 
 def loop_filter_params(plants: Mapping) -> dict[str, dict[str, float]]:

@@ -4,7 +4,7 @@
 #   scripts/train_shipped.sh CCR_SRC [WORK]
 #
 # CCR_SRC: the publisher's photographs (folder with imgs/ and labels.csv); WORK: a scratch folder
-# outside the checkout (default $TMPDIR/i2j-shipped). About 2 + 15 minutes at low load, several times that on 2 shared CPU cores.
+# outside the checkout (default $TMPDIR/i2j-shipped). About 3 + 9 minutes at low load, several times that on 2 shared CPU cores.
 set -euo pipefail
 SRC=${1:?usage: scripts/train_shipped.sh CCR_SRC [WORK]}
 WORK=${2:-${TMPDIR:-/tmp}/i2j-shipped}
@@ -18,9 +18,11 @@ i2j train --data "$WORK/ccr-real" --out "$WORK/ccr-real.pt" --train-range 0:800 
     --forward-block 100 --threads 1 --seed 0
 python -c "from i2j.checkpoint import strip_training_state as s; s('$WORK/ccr-real.pt', '$ROOT/i2j/weights/ccr-real.pt')"
 
-# sim: 2000 frames of the simulated rig with domain randomisation, scored on the true joint values.
-[ -d "$WORK/sim" ] || i2j dataset simulate --out "$WORK/sim" --n 2000 --seed 0 --randomize
-i2j train --data "$WORK/sim" --out "$WORK/sim.pt" --labels true --train-range 0:1800 --val-range 1800:2000 \
-    --input 96x64 --halflife 0 --epochs 40 --threads 1 --seed 0
+# sim: 4000 frames of the simulated rig's own camera (480x330, as the loop sees it), true joint values;
+# the paper's perturbations as augmentation (the hostile camera of bench loop), a value map and σ per
+# band of the reading fitted on the last 300 (docs/sensor.md, "The sim model").
+[ -d "$WORK/sim-plain" ] || i2j dataset simulate --out "$WORK/sim-plain" --n 4000 --seed 10
+i2j train --data "$WORK/sim-plain" --out "$WORK/sim.pt" --labels true --train-range 0:3700 --val-range 3700:4000 \
+    --input 144x96 --halflife 0 --augment all --jitter 0 --value-map 20 --sigma-bins 8 --epochs 40 --threads 1 --seed 0
 python -c "from i2j.checkpoint import strip_training_state as s; s('$WORK/sim.pt', '$ROOT/i2j/weights/sim.pt')"
 ls -l "$ROOT/i2j/weights"
