@@ -99,7 +99,9 @@ def _run_and_signal(tmp_path: Path, sig: int) -> Path:
         assert child.stdout.readline().strip() == "ready", child.stderr.read()
         time.sleep(0.5)
         child.send_signal(sig)
-        child.wait(timeout=60)
+        # communicate, not wait: the child's stderr must be drained, or a full pipe blocks it
+        _out, err = child.communicate(timeout=60)
+        assert sig == signal.SIGKILL or "Traceback" not in err or "KeyboardInterrupt" in err, err[-2000:]
     finally:
         if child.poll() is None:
             child.kill()
