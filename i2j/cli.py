@@ -164,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--forward-block", type=int, help="drift extrapolation: fit the drift over the newest N training samples on a forward split (0: off)")
     p.add_argument("--forward-sigma", choices=["next", "cross", "in-sample"], help="with --forward-block, which residuals of the corrected reading fit σ: next (default: the line of the block before judged on the newest block, one more training), cross (the block's halves cross-fitted), in-sample (optimistic)")
     p.add_argument("--value-loss", choices=["mse", "beta_nll"], help="mse (default): value by MSE, σ by an NLL on the detached value; beta_nll: both by the β-NLL (β 0.5), which turns down samples the image cannot resolve (tendon slack)")
-    p.add_argument("--dropout", type=float, help="fast: dropout before the output layer (default 0.2); a precise regression from plenty of frames wants 0")
+    p.add_argument("--dropout", type=float, help="fast: dropout before the output layer, in [0, 1) (default 0.2; docs/sensor.md compares 0)")
     p.add_argument("--value-map", type=int, metavar="KNOTS", help="correct each joint's reading by a monotone map fitted on the validation set (KNOTS knots, e.g. 20; 0: off): removes the network's systematic compression of the reading")
     p.add_argument("--sigma-bins", type=int, help="calibrate σ per band of the predicted value too, N equal-count bands of the validation set (0: one scale per joint)")
     p.add_argument("--jitter", type=float, help="strength of the photometric/shift jitter (0: off; default: the preset's)")
