@@ -195,10 +195,10 @@ def compare(calib, **kw) -> dict:
     return {"nominal": run_bench(calib=None, **kw), "calibrated": run_bench(calib=calib, **kw)}
 
 
-def sensorless_calibration(model: str = "sim", seed: int = 0, sensor=None, out: str | None = None) -> tuple[str | None, dict]:
+def sensorless_calibration(out: str, model: str = "sim", seed: int = 0, sensor=None) -> tuple[str | None, dict]:
     """``i2j calibrate`` on the bench's simulated rig with the bench's model, the camera as the only
-    measurement: ``(CALIB.toml path or None when refused, its summary)``. The summary carries the
-    fitted values, their σ, the injected (hidden) values and the errors (rad, s)."""
+    measurement, written to ``out`` when trusted: ``(out or None when refused, its summary)``. The
+    summary carries the fitted values, their σ, the injected (hidden) values and the errors (rad, s)."""
     from controller.calibrate import calibrate, summary
     from controller.calibration import save_calibration
     from rig.rigfile import load_rig
@@ -214,11 +214,7 @@ def sensorless_calibration(model: str = "sim", seed: int = 0, sensor=None, out: 
     summ["wall_s"] = time.perf_counter() - t0
     if not res["trusted"]:
         return None, summ
-    if out is None:
-        fd, out = tempfile.mkstemp(prefix="i2j-bench-calib-", suffix=".toml")
-        os.close(fd)
     save_calibration(res["calibration"], out)
-    summ["calibration"] = out
     return out, summ
 
 
@@ -228,25 +224,24 @@ def cli(args: argparse.Namespace) -> dict:
               seed=int(getattr(args, "seed", 0) or 0))
     calib = getattr(args, "calib", None)
     cal_summary = None
-    if getattr(args, "calibrate", False) and not calib:
-        # The product's flow: calibrate the servos through the camera and the same model, then
-        # servo with that calibration; both loops side by side on the same targets.
-        calib, cal_summary = sensorless_calibration(kw["model"], seed=kw["seed"])
-        if calib is None:
-            out = run_bench(calib=None, **kw)
-            out["sensorless_calibration"] = cal_summary
-            out["quick"] = quick
-            return out
-    if calib:
-        # Side by side on the same targets and seeds: the calibrated figures on top, the
-        # uncalibrated ones beside them.
-        both = compare(calib, **kw)
-        out = both["calibrated"]
-        keys = ("targets", "reached", "median_settle_ratio", "median_final_error", "max_overshoot", "max_error", "p99_ms")
-        out["without_calibration"] = {k: both["nominal"][k] for k in keys}
-        if cal_summary is not None:
-            out["sensorless_calibration"] = cal_summary
-    else:
-        out = run_bench(calib=None, **kw)
+    with tempfile.TemporaryDirectory(prefix="i2j-bench-calib-") as tmp:
+        if getattr(args, "calibrate", False) and not calib:
+            # The product's flow: calibrate the servos through the camera and the same model,
+            # then servo with that calibration (the file lives for the bench; its figures are in
+            # the summary); a refused calibration leaves the bench uncalibrated.
+            calib, cal_summary = sensorless_calibration(os.path.join(tmp, "CALIB.toml"), kw["model"], seed=kw["seed"])
+        out = _bench_side_by_side(calib, kw) if calib else run_bench(calib=None, **kw)
+    if cal_summary is not None:
+        out["sensorless_calibration"] = cal_summary
     out["quick"] = quick
+    return out
+
+
+def _bench_side_by_side(calib, kw: dict) -> dict:
+    """The bench with ``calib`` and without, on the same targets and seeds: the calibrated figures
+    on top, the uncalibrated ones under ``without_calibration``."""
+    both = compare(calib, **kw)
+    out = both["calibrated"]
+    keys = ("targets", "reached", "median_settle_ratio", "median_final_error", "max_overshoot", "max_error", "p99_ms")
+    out["without_calibration"] = {k: both["nominal"][k] for k in keys}
     return out

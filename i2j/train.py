@@ -38,6 +38,7 @@ from i2j.errors import TrainError
 from i2j.models import JointNet, build_model, canonical_arch, default_preprocess
 from i2j.preprocess import Preprocess
 from i2j.sensor import SIGMA_FLOOR_RAD
+from i2j.value_map import apply_value_map, fit_value_map
 
 PRESETS: dict[str, dict[str, Any]] = {
     # the paper: VGG-16, frozen convs then fine-tuning, MSE, Adam, batch 16, 150 epochs
@@ -611,8 +612,6 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
         flat = [j for j in range(len(joints)) if flat_block(Yv[:, j], Y[:, j])]
         maps = {}
         if config.value_map:
-            from i2j.value_map import apply_value_map, fit_value_map
-
             for j in range(len(joints)):
                 if j in flat:
                     continue
@@ -681,8 +680,6 @@ def _apply_sigma_floor(model, pre, X, Y, joints, calibration: dict) -> None:
     for j, name in enumerate(joints):
         c = calibration.setdefault(name, {"sigma_scale": 1.0})
         if c.get("value_map") and len(v):  # the reading as served
-            from i2j.value_map import apply_value_map
-
             v[:, j] = apply_value_map(v[:, j], np.asarray(c["value_map"]["x"]), np.asarray(c["value_map"]["y"]))
         med = float(np.median(np.abs(v[:, j] - Y[:, j]))) if len(v) else 0.0
         c["sigma_floor"] = max(SIGMA_FLOOR_RAD, SIGMA_FLOOR_FRACTION * med)
