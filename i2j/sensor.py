@@ -205,8 +205,8 @@ class JointSensor:
             v, ls = self._run(x)
         values = v.double().numpy()
         sigma = torch.exp(ls).double().numpy() * self.sigma_scale
-        for j, x, y in self._maps:
-            values[:, j] = apply_value_map(values[:, j], x, y)
+        for j, knots_x, knots_y in self._maps:
+            values[:, j] = apply_value_map(values[:, j], knots_x, knots_y)
         for j, edges, factor in self._bands:
             sigma[:, j] *= factor[np.searchsorted(edges, values[:, j])]
         sigma = np.maximum(sigma, self.sigma_floor)
