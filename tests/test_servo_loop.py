@@ -185,33 +185,16 @@ def test_the_same_loop_runs_through_a_calibration_file(sensor, tmp_path):
         assert res.reached and not res.stopped
 
 
-class MockSharpSensor:
-    """A stand-in for a near-perfect vision sensor (no network): the simulator's true joints at the
-    frame plus N(0, σ²), σ 0.01 rad. What the loop must cope with once the sensor is sharp."""
-
-    def __init__(self, rig, sigma=0.01, seed=0):
-        import numpy as np
-
-        self.rig, self.sigma, self.joints = rig, sigma, [j.name for j in rig.cfg.joints]
-        self.rng = np.random.default_rng(seed)
-
-    def measure(self, frame):
-        from i2j.sensor import Measurement
-
-        tr = self.rig.truth()
-        return Measurement(frame.t, {j: tr[j] + self.sigma * float(self.rng.standard_normal()) for j in self.joints},
-                           {j: self.sigma for j in self.joints}, frame.index, 0.0)
-
-
 def test_a_sharp_sensor_and_an_uncalibrated_plant_do_not_stop_the_loop_stale():
     from controller.demo import demo_targets
+    from replay_helpers import MockSensor  # the truth plus noise, blind in the slack: no vision
 
     cfg = load_rig("sim")
     cfg.camera.width, cfg.camera.height = 96, 66
     outcomes = {}
     for name, kw in (("loop tuning", {}), ("old tuning", {"accel": 1.0, "reset_after": 1.5})):
         with open_rig(cfg, seed=0) as rig:
-            loop = build_loop(rig, MockSharpSensor(rig), filter_kw=kw)
+            loop = build_loop(rig, MockSensor(rig.truth, noise=0.01), filter_kw=kw)
             runs = []
             for tg in demo_targets(cfg, 6, 0):
                 r = loop.run(tg, timeout=6.0)
@@ -221,7 +204,7 @@ def test_a_sharp_sensor_and_an_uncalibrated_plant_do_not_stop_the_loop_stale():
             outcomes[name] = runs
     # the nominal plant runs ahead of the servo during a move; with too little process noise the
     # gate rejects the sharp readings for longer than the watchdog's 0.3 s (the tuning before
-    # LOOP_FILTER_TUNING's accel 3 and reset_after 0.2 stopped on the fourth target)
+    # LOOP_FILTER_TUNING's accel 3 and reset_after 0.1 stops on the second target)
     assert [s for s, _ in outcomes["loop tuning"]] == [None] * 6
     assert max(e for _, e in outcomes["loop tuning"]) < 0.05
     assert "stale" in [s for s, _ in outcomes["old tuning"]]
