@@ -196,6 +196,11 @@ def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: A
     if missing:
         raise TrainError(f"the data set {ds.root} has no labels for joint(s) {missing} of the model "
                          f"(it has {ds.joints}): adapt on frames labelled with the model's joints")
+    slack = [j for j in joints if ((d.get("calibration") or {}).get(j) or {}).get("slack")]
+    if slack:
+        raise TrainError(f"{path} reads joint(s) {slack} through slack zones (trained with --slack): its network "
+                         "outputs the visible coordinate, which an adaptation's line on the joint would mix up; "
+                         "retrain with 'i2j train --slack ...' on today's frames instead")
     indices = list(indices)
     if len(indices) < 2:
         raise TrainError(f"adaptation needs at least 2 labelled frames; the range holds {len(indices)}")

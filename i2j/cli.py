@@ -166,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--value-loss", choices=["mse", "beta_nll"], help="mse (default): value by MSE, σ by an NLL on the detached value; beta_nll: both by the β-NLL (β 0.5), which turns down samples the image cannot resolve (tendon slack)")
     p.add_argument("--dropout", type=float, help="fast: dropout before the output layer, in [0, 1) (default 0.2; docs/sensor.md compares 0)")
     p.add_argument("--value-map", type=int, metavar="KNOTS", help="correct each joint's reading by a monotone map fitted on the validation set (KNOTS knots, e.g. 20; 0: off): removes the network's systematic compression of the reading")
+    p.add_argument("--slack", action="append", metavar="JOINT=LO:HI[,LO:HI]", help="stretches of a joint (rad; -inf/inf allowed) where the picture does not change, or 'sim' for the simulated arm's; the network learns the visible coordinate and the value map (needs --value-map) maps it back; repeat per joint")
     p.add_argument("--sigma-bins", type=int, help="calibrate σ per band of the predicted value too, N equal-count bands of the validation set (0: one scale per joint)")
     p.add_argument("--jitter", type=float, help="strength of the photometric/shift jitter (0: off; default: the preset's)")
     p.add_argument("--members", type=int, help="members of --arch fast_ensemble (default 3)")

@@ -38,6 +38,8 @@ from i2j.errors import TrainError
 from i2j.models import JointNet, build_model, canonical_arch, default_preprocess
 from i2j.preprocess import Preprocess
 from i2j.sensor import SIGMA_FLOOR_RAD
+from i2j.slack import check_zones, parse_slack, visible, visible_labels
+from i2j.slack import serve as serve_slack
 from i2j.value_map import apply_value_map, fit_value_map
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -101,6 +103,11 @@ class TrainConfig:
         value_map: knots of a monotone correction of each joint's reading fitted on the
             validation set (:mod:`i2j.value_map`; 0: off). It removes the network's systematic
             compression of the reading; σ is then calibrated on the corrected reading.
+        slack: ``{joint: [[lo, hi], ...]}`` (rad): stretches over which the picture does not
+            change (:mod:`i2j.slack`). The network learns those joints' visible coordinate (the
+            zones collapsed); on the validation set (required, with ``value_map``) a value map
+            and σ are fitted in that coordinate, and readings are taken back to the joint by the
+            posterior of :func:`i2j.slack.invert` (the joint's σ scale and bands fitted after).
     """
 
     arch: str = "fast"
@@ -129,6 +136,7 @@ class TrainConfig:
     forward_sigma: str = "next"
     sigma_bins: int = 0
     value_map: int = 0
+    slack: dict = field(default_factory=dict)
 
     @classmethod
     def from_preset(cls, preset: str = "default", **overrides) -> "TrainConfig":
@@ -569,6 +577,11 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     if config.value_map and (not val_idx or config.forward_block):
         raise TrainError("--value-map is fitted on a validation set: give --val-range (held-out frames with "
                          "true labels) and no --forward-block")
+    if config.slack and not config.value_map:
+        raise TrainError("--slack trains on the visible coordinate; the value map maps it back to the joint: "
+                         "give --value-map KNOTS (e.g. 20) and a --val-range")
+    zones = check_zones(config.slack, ds.joints)
+    config = replace(config, slack={n: [list(z) for z in zs] for n, zs in zones.items()})
     labels = ds.labels(true=config.labels == "true")
     used = np.concatenate([labels[train_idx], labels[val_idx]]) if val_idx else labels[train_idx]
     if not np.isfinite(used).all():
@@ -599,7 +612,10 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
             save_checkpoint(out_path, pack(train_state["history"], {}, train_state))
             _write_curves(train_state["history"], out_path)
 
-    history = _fit_model(model, pre, X, Y, config, val=(Xv, Yv) if len(Xv) else None, progress=progress,
+    # with slack zones the network is fitted (and its per-epoch val_mae scored) on the visible
+    # coordinate; the value map and σ below are fitted against the joint itself
+    history = _fit_model(model, pre, X, visible_labels(Y, joints, zones), config,
+                         val=(Xv, visible_labels(Yv, joints, zones)) if len(Xv) else None, progress=progress,
                          state=state, on_epoch=on_epoch, stop_after=stop_after)
     if stop_after is not None and len(history) < config.epochs:
         return TrainResult(out_path, None, history, {}, time.time() - t_start)
@@ -610,16 +626,26 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     elif len(Xv):
         v, s = predict_arrays(model, pre, Xv)
         flat = [j for j in range(len(joints)) if flat_block(Yv[:, j], Y[:, j])]
-        maps = {}
+        maps, slack_cal = {}, {}
         if config.value_map:
             for j in range(len(joints)):
+                if j in flat and joints[j] in zones:
+                    raise TrainError(f"--slack {joints[j]}: its labels barely vary in the validation set "
+                                     f"{_ranges(val_idx)}, so the way back from the visible coordinate cannot be "
+                                     "fitted there: give a --val-range that spans the joint's range")
                 if j in flat:
+                    continue
+                if joints[j] in zones:
+                    slack_cal[j] = _fit_slack(v[:, j], s[:, j], Yv[:, j], zones[joints[j]], Y[:, j], config.value_map)
+                    v[:, j], s[:, j] = serve_slack(v[:, j], s[:, j], slack_cal[j])
                     continue
                 maps[j] = fit_value_map(v[:, j], Yv[:, j], config.value_map)
                 v[:, j] = apply_value_map(v[:, j], np.asarray(maps[j]["x"]), np.asarray(maps[j]["y"]))
         calibration = calibrate(v, s, Yv, joints, on=f"validation {_ranges(val_idx)}", bins=config.sigma_bins)
         for j, m in maps.items():
             calibration[joints[j]]["value_map"] = m
+        for j, c in slack_cal.items():
+            calibration[joints[j]]["slack"] = c
         if flat:  # a joint held constant over the validation set cannot calibrate its σ there
             vt, st = predict_arrays(model, pre, X)
             for j in flat:
@@ -668,6 +694,19 @@ FLAT_BLOCK_FRACTION = 0.1
 SIGMA_FLOOR_FRACTION = 0.5
 
 
+def _fit_slack(v: np.ndarray, s: np.ndarray, truth: np.ndarray, zones, train_labels: np.ndarray, knots: int) -> dict:
+    """A slack joint's calibration (:mod:`i2j.slack`) from validation readings of the visible
+    coordinate ``v``, ``s`` [n] and the joint's true values [n] (rad): a value map and σ's scale in
+    the visible coordinate, the zones, and the span of the training labels (the inversion's prior)."""
+    vt = visible(truth, zones)
+    vmap = fit_value_map(v, vt, knots)
+    vv = apply_value_map(v, np.asarray(vmap["x"]), np.asarray(vmap["y"]))
+    scale_v = calibrate(vv[:, None], s[:, None], vt[:, None], ["v"], on="validation")["v"]["sigma_scale"]
+    span = [float(min(train_labels.min(), truth.min())), float(max(train_labels.max(), truth.max()))]
+    return {"zones": [[float(a), float(b)] for a, b in zones], "span": span, "value_map": vmap,
+            "sigma_scale_v": float(scale_v)}
+
+
 def flat_block(block: np.ndarray, train: np.ndarray) -> bool:
     """True where the labels ``block [n]`` (rad) barely vary against ``train [N]`` (see FLAT_BLOCK_FRACTION)."""
     spread = float(np.std(block)) if len(block) else 0.0
@@ -676,11 +715,13 @@ def flat_block(block: np.ndarray, train: np.ndarray) -> bool:
 
 def _apply_sigma_floor(model, pre, X, Y, joints, calibration: dict) -> None:
     """Store each joint's σ floor (rad) in ``calibration``: see SIGMA_FLOOR_RAD, SIGMA_FLOOR_FRACTION."""
-    v, _ = predict_arrays(model, pre, X)
+    v, s = predict_arrays(model, pre, X)
     for j, name in enumerate(joints):
         c = calibration.setdefault(name, {"sigma_scale": 1.0})
         if c.get("value_map") and len(v):  # the reading as served
             v[:, j] = apply_value_map(v[:, j], np.asarray(c["value_map"]["x"]), np.asarray(c["value_map"]["y"]))
+        if c.get("slack") and len(v):
+            v[:, j], _ = serve_slack(v[:, j], s[:, j], c["slack"])
         med = float(np.median(np.abs(v[:, j] - Y[:, j]))) if len(v) else 0.0
         c["sigma_floor"] = max(SIGMA_FLOOR_RAD, SIGMA_FLOOR_FRACTION * med)
         c["train_median_abs_err"] = med
@@ -845,6 +886,8 @@ def cli(args: argparse.Namespace) -> dict:
     for k in ("batch_size", "lr", "threads", "labels", "forward_block", "forward_sigma", "jitter", "sigma_bins", "value_loss", "value_map"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
+    if getattr(args, "slack", None):
+        over["slack"] = {n: [list(z) for z in zs] for n, zs in parse_slack(args.slack, ds.joints).items()}
     if getattr(args, "augment", None) is not None:
         over["augment"] = [] if args.augment in ("", "none") else (None if args.augment == "all" else args.augment.split(","))
     if getattr(args, "halflife", None) is not None:
