@@ -93,6 +93,12 @@ class JointFilter:
     reset_after : rejections lasting this long (s) make the filter trust the sensor again.
     init_sigma : the σ (rad) a joint's first accepted reading leaves at least: one reading is not
         yet confirmed, and an outlier at start must not lock the good readings out.
+    wide_sigma, wide_inflation : a reading whose σ exceeds ``wide_sigma`` (rad; default inf: off)
+        has its variance multiplied by ``wide_inflation`` (≥ 1). Such a reading says the picture
+        cannot tell the joint (tendon slack): its error is that pose's, the same in every frame
+        of it, so ``wide_inflation`` frames together count as one reading, and a still arm's
+        stream of them does not drag the estimate to the zone's mean. It is still a reading: it
+        keeps the estimate from going stale and is gated as any other.
     engine : ``"fast"`` or ``"filterpy"`` (same equations; see the module docstring).
     """
 
@@ -102,7 +108,7 @@ class JointFilter:
                  model_error: float = 0.2, bias_sigma: float = 0.03, bias_tau: float = 2.0,
                  tau_d: float = math.inf, history: float = 1.0,
                  reset_after: float = 1.5, gate_after_reject: float = 0.9, init_sigma: float = 1.0,
-                 engine: str = "fast"):
+                 wide_sigma: float = math.inf, wide_inflation: float = 1.0, engine: str = "fast"):
         self.joints: list[str] = list(joints)
         if not self.joints:
             raise EstimationError("JointFilter needs at least one joint name")
@@ -111,12 +117,14 @@ class JointFilter:
         for k, v in dict(sigma0=sigma0, rate_sigma0=rate_sigma0, accel=accel, free_accel=free_accel,
                          walk=walk, model_error=model_error, bias_sigma=bias_sigma, bias_tau=bias_tau,
                          tau_d=tau_d, history=history,
-                         reset_after=reset_after, init_sigma=init_sigma).items():
+                         reset_after=reset_after, init_sigma=init_sigma, wide_sigma=wide_sigma,
+                         wide_inflation=wide_inflation).items():
             v = _num(v, k)
-            if math.isnan(v) or v < 0 or (k in ("sigma0", "tau_d", "bias_tau") and v <= 0) or (
-                    math.isinf(v) and k != "tau_d"):
+            if math.isnan(v) or v < 0 or (k in ("sigma0", "tau_d", "bias_tau", "wide_sigma") and v <= 0) or (
+                    math.isinf(v) and k not in ("tau_d", "wide_sigma")) or (k == "wide_inflation" and v < 1):
                 raise EstimationError(f"JointFilter: {k} = {v!r} must be a number "
-                                      + ("> 0 (inf allowed)" if k == "tau_d" else
+                                      + ("> 0 (inf allowed)" if k in ("tau_d", "wide_sigma") else
+                                         "≥ 1, finite" if k == "wide_inflation" else
                                          "> 0, finite" if k in ("sigma0", "bias_tau") else "≥ 0, finite"))
         for k, v in (("gate", gate), ("gate_after_reject", gate_after_reject)):
             if not 0.0 < v < 1.0:
@@ -144,6 +152,7 @@ class JointFilter:
         self.bias_tau = float(bias_tau)
         self.history = float(history)
         self.reset_after = float(reset_after)
+        self.wide_sigma, self.wide_inflation = float(wide_sigma), float(wide_inflation)
         self._init_var = float(init_sigma) ** 2
         self.engine = engine
         self._kf = None
@@ -340,7 +349,10 @@ class JointFilter:
                 raise EstimationError(
                     f"measurement at t = {t:.6f} s: joint {n!r} reads {z} with sigma {s} rad; "
                     "a reading without a value must carry sigma = inf")
-            out[i] = (z, s * s)
+            r = s * s
+            if s > self.wide_sigma:
+                r *= self.wide_inflation  # its error is the pose's, shared by the frames to come
+            out[i] = (z, r)
         return t, out
 
     # ----------------------------------------------------------------------------------------

@@ -246,6 +246,31 @@ def test_an_outlier_as_first_reading_does_not_lock_the_filter_out():
     assert abs(f.state[0]["a"]) < 0.05 and f.stats["rejected"] == 0
 
 
+def test_wide_readings_count_as_one_per_wide_inflation_frames():
+    # The same information as the weighted mean, with every reading wider than wide_sigma
+    # weighted 1/wide_inflation: a still joint seen in the slack (σ 0.5, always the same wrong
+    # 0.6 rad) must not be dragged there by a second of frames; sharp readings are untouched.
+    def run(**kw):
+        f = JointFilter(["b"], q0={"b": 0.0}, sigma0=0.1, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0,
+                        bias_sigma=0.0, init_sigma=0.0, gate=0.999999, **kw)
+        for k in range(30):
+            f.update(Reading(t=k / 30, q={"b": 0.6}, sigma={"b": 0.5}))
+        return f.state[0]["b"]
+
+    plain, wide = run(), run(wide_sigma=0.2, wide_inflation=30.0)
+    info = 1 / 0.1**2
+    assert plain == pytest.approx(0.6 * (30 / 0.25) / (info + 30 / 0.25), rel=1e-9)
+    assert wide == pytest.approx(0.6 * (1 / 0.25) / (info + 1 / 0.25), rel=1e-9)
+    assert wide < 0.1 < 0.3 < plain
+    f = JointFilter(["b"], sigma0=2.0, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0, bias_sigma=0.0,
+                    init_sigma=0.0, wide_sigma=0.2, wide_inflation=30.0)
+    f.update(Reading(t=0.0, q={"b": 0.3}, sigma={"b": 0.1}))  # sharp: as without the option
+    assert f.state[2]["b"][0, 0] == pytest.approx(1 / (1 / 4 + 1 / 0.01), rel=1e-9)
+    for bad in (dict(wide_sigma=0.0), dict(wide_inflation=0.5), dict(wide_inflation=math.inf)):
+        with pytest.raises(EstimationError, match="wide_"):
+            JointFilter(["b"], **bad)
+
+
 def test_occlusion_burst_rejected_then_recovers_and_a_wrong_model_is_given_up():
     params = {"a": {"tau": 0.05}}
     f = JointFilter(["a"], params)
