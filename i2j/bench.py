@@ -1,6 +1,6 @@
 """``i2j bench sensor``: one frame end to end (BGR array in, values and σ out), side by side.
 
-The default (``fast``) and the paper's VGG-16 at 300×300 run in one process on the same
+The default (the shipped ``sim`` model: ``fast`` or an ensemble of ``fast`` members) and the paper's VGG-16 at 300×300 run in one process on the same
 480×330 frames with ``torch.set_num_threads(2)`` (the budget of a 2-core machine). Latency does
 not depend on the weights' values, so where the shipped model is absent an untrained model of
 the same architecture and input size stands in (the summary says which was used).
@@ -18,10 +18,11 @@ from i2j.models import build_model, default_preprocess
 from i2j.sensor import WEIGHTS_DIR, JointSensor
 
 
-def _sensor(arch: str, shipped: str | None) -> tuple[JointSensor, str]:
+def _sensor(arch: str, shipped: str | None, family: tuple[str, ...] = ()) -> tuple[JointSensor, str]:
+    """The shipped model ``shipped`` if it is of ``arch`` (or of ``family``), else an untrained ``arch``."""
     if shipped and (WEIGHTS_DIR / f"{shipped}.pt").is_file():
         s = JointSensor.load(shipped)
-        if s.arch == arch:
+        if s.arch == arch or s.arch in family:
             return s, f"shipped {shipped}"
     pre = default_preprocess(arch)
     torch.manual_seed(0)
@@ -52,7 +53,8 @@ def bench_sensor(quick: bool = False, threads: int = 2, model: str | None = None
     if model:
         fast, fast_src = JointSensor.load(model), str(model)
     else:
-        fast, fast_src = _sensor("fast", "sim")
+        # the real-time default as shipped: the sim model (a fast model or an ensemble of them)
+        fast, fast_src = _sensor("fast", "sim", family=("fast_ensemble",))
     vgg, vgg_src = _sensor("vgg16", None)
     r_fast = time_sensor(fast, frames, 40 if quick else 400, 5 if quick else 30)
     r_vgg = time_sensor(vgg, frames, 3 if quick else 20, 1 if quick else 3)
