@@ -369,6 +369,9 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         workers: decode threads for ``prefetch``.
         threads: with ``model``, torch intra-op threads for the network during the replay
             (default 1, as the live loop runs it; restored afterwards); None: torch's setting as it is.
+            With the shipped 3-member ensemble on `bench replay`'s recording (2 cores, load 0.6):
+            1 thread with prefetch 14.8× real time, 2 threads sequential 13.6×, 1 thread
+            sequential 10.4×.
             The thread count changes the network's float32 rounding (~1e-7 rad), prefetch does not.
     """
     import logging
@@ -471,6 +474,14 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         if threads is not None:
             torch.set_num_threads(int(threads))
         net_threads = torch.get_num_threads()
+        # one warm-up batch of each size the replay will run (the full batch and the last, shorter
+        # one), on these threads: the first call of a shape builds its kernels and a traced form
+        # re-specialises; once per process, so counted with the model's load, not the replay's work
+        t_w = time.perf_counter()
+        h, w = sensor.preprocess.height, sensor.preprocess.width
+        for n in sorted({min(batch, len(frames)), len(frames) % batch} - {0}):
+            sensor.predict_prepared(np.zeros((n, h, w, 3), np.uint8))
+        t_load += time.perf_counter() - t_w
     try:
         loop.start()
         start_frames = cam.count  # frames the loop took to accept a first reading (as live)
@@ -551,7 +562,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     wall = time.perf_counter() - t_wall0
     cpu = time.process_time() - cpu0
     duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
-    work = wall - t_load  # loading (and tracing) a model is once per process, not per frame
+    work = wall - t_load  # loading (tracing, warming up) a model is once per process, not per frame
     timing = {"wall_s": wall, "recording_s": duration, "speedup": duration / work if work > 0 else math.inf,
               "model_load_s": t_load, "cpu_s": cpu, "read_s": t_read, "sensor_s": cam.sensor_s,
               "sensor_prepare_s": cam.prepare_s,
