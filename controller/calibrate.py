@@ -273,10 +273,14 @@ def sigma_threshold(probe_sigma, sigma_max: float = 0.15, rel: float = 1.3, ceil
     return float(min(ceiling, max(sigma_max, rel * np.percentile(s, 25))))
 
 
-def choose_window(probe: dict[str, np.ndarray], sigma_max: float, min_slope: float = 0.4) -> tuple[float, float] | None:
+def choose_window(probe: dict[str, np.ndarray], sigma_max: float, min_slope: float = 0.4,
+                  enough: float = math.inf) -> tuple[float, float] | None:
     """The longest command interval (rad) where the sensor sees the joint: σ below ``sigma_max``
     and the probe's local slope dq/du at least ``min_slope`` × the median slope (slack makes it flat).
-    None when no two neighbouring levels qualify."""
+    Intervals at least ``enough`` rad long count as equally long (the excitation uses no more),
+    and among those the one nearest command 0 wins: the offset is the joint at command 0, so a
+    window far from it extrapolates any error of the fitted gain into the offset. None when no
+    two neighbouring levels qualify."""
     u, y, s = probe["u"], probe["y"], probe["sigma"]
     if len(u) < 2:
         return None
@@ -288,17 +292,23 @@ def choose_window(probe: dict[str, np.ndarray], sigma_max: float, min_slope: flo
     # flattens it, which is not the sensor's blindness
     steep[0] = np.isfinite(slope[0]) and sign * slope[0] > 0
     ok_seg = steep & (s[:-1] <= sigma_max) & (s[1:] <= sigma_max)
-    best, cur, best_span = None, None, 0.0
+    runs, cur = [], None
     for i, ok in enumerate(ok_seg):
         if ok:
             cur = (cur[0], i + 1) if cur else (i, i + 1)
-            span = u[cur[1]] - u[cur[0]]
-            if span > best_span:
-                best, best_span = cur, span
-        else:
+        elif cur:
+            runs.append(cur)
             cur = None
-    if best is None:
+    if cur:
+        runs.append(cur)
+    if not runs:
         return None
+
+    def key(r):
+        lo, hi = float(u[r[0]]), float(u[r[1]])
+        return (min(hi - lo, enough), -max(lo, -hi, 0.0))
+
+    best = max(runs, key=key)
     return float(u[best[0]]), float(u[best[1]])
 
 
@@ -604,7 +614,8 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
                                      below=max(float(jcfg.min), lo - 0.5))
                 probes[name] = probe
                 s_cut = sigma_threshold(probe["sigma"], sigma_max)
-                win = choose_window(probe, s_cut)
+                # a stretch as long as the widest window excited is long enough
+                win = choose_window(probe, s_cut, enough=plan.max_window)
                 if win is not None:  # keep clear of the slack beyond the ends
                     win = (max(lo, win[0] + plan.edge_margin), min(hi, win[1] - plan.edge_margin))
             else:

@@ -93,6 +93,21 @@ def test_window_avoids_where_the_sensor_is_blind():
     assert lo == pytest.approx(-3.0) and hi <= 1.0 + 1e-9
 
 
+def test_choose_window_prefers_the_stretch_nearest_command_zero_once_both_are_long_enough():
+    # two stretches the sensor sees, slack between (flat, wide σ) and beyond: [-3, -0.25] and [2, 5]
+    u = np.round(np.arange(-5.0, 5.01, 0.25), 2)
+    seen = ((u >= -3.0) & (u <= -0.25)) | ((u >= 2.0) & (u <= 5.0))
+    y = np.where(u < -3.0, -3.0, np.where((u > -0.25) & (u < 2.0), 0.9, u))
+    s = np.where(seen, 0.03, 0.4)
+    probe = {"u": u, "y": y, "sigma": s}
+    # the longest stretch wins while neither is long enough: [2, 5] is 3 rad, [-3, -0.25] 2.75
+    assert choose_window(probe, sigma_max=0.15) == pytest.approx((2.0, 5.0))
+    # both longer than the window excited: the one nearer command 0 (the offset's reference)
+    assert choose_window(probe, sigma_max=0.15, enough=2.5) == pytest.approx((-3.0, -0.25))
+    # a stretch shorter than enough loses to a longer one whatever its place
+    assert choose_window(probe, sigma_max=0.15, enough=2.9) == pytest.approx((2.0, 5.0))
+
+
 def _calib(**kw) -> dict:
     j = {"offset": 0.1, "gain": 1.05, "backlash": 0.12, "deadband": 0.03, "tau": 0.08, "dead_time": 0.02} | kw
     return new_calibration({"b": j | {"sigma": {k: 0.001 for k in j}}}, rig="sim", model="sim", vision_latency=0.01)
