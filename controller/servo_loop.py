@@ -194,6 +194,11 @@ class ServoLoop:
         log_images: log camera images to the recorder (every ``image_every``-th frame).
         compute_latency: latency charged to a simulated clock per frame, s, or "measured".
         adapt_map: fit the static map online (``controller.static_map``).
+        map_prior_sigma: optional ``{joint: (σ offset rad, σ gain)}``, the online map's prior σ
+            around the plant's map (default: ``StaticMapEstimator``'s, for a nominal plant).
+            ``build_loop`` gives a calibration's own standard errors: a trusted calibration
+            measured the map with designed excitation, and refitting it from the poses a run
+            visits would only import the network's error at those poses.
         filter_joint_space: tell the filter joint-space goals (its servo model: offset 0, gain 1).
     """
 
@@ -201,7 +206,8 @@ class ServoLoop:
                  recorder=None, clock=None, *, truth: Callable[[], dict] | None = None,
                  tolerance: float = 0.05, hold_frames: int = 10, stale_after: float = 0.3,
                  log_images: bool = True, image_every: int = 1, compute_latency: float | str = 0.015,
-                 adapt_map: bool = True, filter_joint_space: bool = True) -> None:
+                 adapt_map: bool = True, map_prior_sigma: Mapping | None = None,
+                 filter_joint_space: bool = True) -> None:
         self.camera, self.sensor, self.filter = camera, sensor, filter
         self.servos = dict(servos)
         self.limits: dict[str, JointLimits] = as_limits(limits)
@@ -239,7 +245,9 @@ class ServoLoop:
         if adapt_map:
             from controller.static_map import StaticMapEstimator
 
-            self.maps = {n: StaticMapEstimator(law.joints[n].plant.offset, law.joints[n].plant.gain)
+            prior = dict(map_prior_sigma or {})
+            self.maps = {n: StaticMapEstimator(law.joints[n].plant.offset, law.joints[n].plant.gain,
+                                               **({"prior_sigma": tuple(prior[n])} if n in prior else {}))
                          for n in self.joints}
 
     # ------------------------------------------------------------------ events and safety
@@ -591,6 +599,13 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
             if n in calib["joint"]:
                 plants[n] = plants[n].calibrated(plant_figures(calib, n))
         vision_latency = float(calib.get("calibration", {}).get("vision_latency", vision_latency))
+        if "map_prior_sigma" not in loop_kw:
+            # the compensated servo's map is the calibration's: the online fit starts from it with
+            # the calibration's own σ (floored at 1 mrad), not the nominal prior's (docs/controller.md)
+            loop_kw = dict(loop_kw, map_prior_sigma={
+                n: (max(float(c["sigma"]["offset"]), 1e-3), max(float(c["sigma"]["gain"]), 1e-3))
+                for n, c in calib["joint"].items() if n in joints and isinstance(c.get("sigma"), dict)
+                and {"offset", "gain"} <= set(c["sigma"])})
     from controller.law import ControlLaw
 
     limits = limits_from_rig(cfg, plants=plants)

@@ -5,6 +5,7 @@ shipped ``sim`` model, the real JointFilter, real SimServos, a real .rrd read ba
 import math
 import os
 
+import numpy as np
 import pytest
 
 from controller.limits import TargetError
@@ -181,8 +182,20 @@ def test_the_same_loop_runs_through_a_calibration_file(sensor, tmp_path):
         assert all(isinstance(s, CompensatedServo) for s in loop.servos.values())
         assert {law.plant.source for law in loop.law.joints.values()} == {"calibration"}
         assert loop.law.joints["a"].plant.tau == 0.08
+        # the online map starts from the calibration with the calibration's own σ (no σ in this
+        # file: the nominal prior), and with σ given it hardly moves from readings that disagree
+        assert np.allclose(loop.maps["b"].L0, np.diag([1 / 0.5**2, 1 / 0.15**2]))
         res = loop.run({"a": 10.2, "b": 1.5}, timeout=4.0)
         assert res.reached and not res.stopped
+    for n in calib["joint"]:
+        calib["joint"][n]["sigma"] = {k: 0.002 for k in ("offset", "gain", "backlash", "deadband", "tau", "dead_time")}
+    with _rig() as rig:
+        loop = build_loop(rig, sensor, calib=calib)
+        assert np.allclose(loop.maps["b"].L0, np.diag([1 / 0.002**2, 1 / 0.002**2]))
+        est = loop.maps["b"]
+        for _ in range(200):  # 200 resting frames all 0.05 rad off the map
+            est.add(1.0, 1.05, 0.03)
+        assert abs(est.estimate[0]) + abs(est.estimate[1] - 1.0) < 0.01
 
 
 def test_a_sharp_sensor_and_an_uncalibrated_plant_do_not_stop_the_loop_stale():
