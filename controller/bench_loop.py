@@ -93,14 +93,15 @@ class _LimitWatch:
 
 
 def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: int = 0, calib=None,
-              record: str | None = None, sensor=None, hold_frames: int = 10, threads: int = 1) -> dict:
+              record: str | None = None, sensor=None, hold_frames: int = 10, threads: int = 1,
+              rig: str = "sim") -> dict:
     """Both phases (see the module docstring); returns the figures (rad, s, ms). ``threads``:
-    torch threads for the network (``servo_loop.loop_threads``)."""
+    torch threads for the network (``servo_loop.loop_threads``). ``rig``: ``"sim"`` or a rig file
+    whose servos and camera are all simulated (:func:`simulated_rig`)."""
     from controller.perturbed_camera import PerturbedCamera
     from controller.servo_loop import build_loop, loop_threads
     from i2j.perturb import PERTURBATIONS
     from rig.assembly import open_rig
-    from rig.rigfile import load_rig
     from rig.telemetry import Recorder
 
     loop_threads(threads)
@@ -108,7 +109,7 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
         from i2j.sensor import JointSensor
 
         sensor = JointSensor.load(model)
-    cfg = load_rig("sim")
+    cfg = simulated_rig(rig)
     tmp = None
     if record is None:
         tmp = tempfile.TemporaryDirectory(prefix="i2j-bench-loop-")
@@ -195,19 +196,34 @@ def compare(calib, **kw) -> dict:
     return {"nominal": run_bench(calib=None, **kw), "calibrated": run_bench(calib=calib, **kw)}
 
 
-def sensorless_calibration(out: str, model: str = "sim", seed: int = 0, sensor=None) -> tuple[str | None, dict]:
+def simulated_rig(rig: str = "sim"):
+    """The rig file ``rig`` (or the built-in ``"sim"``) for a bench: every servo ``"sim"`` and the
+    camera ``"sim"`` — a bench drives its targets as fast as it can and reads the simulator's truth;
+    on hardware use ``i2j servo``. A rig file's ``[joint.sim]`` keys are the imperfections injected."""
+    from rig.errors import RigFileError
+    from rig.rigfile import load_rig
+
+    cfg = load_rig(rig)
+    real = [j.name for j in cfg.joints if j.servo != "sim"] + (["camera"] if cfg.camera.source != "sim" else [])
+    if real:
+        raise RigFileError(f"bench loop runs on a simulated rig; {cfg.path} has real parts ({', '.join(real)}): "
+                           "set servo = \"sim\" and camera source = \"sim\" to bench it, or use 'i2j servo' on hardware")
+    return cfg
+
+
+def sensorless_calibration(out: str, model: str = "sim", seed: int = 0, sensor=None,
+                           rig: str = "sim") -> tuple[str | None, dict]:
     """``i2j calibrate`` on the bench's simulated rig with the bench's model, the camera as the only
     measurement, written to ``out`` when trusted: ``(out or None when refused, its summary)``. The
     summary carries the fitted values, their σ, the injected (hidden) values and the errors (rad, s)."""
     from controller.calibrate import calibrate, summary
     from controller.calibration import save_calibration
-    from rig.rigfile import load_rig
 
     if sensor is None:
         from i2j.sensor import JointSensor
 
         sensor = JointSensor.load(model)
-    cfg = load_rig("sim")
+    cfg = simulated_rig(rig)
     t0 = time.perf_counter()
     res = calibrate(cfg, sensor, seed=seed)
     summ = summary(res, cfg)
@@ -221,7 +237,7 @@ def sensorless_calibration(out: str, model: str = "sim", seed: int = 0, sensor=N
 def cli(args: argparse.Namespace) -> dict:
     quick = bool(getattr(args, "quick", False))
     kw = dict(model=getattr(args, "model", None) or "sim", targets=8 if quick else 50, perturbed=3 if quick else 12,
-              seed=int(getattr(args, "seed", 0) or 0))
+              seed=int(getattr(args, "seed", 0) or 0), rig=getattr(args, "rig", None) or "sim")
     calib = getattr(args, "calib", None)
     cal_summary = None
     with tempfile.TemporaryDirectory(prefix="i2j-bench-calib-") as tmp:
@@ -229,7 +245,8 @@ def cli(args: argparse.Namespace) -> dict:
             # The product's flow: calibrate the servos through the camera and the same model,
             # then servo with that calibration (the file lives for the bench; its figures are in
             # the summary); a refused calibration leaves the bench uncalibrated.
-            calib, cal_summary = sensorless_calibration(os.path.join(tmp, "CALIB.toml"), kw["model"], seed=kw["seed"])
+            calib, cal_summary = sensorless_calibration(os.path.join(tmp, "CALIB.toml"), kw["model"], seed=kw["seed"],
+                                                        rig=kw["rig"])
         out = _bench_side_by_side(calib, kw) if calib else run_bench(calib=None, **kw)
     if cal_summary is not None:
         out["sensorless_calibration"] = cal_summary

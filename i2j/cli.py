@@ -243,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", help="model for sensor/loop/replay benches (default: the shipped sim model)")
     p.add_argument("--calib", help="loop: also run with this CALIB.toml, side by side with the uncalibrated loop")
     p.add_argument("--calibrate", action="store_true", help="loop: first calibrate the simulated rig sensorlessly with the same model (i2j calibrate), then run with and without that calibration side by side")
+    p.add_argument("--rig", help="loop: 'sim' (default) or a rig file whose servos and camera are simulated; its joints' sim keys are the imperfections injected (e.g. examples/rigs/sim_injected.toml)")
     p.add_argument("--seed", type=int, default=0)
     return ap
 

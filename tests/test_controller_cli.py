@@ -74,3 +74,22 @@ def test_perturbed_camera_perturbs_and_bursts():
     assert pc.stats["bursts"] >= 1 and pc.stats["occluded"] >= 3
     with pytest.raises(ValueError, match="not one of"):
         PerturbedCamera(cam, "blur")
+
+
+def test_bench_loop_runs_on_a_rig_file_with_simulated_parts_only(tmp_path, capsys):
+    from conftest import ROOT
+    from controller.bench_loop import simulated_rig
+    from rig.errors import RigFileError
+
+    cfg = simulated_rig(str(ROOT / "examples" / "rigs" / "sim_injected.toml"))
+    b = cfg.joint("b")
+    assert (b.sim_value("offset"), b.sim_value("gain"), b.sim_value("backlash")) == (0.1, 1.05, 0.15)
+    text = (ROOT / "examples" / "rigs" / "sim_injected.toml").read_text()
+    real = tmp_path / "real.toml"  # joint b on a Dynamixel servo
+    real.write_text(text[:text.rindex("[[joint]]")] + '[[joint]]\nname = "b"\nservo = "dynamixel"\n'
+                    'port = "/dev/ttyUSB0"\nid = 2\nmodel = "ax-12a"\nmin = -5.24\nmax = 5.24\n')
+    with pytest.raises(RigFileError, match=r"real parts \(b\)"):
+        simulated_rig(str(real))
+    # through the command line: the refusal is a clear error, exit 2, before anything moves
+    assert main(["bench", "loop", "--quick", "--rig", str(real)]) == 2
+    assert "real parts" in capsys.readouterr().err
