@@ -109,15 +109,26 @@ def visible_labels(Y: np.ndarray, joints: Sequence[str], zones: Zones) -> np.nda
 GRID_POINTS = 2048
 
 
+#: zone weights :func:`choose_zone_weight` tries, largest first
+ZONE_WEIGHTS = (1.0, 0.3, 0.1, 0.03, 0.01)
+#: share of a zone's held-out errors its readings' 2σ must hold for a zone weight to be taken
+ZONE_COVER = 0.94
+
+
 def invert(v: np.ndarray, sigma_v: np.ndarray, zones: Sequence[tuple[float, float]],
-           span: tuple[float, float], points: int = GRID_POINTS) -> tuple[np.ndarray, np.ndarray]:
+           span: tuple[float, float], points: int = GRID_POINTS,
+           zone_weight: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Readings of the visible coordinate back to the joint: ``(q [N], σ_q [N])``, rad.
 
-    The posterior of q given a reading ``v`` [N] with σ ``sigma_v`` [N] (rad), under a uniform
-    prior over ``span`` (the joint's training range): its mean and standard deviation on a grid of
+    The posterior of q given a reading ``v`` [N] with σ ``sigma_v`` [N] (rad), under a prior over
+    ``span`` (the joint's training range) that is flat outside the zones and ``zone_weight`` times
+    that inside them (1: flat everywhere): its mean and standard deviation on a grid of
     ``points``. Away from a zone's point this is the shifted reading with σ_v; at the point it is
     the zone's mean with about its width / √12 (nothing in the picture tells where in the zone
-    the joint is); in between it moves smoothly from one to the other, as the evidence does.
+    the joint is); in between it moves smoothly from one to the other, as the evidence does. A
+    zone holds much prior mass at one value of v, so under a flat prior a reading near the zone's
+    edge is pulled into the zone; a smaller ``zone_weight`` keeps such readings outside
+    (:func:`choose_zone_weight`).
     """
     v = np.asarray(v, float).ravel()
     s = np.maximum(np.asarray(sigma_v, float).ravel(), 1e-6)
@@ -125,6 +136,11 @@ def invert(v: np.ndarray, sigma_v: np.ndarray, zones: Sequence[tuple[float, floa
     q = np.linspace(lo, hi, int(points))
     vq = visible(q, zones)
     logl = -0.5 * ((v[:, None] - vq[None, :]) / s[:, None]) ** 2
+    if zone_weight != 1.0:
+        inside = np.zeros(q.shape, bool)
+        for zlo, zhi in zones:
+            inside |= (q > zlo) & (q < zhi)
+        logl = logl + np.where(inside, math.log(zone_weight), 0.0)[None, :]
     w = np.exp(logl - logl.max(axis=1, keepdims=True))
     w /= w.sum(axis=1, keepdims=True)
     mean = w @ q
@@ -141,7 +157,30 @@ def serve(v_raw: np.ndarray, sigma_raw: np.ndarray, cal: Mapping) -> tuple[np.nd
     x, y = np.asarray(cal["value_map"]["x"], float), np.asarray(cal["value_map"]["y"], float)
     vv = apply_value_map(np.asarray(v_raw, float), x, y)
     return invert(vv, np.asarray(sigma_raw, float) * float(cal["sigma_scale_v"]),
-                  [tuple(z) for z in cal["zones"]], tuple(cal["span"]))
+                  [tuple(z) for z in cal["zones"]], tuple(cal["span"]), zone_weight=float(cal.get("zone_weight", 1.0)))
+
+
+def choose_zone_weight(vv: np.ndarray, sigma_v: np.ndarray, truth: np.ndarray, zones, span,
+                       min_inside: int = 20) -> tuple[float, float | None]:
+    """The zone weight for :func:`invert`, from held-out readings ``vv`` (through the value map),
+    their σ_v and the joint's true values [n] (rad): the smallest of :data:`ZONE_WEIGHTS` whose
+    readings of samples inside a zone keep 2σ_q around at least :data:`ZONE_COVER` of their
+    errors — readings outside the zones as sharp as the data allow, readings inside still honest.
+    ``(1.0, None)`` with fewer than ``min_inside`` such samples. Returns (weight, its coverage)."""
+    truth = np.asarray(truth, float)
+    inside = np.zeros(truth.shape, bool)
+    for zlo, zhi in zones:
+        inside |= (truth > zlo) & (truth < zhi)
+    if inside.sum() < min_inside:
+        return 1.0, None
+    best = (1.0, None)
+    for w in ZONE_WEIGHTS:
+        q, sq = invert(vv[inside], sigma_v[inside], zones, span, zone_weight=w)
+        cover = float(np.mean(np.abs(q - truth[inside]) <= 2 * sq))
+        if cover < ZONE_COVER:
+            break
+        best = (w, cover)
+    return best
 
 
 def check_slack_calibration(cal, what: str) -> dict:
@@ -154,7 +193,10 @@ def check_slack_calibration(cal, what: str) -> dict:
     except (KeyError, TypeError, ValueError):
         raise CheckpointError(f"{what} is not a slack calibration (zones, span, sigma_scale_v, value_map): "
                               "the file is damaged or not from 'i2j train'") from None
-    if not (zones and span[0] < span[1] and math.isfinite(scale) and scale > 0):
-        raise CheckpointError(f"{what} is malformed (zones {zones}, span {span}, sigma_scale_v {scale}): "
+    weight = cal.get("zone_weight", 1.0) if hasattr(cal, "get") else 1.0
+    if not (zones and span[0] < span[1] and math.isfinite(scale) and scale > 0
+            and isinstance(weight, (int, float)) and 0 < weight <= 1):
+        raise CheckpointError(f"{what} is malformed (zones {zones}, span {span}, sigma_scale_v {scale}, "
+                              f"zone_weight {weight!r}): "
                               "the file is damaged or not from 'i2j train'")
     return dict(cal)

@@ -38,7 +38,7 @@ from i2j.errors import TrainError
 from i2j.models import JointNet, build_model, canonical_arch, default_preprocess
 from i2j.preprocess import Preprocess
 from i2j.sensor import SIGMA_FLOOR_RAD
-from i2j.slack import check_zones, parse_slack, visible, visible_labels
+from i2j.slack import check_zones, choose_zone_weight, parse_slack, visible, visible_labels
 from i2j.slack import serve as serve_slack
 from i2j.value_map import apply_value_map, fit_value_map
 
@@ -697,14 +697,16 @@ SIGMA_FLOOR_FRACTION = 0.5
 def _fit_slack(v: np.ndarray, s: np.ndarray, truth: np.ndarray, zones, train_labels: np.ndarray, knots: int) -> dict:
     """A slack joint's calibration (:mod:`i2j.slack`) from validation readings of the visible
     coordinate ``v``, ``s`` [n] and the joint's true values [n] (rad): a value map and σ's scale in
-    the visible coordinate, the zones, and the span of the training labels (the inversion's prior)."""
+    the visible coordinate, the zones, the span of the training labels and the zone weight (the
+    inversion's prior, :func:`i2j.slack.choose_zone_weight`)."""
     vt = visible(truth, zones)
     vmap = fit_value_map(v, vt, knots)
     vv = apply_value_map(v, np.asarray(vmap["x"]), np.asarray(vmap["y"]))
     scale_v = calibrate(vv[:, None], s[:, None], vt[:, None], ["v"], on="validation")["v"]["sigma_scale"]
     span = [float(min(train_labels.min(), truth.min())), float(max(train_labels.max(), truth.max()))]
+    weight, cover = choose_zone_weight(vv, s * scale_v, truth, zones, span)
     return {"zones": [[float(a), float(b)] for a, b in zones], "span": span, "value_map": vmap,
-            "sigma_scale_v": float(scale_v)}
+            "sigma_scale_v": float(scale_v), "zone_weight": float(weight), "zone_cover_2s": cover}
 
 
 def flat_block(block: np.ndarray, train: np.ndarray) -> bool:

@@ -73,6 +73,7 @@ def test_training_with_slack_zones_serves_the_joint_and_refuses_what_cannot_work
     _, d = load_checkpoint(tmp_path / "m.pt")
     c = d["calibration"]["b"]["slack"]
     assert c["zones"] == [[0.2, 0.5]] and "value_map" not in d["calibration"]["b"]
+    assert c["zone_weight"] in (1.0, 0.3, 0.1, 0.03, 0.01)
     assert "slack" not in d["calibration"]["a"] and "value_map" in d["calibration"]["a"]
     # the network's own output is the visible coordinate; the sensor serves the joint
     imgs = [ds.image(i) for i in range(40, 64)]
@@ -92,3 +93,35 @@ def test_training_with_slack_zones_serves_the_joint_and_refuses_what_cannot_work
     save_checkpoint(tmp_path / "bad.pt", d)
     with pytest.raises(CheckpointError, match="slack"):
         JointSensor.load(tmp_path / "bad.pt")
+
+
+def test_a_smaller_zone_weight_keeps_readings_near_a_zone_outside_and_is_chosen_honestly():
+    from i2j.slack import ZONE_COVER, ZONE_WEIGHTS, choose_zone_weight
+
+    span = (-5.24, 5.24)
+    # a reading 0.06 rad below the zone's point (σ 0.03): the flat prior pulls it into the zone
+    q1, _ = invert(np.array([-0.06]), np.array([0.03]), SIM, span)
+    q3, s3 = invert(np.array([-0.06]), np.array([0.03]), SIM, span, zone_weight=0.03)
+    assert q1[0] > q3[0] and abs(q3[0] + 0.06) < abs(q1[0] + 0.06)
+    # a reading at the point still reads the zone, with a σ as wide as the zone
+    q0, s0 = invert(np.array([0.0]), np.array([0.03]), SIM, span, zone_weight=0.03)
+    assert 0.0 < q0[0] < 1.75 and s0[0] > 0.3
+    # chosen on held-out readings: the smallest weight whose zone readings keep 2σ honest
+    rng = np.random.default_rng(0)
+    truth = np.concatenate([rng.uniform(-3.5, -0.1, 150), rng.uniform(1.85, 5.0, 150), rng.uniform(0.0, 1.75, 100)])
+    s_v = np.full(truth.size, 0.03)
+    v = visible(truth, SIM) + rng.normal(0, 0.03, truth.size)
+    w, cover = choose_zone_weight(v, s_v, truth, SIM, span)
+    assert w in ZONE_WEIGHTS and cover >= ZONE_COVER
+    inside = (truth > 0) & (truth < 1.75)
+    if w != ZONE_WEIGHTS[-1]:  # the next smaller weight would have broken the zone's σ
+        smaller = ZONE_WEIGHTS[ZONE_WEIGHTS.index(w) + 1]
+        q, sq = invert(v[inside], s_v[inside], SIM, span, zone_weight=smaller)
+        assert np.mean(np.abs(q - truth[inside]) <= 2 * sq) < ZONE_COVER
+    assert choose_zone_weight(v[~inside], s_v[~inside], truth[~inside], SIM, span) == (1.0, None)
+    cal = {"zones": [list(z) for z in SIM], "span": list(span), "sigma_scale_v": 1.0,
+           "value_map": {"x": [-4.0, 4.0], "y": [-4.0, 4.0]}, "zone_weight": 0.0}
+    from i2j.slack import check_slack_calibration
+
+    with pytest.raises(CheckpointError, match="zone_weight"):
+        check_slack_calibration(cal, "test")
