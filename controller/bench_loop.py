@@ -199,7 +199,8 @@ def compare(calib, **kw) -> dict:
 def simulated_rig(rig: str = "sim"):
     """The rig file ``rig`` (or the built-in ``"sim"``) for a bench: every servo ``"sim"`` and the
     camera ``"sim"`` — a bench drives its targets as fast as it can and reads the simulator's truth;
-    on hardware use ``i2j servo``. A rig file's ``[joint.sim]`` keys are the imperfections injected."""
+    on hardware use ``i2j servo``. A simulated joint's own keys in the rig file (offset, gain,
+    backlash, … of ``rig.rigfile.SIM_KEYS``) are the imperfections injected."""
     from rig.errors import RigFileError
     from rig.rigfile import load_rig
 

@@ -542,6 +542,8 @@ COMPUTE_BUDGET = 0.015  # s: the loop's compute bound (sensor + filter + control
 # targets within 0.05 rad at 0.2 s, 37 at 0.1 s, the hostile camera 12/12 converged either way; a
 # fresh filter (replay) started on a reading in the slack locks out the sharp readings after it
 # for reset_after. Replay uses the same tuning.
+# wide_sigma / wide_inflation: a slack reading (σ ≈ 0.4 rad) counts as one in 30 frames, its error
+# being the pose's (docs/estimation.md); bench loop with the model shipped before, 37 → 40 of 50.
 LOOP_FILTER_TUNING = {"accel": 3.0, "tau_d": 0.2, "reset_after": 0.1, "wide_sigma": 0.2, "wide_inflation": 30.0}
 
 
