@@ -560,9 +560,13 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
             raise TrainError(f"--resume: {out_path} holds a {d['arch']!r} model, the run asks for {config.arch!r}")
         # the data are loaded with this run's input settings and labelled in this data set's joint
         # order: a checkpoint trained otherwise would resume on inputs or labels it never saw
+        def zones_of(z):  # as check_zones gives them, for comparing what the labels were
+            return {n: [list(x) for x in zs] for n, zs in check_zones(z or {}, joints).items()}
+
         for what, theirs, ours in (("joints", list(d["joints"]), joints),
                                    ("input settings", Preprocess.from_dict(d["preprocess"]).to_dict(), pre.to_dict()),
-                                   ("model options", dict(d.get("model_options") or {}), dict(config.model_options))):
+                                   ("model options", dict(d.get("model_options") or {}), dict(config.model_options)),
+                                   ("slack zones", zones_of((d.get("config") or {}).get("slack")), zones_of(config.slack))):
             if theirs != ours:
                 raise TrainError(f"--resume: {out_path} was trained with {what} {theirs}, the run asks for {ours}: "
                                  "resume with the same options, or train afresh into another --out")

@@ -125,3 +125,21 @@ def test_a_smaller_zone_weight_keeps_readings_near_a_zone_outside_and_is_chosen_
 
     with pytest.raises(CheckpointError, match="zone_weight"):
         check_slack_calibration(cal, "test")
+
+
+def test_resume_refuses_other_slack_zones(tmp_path):
+    from i2j.train import TrainConfig, train
+    from net_helpers import make_bar_dataset
+    from rig.dataset import Dataset
+    from test_train import SMALL
+
+    ds = Dataset(make_bar_dataset(tmp_path / "bars", n=56))
+    cfg = TrainConfig.from_preset("default", epochs=2, seed=0, jitter=0.0, value_map=4, slack={"b": [[0.2, 0.5]]},
+                                  **SMALL)
+    train(ds, range(30), range(30, 56), cfg, tmp_path / "m.pt", progress=False, stop_after=1)
+    other = TrainConfig.from_preset("default", epochs=2, seed=0, jitter=0.0, value_map=4, slack={"b": [[0.1, 0.5]]},
+                                    **SMALL)
+    with pytest.raises(TrainError, match="slack zones"):
+        train(ds, range(30), range(30, 56), other, tmp_path / "m.pt", progress=False, resume=True)
+    res = train(ds, range(30), range(30, 56), cfg, tmp_path / "m.pt", progress=False, resume=True)
+    assert len(res.history) == 2
