@@ -28,8 +28,7 @@ from i2j.checkpoint import load_checkpoint, model_from_checkpoint
 from i2j.errors import CheckpointError, SensorError
 from i2j.models import JointNet
 from i2j.preprocess import Preprocess
-from i2j.slack import check_slack_calibration
-from i2j.slack import serve as serve_slack
+from i2j.slack import SlackReader, check_slack_calibration
 from i2j.value_map import apply_value_map, check_value_map
 
 #: The least σ any joint reports, rad: about one Dynamixel encoder tick (2π/4096 ≈ 1.5e-3 rad).
@@ -113,7 +112,7 @@ class JointSensor:
         self._maps = [(k, *check_value_map(cal[j]["value_map"], f"{path or 'checkpoint'}: joint {j}'s value_map"))
                       for k, j in enumerate(self.joints) if (cal.get(j) or {}).get("value_map")]
         # joints read through their visible coordinate (i2j.slack): map, inversion, then scale and bands
-        self._slack = [(k, check_slack_calibration(cal[j]["slack"], f"{path or 'checkpoint'}: joint {j}'s slack"))
+        self._slack = [(k, SlackReader(check_slack_calibration(cal[j]["slack"], f"{path or 'checkpoint'}: joint {j}'s slack")))
                        for k, j in enumerate(self.joints) if (cal.get(j) or {}).get("slack")]
         bad = [j for j, s, f in zip(self.joints, self.sigma_scale, self.sigma_floor)
                if not (np.isfinite(s) and s > 0 and np.isfinite(f) and f > 0)]
@@ -211,8 +210,8 @@ class JointSensor:
         values = v.double().numpy()
         raw_sigma = torch.exp(ls).double().numpy()
         sigma = raw_sigma * self.sigma_scale
-        for j, cal in self._slack:
-            values[:, j], sq = serve_slack(values[:, j], raw_sigma[:, j], cal)
+        for j, reader in self._slack:
+            values[:, j], sq = reader(values[:, j], raw_sigma[:, j])
             sigma[:, j] = sq * self.sigma_scale[j]
         for j, knots_x, knots_y in self._maps:
             values[:, j] = apply_value_map(values[:, j], knots_x, knots_y)

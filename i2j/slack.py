@@ -107,12 +107,39 @@ def visible_labels(Y: np.ndarray, joints: Sequence[str], zones: Zones) -> np.nda
 
 #: points of the joint's range on which a reading of the visible coordinate is inverted
 GRID_POINTS = 2048
-
-
 #: zone weights :func:`choose_zone_weight` tries, largest first
 ZONE_WEIGHTS = (1.0, 0.3, 0.1, 0.03, 0.01)
 #: share of a zone's held-out errors its readings' 2σ must hold for a zone weight to be taken
 ZONE_COVER = 0.94
+
+
+def _inside(x: np.ndarray, zones) -> np.ndarray:
+    """Where the values ``x`` (rad) lie strictly inside one of ``zones``."""
+    out = np.zeros(np.shape(x), bool)
+    for zlo, zhi in zones:
+        out |= (x > zlo) & (x < zhi)
+    return out
+
+
+def _grid(zones, span, points: int, zone_weight: float):
+    """The inversion's grid of q [points], its visible coordinate, and the log prior (None: flat)."""
+    q = np.linspace(float(span[0]), float(span[1]), int(points))
+    logprior = None if zone_weight == 1.0 else np.where(_inside(q, zones), math.log(zone_weight), 0.0)
+    return q, visible(q, zones), logprior
+
+
+def _posterior(v, sigma_v, q, vq, logprior) -> tuple[np.ndarray, np.ndarray]:
+    v = np.asarray(v, float).ravel()
+    s = np.maximum(np.asarray(sigma_v, float).ravel(), 1e-6)
+    logl = -0.5 * ((v[:, None] - vq[None, :]) / s[:, None]) ** 2
+    if logprior is not None:
+        logl = logl + logprior[None, :]
+    w = np.exp(logl - logl.max(axis=1, keepdims=True))
+    w /= w.sum(axis=1, keepdims=True)
+    mean = w @ q
+    var = np.maximum(w @ (q * q) - mean * mean, 0.0)
+    # never surer than the reading itself, nor than the grid can resolve
+    return mean, np.sqrt(var + ((q[-1] - q[0]) / len(q)) ** 2)
 
 
 def invert(v: np.ndarray, sigma_v: np.ndarray, zones: Sequence[tuple[float, float]],
@@ -130,34 +157,31 @@ def invert(v: np.ndarray, sigma_v: np.ndarray, zones: Sequence[tuple[float, floa
     edge is pulled into the zone; a smaller ``zone_weight`` keeps such readings outside
     (:func:`choose_zone_weight`).
     """
-    v = np.asarray(v, float).ravel()
-    s = np.maximum(np.asarray(sigma_v, float).ravel(), 1e-6)
-    lo, hi = float(span[0]), float(span[1])
-    q = np.linspace(lo, hi, int(points))
-    vq = visible(q, zones)
-    logl = -0.5 * ((v[:, None] - vq[None, :]) / s[:, None]) ** 2
-    if zone_weight != 1.0:
-        inside = np.zeros(q.shape, bool)
-        for zlo, zhi in zones:
-            inside |= (q > zlo) & (q < zhi)
-        logl = logl + np.where(inside, math.log(zone_weight), 0.0)[None, :]
-    w = np.exp(logl - logl.max(axis=1, keepdims=True))
-    w /= w.sum(axis=1, keepdims=True)
-    mean = w @ q
-    var = np.maximum(w @ (q * q) - mean * mean, 0.0)
-    # never surer than the reading itself, nor than the grid can resolve
-    return mean, np.sqrt(var + ((hi - lo) / points) ** 2)
+    return _posterior(v, sigma_v, *_grid(zones, span, points, zone_weight))
+
+
+class SlackReader:
+    """A slack joint's calibration (``calibration[joint]["slack"]`` of a checkpoint: ``zones``,
+    ``value_map`` in the visible coordinate, ``sigma_scale_v``, ``span``, ``zone_weight``) made
+    ready once — knots as arrays, the inversion's grid and prior — so that each frame only pays
+    for its posterior. ``reader(v_raw [N], σ_raw [N])`` → ``(q [N], σ_q [N])`` (rad), the network's
+    output through the value map and :func:`invert`, before the joint's σ scale and bands."""
+
+    def __init__(self, cal: Mapping) -> None:
+        self.x = np.asarray(cal["value_map"]["x"], float)
+        self.y = np.asarray(cal["value_map"]["y"], float)
+        self.scale = float(cal["sigma_scale_v"])
+        zones = [tuple(z) for z in cal["zones"]]
+        self._grid = _grid(zones, tuple(cal["span"]), GRID_POINTS, float(cal.get("zone_weight", 1.0)))
+
+    def __call__(self, v_raw: np.ndarray, sigma_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        vv = apply_value_map(np.asarray(v_raw, float), self.x, self.y)
+        return _posterior(vv, np.asarray(sigma_raw, float) * self.scale, *self._grid)
 
 
 def serve(v_raw: np.ndarray, sigma_raw: np.ndarray, cal: Mapping) -> tuple[np.ndarray, np.ndarray]:
-    """A slack joint's network output ``(v_raw [N], σ_raw [N])`` → ``(q [N], σ_q [N])`` (rad) through
-    its calibration ``cal`` (``calibration[joint]["slack"]`` of a checkpoint: ``zones``,
-    ``value_map`` in the visible coordinate, ``sigma_scale_v``, ``span``), before the joint's
-    σ scale and bands."""
-    x, y = np.asarray(cal["value_map"]["x"], float), np.asarray(cal["value_map"]["y"], float)
-    vv = apply_value_map(np.asarray(v_raw, float), x, y)
-    return invert(vv, np.asarray(sigma_raw, float) * float(cal["sigma_scale_v"]),
-                  [tuple(z) for z in cal["zones"]], tuple(cal["span"]), zone_weight=float(cal.get("zone_weight", 1.0)))
+    """:class:`SlackReader` ``(cal)`` applied once (training; the sensor keeps its reader)."""
+    return SlackReader(cal)(v_raw, sigma_raw)
 
 
 def choose_zone_weight(vv: np.ndarray, sigma_v: np.ndarray, truth: np.ndarray, zones, span,
@@ -168,9 +192,7 @@ def choose_zone_weight(vv: np.ndarray, sigma_v: np.ndarray, truth: np.ndarray, z
     errors — readings outside the zones as sharp as the data allow, readings inside still honest.
     ``(1.0, None)`` with fewer than ``min_inside`` such samples. Returns (weight, its coverage)."""
     truth = np.asarray(truth, float)
-    inside = np.zeros(truth.shape, bool)
-    for zlo, zhi in zones:
-        inside |= (truth > zlo) & (truth < zhi)
+    inside = _inside(truth, zones)
     if inside.sum() < min_inside:
         return 1.0, None
     best = (1.0, None)
