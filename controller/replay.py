@@ -465,6 +465,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     quiet.setLevel(logging.ERROR)  # the replayed loop's events are collected, not printed
     start_frames = 0
     threads_before = net_threads = None
+    t_warm = 0.0
     if sensor is not None:
         import torch
 
@@ -481,7 +482,8 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         h, w = sensor.preprocess.height, sensor.preprocess.width
         for n in sorted({min(batch, len(frames)), len(frames) % batch} - {0}):
             sensor.predict_prepared(np.zeros((n, h, w, 3), np.uint8))
-        t_load += time.perf_counter() - t_w
+        t_warm = time.perf_counter() - t_w
+        t_load += t_warm
     try:
         loop.start()
         start_frames = cam.count  # frames the loop took to accept a first reading (as live)
@@ -507,7 +509,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         cam.close()
         if threads_before is not None:
             torch.set_num_threads(threads_before)
-    t_loop = time.perf_counter() - t0 - cam.sensor_s
+    t_loop = time.perf_counter() - t0 - cam.sensor_s - t_warm  # the warm-up is the load's
     if sensor is not None:
         say(f"sensor: {len(readings)} frames in {cam.sensor_s:.2f} s")
     new_sensor = {n: np.array([readings[int(f)].q[n] if int(f) in readings else np.nan for f in frames]) for n in joints}
