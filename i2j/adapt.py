@@ -1,14 +1,26 @@
 """Session adaptation: a few labelled frames of today's rig correct yesterday's model.
 
-The real rig's image→joint map drifts mostly by a change of gain (DESIGN.md: true ≈ k·predicted,
-k 0.9–1.26 between sessions), so adaptation first refits, per joint, an affine map
-``true ≈ a + k·predicted`` on the new frames (least squares with a weak prior that pulls k to 1
-and a to 0, so 5 frames are enough and 50 are better). Being one global line per joint it
-cannot forget parts of the range the new frames miss. Then, optionally, a short fine-tune of the
-head (a few dozen steps, weights pulled towards their old values) takes up what a line cannot.
-σ is recalibrated on the leave-one-out residuals of the new frames.
+A tendon-driven joint is pulled by two tendons, one per side of its straight pose, and each
+settles and stretches on its own: today's rig reads each side of the range shifted by its own
+offset (and a slack zone between them that grew or shrank). So by default (``correction
+"sides"``) adaptation fits, per joint, **two offsets**, one for the readings below a split and
+one above it, the split being the gap between two neighbouring adaptation readings that fits
+the frames best (medians, shrunk towards 0 by a weak prior; at least ``min_side`` frames a
+side). It is stored as a two-knot value map (``i2j.value_map``: linear across the gap, the
+offsets beyond), so it is global on each side and cannot forget the parts of the range the new
+frames miss. On the real photographs, after each of seven session starts from 20 frames, this
+read the next 40–80 photographs better than one line per joint every time (MAE 0.265 rad on
+average against 0.356, and 0.348 with the fine-tune that was the default before; docs/sensor.md).
 
-Seconds on a CPU: the convolutions run once per frame; only the head learns.
+``correction "line"`` refits instead one affine map ``true ≈ a + k·predicted`` per joint (least
+squares with a weak prior that pulls k to 1 and a to 0, so 5 frames are enough and 50 are
+better): the right model for a pure change of gain (DESIGN.md: k 0.9–1.26 between sessions).
+
+Optionally, before the correction, a short fine-tune of every weight (``full_steps``, mild
+jitter, batch norm frozen, weights pulled to their old values), and after it a few steps on the
+head alone (``head_steps``). σ is recalibrated on the leave-one-out residuals of the new frames.
+
+Seconds on a CPU: the network runs once per frame; the fits are closed-form.
 """
 
 from __future__ import annotations
@@ -41,6 +53,9 @@ class AdaptConfig:
             photometric jitter, batch norm statistics frozen, weights pulled to their old values),
             run before the affine fit (0: off).
         full_lr, full_anchor: its learning rate and pull strength.
+        correction: ``"sides"`` (an offset each side of a split, the default) or ``"line"``
+            (gain and offset); see the module docstring.
+        min_side: adaptation frames each side of the split needs at least (``"sides"``).
     """
 
     prior: float = 0.5
@@ -49,9 +64,15 @@ class AdaptConfig:
     anchor: float = 1.0
     cover: float = 0.94
     seed: int = 0
-    full_steps: int = 40
+    full_steps: int = 0
     full_lr: float = 5e-4
     full_anchor: float = 1e-2
+    correction: str = "sides"
+    min_side: int = 3
+
+
+#: the corrections :class:`AdaptConfig` knows
+CORRECTIONS = ("sides", "line")
 
 
 def fit_affine(pred: np.ndarray, truth: np.ndarray, prior: float = 2.0) -> tuple[float, float]:
@@ -77,6 +98,68 @@ def loo_affine_residuals(pred: np.ndarray, truth: np.ndarray, prior: float) -> n
         m = np.arange(n) != i
         a, k = fit_affine(pred[m], truth[m], prior)
         out[i] = truth[i] - (a + k * pred[i])
+    return out
+
+
+def fit_sides(pred: np.ndarray, truth: np.ndarray, prior: float = 1.0, min_side: int = 3) -> dict | None:
+    """Two offsets, below and above a split of the readings, for one joint (rad).
+
+    The split is taken between two neighbouring readings ``x0 < x1`` of ``pred`` [N], with at
+    least ``min_side`` readings each side; each side's offset is the median of ``truth − pred``
+    there, shrunk by ``n / (n + prior)``; of the splits the one with the least absolute error
+    wins. Returns ``{"x": [x0, x1], "y": [x0 + below, x1 + above], "below", "above"}`` (a
+    two-knot value map: readings below ``x0`` move by ``below``, above ``x1`` by ``above``,
+    linearly between), or None where no split exists (fewer than ``2·min_side`` distinct
+    readings, or every split would fold the map).
+    """
+    pred = np.asarray(pred, float)
+    truth = np.asarray(truth, float)
+    order = np.argsort(pred, kind="stable")
+    x, r = pred[order], (truth - pred)[order]
+    n = len(x)
+    best = None
+    for i in range(max(min_side, 1) - 1, n - max(min_side, 1)):
+        x0, x1 = float(x[i]), float(x[i + 1])
+        if x1 - x0 <= 1e-9:
+            continue
+        lo, hi = r[: i + 1], r[i + 1 :]
+        below = float(np.median(lo)) * lo.size / (lo.size + prior)
+        above = float(np.median(hi)) * hi.size / (hi.size + prior)
+        if x1 + above < x0 + below:  # the map would fold: readings would swap order
+            continue
+        err = float(np.abs(np.where(pred < x1, pred + below, pred + above) - truth).sum())
+        if best is None or err < best[0]:
+            best = (err, {"x": [x0, x1], "y": [x0 + below, x1 + above], "below": below, "above": above})
+    return None if best is None else best[1]
+
+
+def fit_offset(pred: np.ndarray, truth: np.ndarray, prior: float = 1.0) -> dict:
+    """One offset for the whole joint (rad), as a :func:`fit_sides` result: the median of
+    ``truth − pred`` shrunk by ``n / (n + prior)`` (where no split has enough frames a side)."""
+    pred = np.asarray(pred, float)
+    r = np.asarray(truth, float) - pred
+    off = float(np.median(r)) * r.size / (r.size + prior)
+    x0 = float(pred.min())
+    x1 = max(float(pred.max()), x0 + 1.0)
+    return {"x": [x0, x1], "y": [x0 + off, x1 + off], "below": off, "above": off}
+
+
+def apply_sides(pred: np.ndarray, fit: dict) -> np.ndarray:
+    """Readings [N] (rad) through a :func:`fit_sides` result."""
+    from i2j.value_map import apply_value_map
+
+    return apply_value_map(np.asarray(pred, float), np.asarray(fit["x"], float), np.asarray(fit["y"], float))
+
+
+def loo_sides_residuals(pred: np.ndarray, truth: np.ndarray, prior: float = 1.0, min_side: int = 3) -> np.ndarray:
+    """Leave-one-out residuals of :func:`fit_sides` (:func:`fit_offset` where no split exists)."""
+    pred = np.asarray(pred, float)
+    truth = np.asarray(truth, float)
+    out = np.empty(len(pred))
+    for i in range(len(pred)):
+        m = np.arange(len(pred)) != i
+        fit = fit_sides(pred[m], truth[m], prior, min_side) or fit_offset(pred[m], truth[m], prior)
+        out[i] = truth[i] - apply_sides(pred[i : i + 1], fit)[0]
     return out
 
 
@@ -106,38 +189,80 @@ def _finetune_all(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray
     model.eval()
 
 
+def compose_value_maps(inner: dict | None, outer: dict) -> dict:
+    """The value map ``outer(inner(v))`` as knots (both non-decreasing, slope 1 beyond their knots)."""
+    from i2j.value_map import apply_value_map
+
+    ox, oy = np.asarray(outer["x"], float), np.asarray(outer["y"], float)
+    if not inner:
+        return {"x": [float(v) for v in ox], "y": [float(v) for v in oy]}
+    ix, iy = np.asarray(inner["x"], float), np.asarray(inner["y"], float)
+    # where inner reaches each outer knot (its flats: any point of them does)
+    pre = np.where(ox < iy[0], ix[0] + (ox - iy[0]), np.where(ox > iy[-1], ix[-1] + (ox - iy[-1]), np.interp(ox, iy, ix)))
+    X = np.unique(np.concatenate([ix, pre]))
+    X = X[np.concatenate([[True], np.diff(X) > 1e-9])]
+    Y = np.maximum.accumulate(apply_value_map(apply_value_map(X, ix, iy), ox, oy))
+    return {"x": [float(v) for v in X], "y": [float(v) for v in Y]}
+
+
 def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
                 config: AdaptConfig | None = None, sigma_scale: Sequence[float] | None = None,
-                sigma_bins: Sequence[dict | None] | None = None) -> tuple[JointNet, dict]:
+                sigma_bins: Sequence[dict | None] | None = None,
+                value_maps: Sequence[dict | None] | None = None) -> tuple[JointNet, dict]:
     """Adapted copy of ``model`` from uint8 inputs ``X [N,H,W,3]`` and labels ``Y [N,J]`` (rad).
 
     ``sigma_bins`` (per joint, the checkpoint's ``{"edges", "factor"}`` or None): the sensor
     multiplies σ by these band factors on top of the scale, so the new scale is fitted on top of
-    them too. Returns ``(model, info)``; ``info`` has per joint the fitted ``gain``/``offset``, the
-    adaptation frames' MAE before and after, and the new ``sigma_scale``.
+    them too. ``value_maps`` (per joint, the checkpoint's ``value_map`` or None): the sensor's
+    correction of the network's reading; ``"sides"`` fits on top of it and returns the composed
+    map, ``"line"`` replaces it. Returns ``(model, info)``; ``info`` has per joint the correction
+    (``gain``/``offset`` of the line, or the ``sides`` offsets and ``value_map``), the adaptation
+    frames' MAE before and after, and the new ``sigma_scale``.
     """
     from i2j.train import predict_arrays
+    from i2j.value_map import apply_value_map
 
     cfg = config or AdaptConfig()
+    if cfg.correction not in CORRECTIONS:
+        raise TrainError(f"unknown adaptation correction {cfg.correction!r}: use one of {', '.join(CORRECTIONS)}")
     if len(X) < 2:
         raise TrainError(f"adaptation needs at least 2 labelled frames, got {len(X)}")
     if cfg.head_steps > 0 and not hasattr(model, "head"):
         raise TrainError(f"--head-steps needs a model with one head; a {model.arch!r} model has none "
                          "(use the default fine-tune, --full-steps)")
+    J = Y.shape[1]
+    maps = list(value_maps) if value_maps is not None else [None] * J
+
+    def mapped(v: np.ndarray, k: int, vmap: dict | None) -> np.ndarray:
+        return apply_value_map(v, np.asarray(vmap["x"], float), np.asarray(vmap["y"], float)) if vmap else v
+
     model = copy.deepcopy(model).eval()
     if cfg.full_steps > 0:
         _finetune_all(model, pre, X, Y, cfg)
     v0, s0 = predict_arrays(model, pre, X)
-    J = Y.shape[1]
-    info: dict = {"n": int(len(X)), "joints": {}}
+    info: dict = {"n": int(len(X)), "correction": cfg.correction, "joints": {}}
     off = model.out_offset.numpy().astype(float).copy()
     sc = model.out_scale.numpy().astype(float).copy()
+    new_maps: list[dict | None] = []
     for j in range(J):
-        a, k = fit_affine(v0[:, j], Y[:, j], cfg.prior)
-        off[j] = a + k * off[j]
-        sc[j] = k * sc[j]
-        info["joints"][j] = {"gain": k, "offset": a, "mae_before": float(np.abs(v0[:, j] - Y[:, j]).mean())}
-    model.set_output_affine(off, sc)
+        if cfg.correction == "line":
+            a, k = fit_affine(v0[:, j], Y[:, j], cfg.prior)
+            off[j] = a + k * off[j]
+            sc[j] = k * sc[j]
+            info["joints"][j] = {"correction": "line", "gain": k, "offset": a,
+                                 "mae_before": float(np.abs(mapped(v0[:, j], j, maps[j]) - Y[:, j]).mean())}
+            new_maps.append(None)
+        else:
+            m0 = mapped(v0[:, j], j, maps[j])
+            fit = fit_sides(m0, Y[:, j], 2 * cfg.prior, cfg.min_side)
+            kind = "sides" if fit else "offset (no split with enough frames a side)"
+            fit = fit or fit_offset(m0, Y[:, j], 2 * cfg.prior)
+            info["joints"][j] = {"correction": kind, "offset_below": fit["below"], "offset_above": fit["above"],
+                                 "split": fit["x"] if kind == "sides" else None,
+                                 "mae_before": float(np.abs(m0 - Y[:, j]).mean())}
+            new_maps.append(compose_value_maps(maps[j], fit))
+    if cfg.correction == "line":
+        model.set_output_affine(off, sc)
 
     if cfg.head_steps > 0:
         torch.manual_seed(cfg.seed)
@@ -161,19 +286,24 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
     v1, s1 = predict_arrays(model, pre, X)
     scales = []
     for j in range(J):
+        served = mapped(v1[:, j], j, new_maps[j])
         if cfg.head_steps > 0:
-            res = np.abs(Y[:, j] - v1[:, j])  # in-sample after fine-tune: widened by the prior below
-        else:
+            res = np.abs(Y[:, j] - served)  # in-sample after fine-tune: widened by the prior below
+        elif cfg.correction == "line":
             res = np.abs(loo_affine_residuals(v0[:, j], Y[:, j], cfg.prior))
+        else:
+            res = np.abs(loo_sides_residuals(mapped(v0[:, j], j, maps[j]), Y[:, j], 2 * cfg.prior, cfg.min_side))
         z = res / np.maximum(s1[:, j], 1e-9)
         bins = sigma_bins[j] if sigma_bins is not None else None
         if bins:
-            z = z / np.asarray(bins["factor"], float)[np.searchsorted(np.asarray(bins["edges"], float), v1[:, j])]
+            z = z / np.asarray(bins["factor"], float)[np.searchsorted(np.asarray(bins["edges"], float), served)]
         s_new = float(np.quantile(z, cfg.cover) / 2.0)
         if sigma_scale is not None:  # a few frames are weak evidence: they may widen σ, never narrow it
             s_new = max(s_new, float(sigma_scale[j]))
         scales.append(max(s_new, 1e-3))
-        info["joints"][j].update(mae_after=float(np.abs(v1[:, j] - Y[:, j]).mean()), sigma_scale=scales[-1])
+        info["joints"][j].update(mae_after=float(np.abs(served - Y[:, j]).mean()), sigma_scale=scales[-1])
+        if cfg.correction == "sides":
+            info["joints"][j]["value_map"] = new_maps[j]
     info["sigma_scale"] = scales
     return model, info
 
@@ -210,24 +340,35 @@ def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: A
     X = load_inputs(ds, indices, pre)
     old_scale = [float((d.get("calibration") or {}).get(j, {}).get("sigma_scale", 1.0)) for j in joints]
     old_bins = [((d.get("calibration") or {}).get(j) or {}).get("sigma_bins") for j in joints]
-    new_model, info = adapt_model(model, pre, X, Y, config, sigma_scale=old_scale, sigma_bins=old_bins)
+    old_maps = [((d.get("calibration") or {}).get(j) or {}).get("value_map") for j in joints]
+    if old_maps and any(old_maps):
+        from i2j.value_map import check_value_map
+
+        for j, vm in zip(joints, old_maps):
+            if vm:
+                check_value_map(vm, f"{path}: joint {j}'s value_map")
+    cfg = config or AdaptConfig()
+    new_model, info = adapt_model(model, pre, X, Y, cfg, sigma_scale=old_scale, sigma_bins=old_bins, value_maps=old_maps)
     cal = dict(d.get("calibration") or {})
     jinfo = {}
     prov = dict(d.get("provenance") or {})
     for k, j in enumerate(joints):
         ji = info["joints"][k]
         cal[j] = dict(cal.get(j) or {}, sigma_scale=ji["sigma_scale"], on=f"adaptation ({len(indices)} frames, leave-one-out)")
-        if cal[j].pop("value_map", None) is not None:
+        if cfg.correction == "sides":
+            if ji.get("value_map"):
+                cal[j]["value_map"] = ji["value_map"]
+        elif cal[j].pop("value_map", None) is not None:
             # the map corrected the old network's reading; the adapted line is fitted on the
             # network's own output and replaces it (a map on top would correct twice)
             msg = f"joint {j}: the value map of the model was dropped; the adaptation's line replaces it"
             warnings.warn(msg, stacklevel=2)
             prov["warnings"] = list(prov.get("warnings") or []) + [msg]
-        jinfo[j] = {kk: ji[kk] for kk in ("gain", "offset", "mae_before", "mae_after", "sigma_scale")}
+        jinfo[j] = {kk: v for kk, v in ji.items() if kk != "value_map"}
     prov["adapted_on"] = list(prov.get("adapted_on") or []) + [{
         "dataset": str(ds.root), "dataset_name": Path(str(ds.root)).name, "range": _ranges(indices),
         "n": len(indices), "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "config": dict(vars(config or AdaptConfig())), "joints": jinfo}]
+        "config": dict(vars(cfg)), "joints": jinfo}]
     new = {k: v for k, v in d.items() if k not in ("format", "format_version", "saved", "train_state")}
     new.update(state_dict={k: v.detach().clone() for k, v in new_model.state_dict().items()},
                calibration=cal, provenance=prov)
@@ -248,4 +389,6 @@ def cli(args: argparse.Namespace) -> dict:
         cfg.head_steps = args.head_steps
     if getattr(args, "full_steps", None) is not None:
         cfg.full_steps = args.full_steps
+    if getattr(args, "correction", None) is not None:
+        cfg.correction = args.correction
     return adapt_checkpoint(args.model, ds, idx, args.out, cfg)

@@ -196,8 +196,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="data-set folder of today's labelled frames")
     p.add_argument("--range", dest="adapt_range", help="samples to adapt on, as START:STOP")
     p.add_argument("--out", required=True, help="adapted checkpoint to write (.pt)")
-    p.add_argument("--head-steps", type=int, help="fine-tune steps of the head after the gain/offset fit")
-    p.add_argument("--full-steps", type=int, help="fine-tune steps of every weight before the gain/offset fit")
+    p.add_argument("--correction", choices=["sides", "line"],
+                   help="per joint: an offset each side of a split (default: each tendon drifts on its own) "
+                        "or one gain and offset ('line')")
+    p.add_argument("--head-steps", type=int, help="fine-tune steps of the head after the correction (default 0)")
+    p.add_argument("--full-steps", type=int, help="fine-tune steps of every weight before the correction (default 0)")
 
     p = _add(sub, "servo", "controller.demo:cli_servo", "drive joints to a target using only the camera")
     p.add_argument("--rig", required=True, help="rig file (TOML) or 'sim'")

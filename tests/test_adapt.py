@@ -5,7 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from i2j.adapt import AdaptConfig, adapt_checkpoint, fit_affine, loo_affine_residuals
+from i2j.adapt import (AdaptConfig, adapt_checkpoint, apply_sides, compose_value_maps, fit_affine, fit_offset, fit_sides,
+                       loo_affine_residuals, loo_sides_residuals)
+from i2j.value_map import apply_value_map
 from i2j.checkpoint import load_checkpoint
 from i2j.cli import main
 from i2j.errors import TrainError
@@ -31,6 +33,39 @@ def test_fit_affine_recovers_gain_and_offset():
     assert r.shape == (20,) and np.abs(r).mean() < 0.05
 
 
+def test_fit_sides_finds_each_sides_offset_and_the_split():
+    rng = np.random.default_rng(1)
+    pred = rng.uniform(-5, 5, 20)
+    truth = pred + np.where(pred < 1.0, -0.6, 0.1) + rng.normal(0, 0.01, 20)
+    fit = fit_sides(pred, truth, prior=0.0, min_side=3)
+    x0, x1 = fit["x"]
+    assert x0 < 1.0 < x1 and not ((pred > x0) & (pred < x1)).any()  # the gap that holds the split
+    assert abs(fit["below"] + 0.6) < 0.02 and abs(fit["above"] - 0.1) < 0.02
+    assert np.abs(apply_sides(pred, fit) - truth).max() < 0.05
+    # beyond the frames each side keeps its offset (nothing of the range is forgotten)
+    assert np.allclose(apply_sides(np.array([-50.0, 50.0]), fit), [-50.6, 50.1], atol=0.02)
+    shrunk = fit_sides(pred, truth, prior=5.0, min_side=3)  # the prior pulls each offset towards 0
+    assert abs(shrunk["below"]) < abs(fit["below"]) and abs(shrunk["above"]) < abs(fit["above"])
+    r = loo_sides_residuals(pred, truth, 0.0, 3)
+    assert r.shape == (20,) and np.median(np.abs(r)) < 0.05
+    assert fit_sides(pred[:5], truth[:5], min_side=3) is None  # 3 a side needs 6 frames
+    assert fit_sides(np.ones(8), np.ones(8)) is None  # no gap to split at
+    one = fit_offset(np.full(8, 2.0), np.full(8, 2.3), prior=0.0)  # then one offset for the whole joint
+    assert np.allclose(apply_sides(np.array([-9.0, 2.0, 9.0]), one), [-8.7, 2.3, 9.3])
+
+
+def test_compose_value_maps_is_the_maps_one_after_the_other():
+    inner = {"x": [-1.0, 0.0, 0.5, 2.0], "y": [-1.2, -0.1, -0.1, 2.3]}  # a flat stretch too
+    outer = {"x": [-0.5, 0.2], "y": [-0.9, 0.5]}
+    both = compose_value_maps(inner, outer)
+    v = np.linspace(-4, 5, 301)
+    want = apply_value_map(apply_value_map(v, np.array(inner["x"]), np.array(inner["y"])),
+                           np.array(outer["x"]), np.array(outer["y"]))
+    got = apply_value_map(v, np.array(both["x"]), np.array(both["y"]))
+    assert np.abs(got - want).max() < 1e-9
+    assert compose_value_maps(None, outer) == outer
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("adapt")
@@ -54,7 +89,7 @@ def test_adaptation_lowers_the_error_on_a_shifted_set(trained, tmp_path):
     mae_after = np.abs(after - y).mean(0)
     assert (mae_after < 0.7 * mae_before).all(), (mae_before, mae_after)
     # the gain/offset fit alone (no fine-tune) finds the rig's new gain
-    info_a = adapt_checkpoint(str(res.checkpoint_path), new, range(8), tmp_path / "aff.pt", AdaptConfig(full_steps=0))
+    info_a = adapt_checkpoint(str(res.checkpoint_path), new, range(8), tmp_path / "aff.pt", AdaptConfig(correction="line"))
     assert 1.05 < info_a["joints"]["b"]["gain"] < 1.5
     after_a, _ = JointSensor.load(tmp_path / "aff.pt").predict([new.image(i) for i in test])
     assert (np.abs(after_a - y).mean(0) < mae_before).all()
@@ -63,7 +98,7 @@ def test_adaptation_lowers_the_error_on_a_shifted_set(trained, tmp_path):
     assert rec["range"] == "0:8" and rec["n"] == 8 and rec["dataset_name"] == "new"
     assert d["calibration"]["b"]["on"].startswith("adaptation")
     # the head fine-tune variant runs too and does not make things worse than no adaptation
-    info2 = adapt_checkpoint(str(res.checkpoint_path), new, range(8), tmp_path / "a2.pt", AdaptConfig(full_steps=0, head_steps=30))
+    info2 = adapt_checkpoint(str(res.checkpoint_path), new, range(8), tmp_path / "a2.pt", AdaptConfig(correction="line", head_steps=30))
     after2, _ = JointSensor.load(tmp_path / "a2.pt").predict([new.image(i) for i in test])
     assert (np.abs(after2 - y).mean(0) < mae_before).all()
 
@@ -92,7 +127,7 @@ def test_adaptation_fits_sigma_on_top_of_the_checkpoints_bands(trained, tmp_path
     for j in ("a", "b"):  # bands that narrow σ everywhere: the sensor applies them after adaptation too
         d["calibration"][j]["sigma_bins"] = {"edges": [0.0], "factor": [0.25, 0.25]}
     save_checkpoint(tmp_path / "banded.pt", d)
-    adapt_checkpoint(str(tmp_path / "banded.pt"), new, range(12), tmp_path / "ad.pt", AdaptConfig(full_steps=0))
+    adapt_checkpoint(str(tmp_path / "banded.pt"), new, range(12), tmp_path / "ad.pt", AdaptConfig(correction="line"))
     imgs = [new.image(i) for i in range(12)]
     old, _ = JointSensor.load(res.checkpoint_path, fast=False).predict(imgs)
     _, sig = JointSensor.load(tmp_path / "ad.pt", fast=False).predict(imgs)
@@ -100,3 +135,28 @@ def test_adaptation_fits_sigma_on_top_of_the_checkpoints_bands(trained, tmp_path
     for k in range(2):  # the served 2σ holds the share of leave-one-out errors adaptation aims at
         r = np.abs(loo_affine_residuals(old[:, k], y[:, k], AdaptConfig().prior))
         assert np.quantile(r / sig[:, k], AdaptConfig().cover) <= 2.0 * (1 + 1e-4)
+
+
+def test_sides_adaptation_corrects_each_tendons_drift_and_writes_a_value_map(trained, tmp_path):
+    root, res = trained
+    # today's rig: below q = 0 the joint reads 0.4 rad too high, above it 0.25 rad too low
+    new = Dataset(make_bar_dataset(tmp_path / "new", n=40, seed=5, sides=(0.0, -0.4, 0.25)))
+    test = list(range(12, 40))
+    imgs = [new.image(i) for i in test]
+    y = new.labels()[test]
+    before, _ = res.sensor.predict(imgs)
+    info_s = adapt_checkpoint(str(res.checkpoint_path), new, range(12), tmp_path / "s.pt", AdaptConfig())
+    info_l = adapt_checkpoint(str(res.checkpoint_path), new, range(12), tmp_path / "l.pt", AdaptConfig(correction="line"))
+    after_s, sig_s = JointSensor.load(tmp_path / "s.pt").predict(imgs)
+    after_l, _ = JointSensor.load(tmp_path / "l.pt").predict(imgs)
+    mae_b, mae_s, mae_l = (np.abs(p - y).mean(0) for p in (before, after_s, after_l))
+    assert (mae_s < 0.6 * mae_b).all() and (mae_s < mae_l).all(), (mae_b, mae_s, mae_l)
+    jb = info_s["joints"]["b"]
+    assert jb["correction"] == "sides" and jb["offset_below"] < -0.2 and jb["offset_above"] > 0.1
+    _, d = load_checkpoint(tmp_path / "s.pt")
+    assert len(d["calibration"]["b"]["value_map"]["x"]) >= 2
+    assert d["provenance"]["adapted_on"][-1]["config"]["correction"] == "sides"
+    # σ from the leave-one-out residuals of the same correction: 2σ holds most of the new errors
+    assert (np.abs(after_s - y) < 2 * sig_s).mean() > 0.8
+    with pytest.raises(TrainError, match="unknown adaptation correction"):
+        adapt_checkpoint(str(res.checkpoint_path), new, range(12), tmp_path / "x.pt", AdaptConfig(correction="spline"))
