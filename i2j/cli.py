@@ -162,6 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--labels", choices=["label", "true"], help="train on the commanded labels (default) or the true values (simulation)")
     p.add_argument("--forward-block", type=int, help="drift extrapolation: fit the drift over the newest N training samples on a forward split (0: off)")
+    p.add_argument("--forward-correction", choices=["line", "sides"], help="with --forward-block, the drift fitted there: line (default: gain and offset) or sides (an offset each side of a split: each tendon drifts on its own)")
     p.add_argument("--forward-sigma", choices=["next", "cross", "in-sample"], help="with --forward-block, which residuals of the corrected reading fit σ: next (default: the line of the block before judged on the newest block, one more training), cross (the block's halves cross-fitted), in-sample (optimistic)")
     p.add_argument("--value-loss", choices=["mse", "beta_nll"], help="mse (default): value by MSE, σ by an NLL on the detached value; beta_nll: both by the β-NLL (β 0.5), which turns down samples the image cannot resolve (tendon slack)")
     p.add_argument("--dropout", type=float, help="fast: dropout before the output layer, in [0, 1) (default 0.2; docs/sensor.md compares 0)")

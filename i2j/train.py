@@ -92,6 +92,10 @@ class TrainConfig:
             ``true ≈ a + k·predicted`` fitted there (how the rig drifted over one block) is applied
             to the final model, and σ is calibrated on the forward block's residuals of the
             *corrected* reading (its σ includes the line's gain k once, as served).
+        forward_correction: the drift fitted on the forward block: ``line`` (``true ≈ a +
+            k·predicted``, folded into the output map) or ``sides`` (an offset each side of a split
+            of the readings, :func:`i2j.adapt.fit_sides`: each tendon drifts on its own; stored as
+            the joint's value map).
         forward_sigma: which residuals of the corrected reading fit σ's scale with a forward block
             (see :data:`FORWARD_SIGMA`): ``next`` (default) — a second forward split, the line of
             the block before applied to the newest block, so the line's own extrapolation error is
@@ -134,6 +138,7 @@ class TrainConfig:
     labels: str = "label"
     forward_block: int = 0
     forward_sigma: str = "next"
+    forward_correction: str = "line"
     sigma_bins: int = 0
     value_map: int = 0
     slack: dict = field(default_factory=dict)
@@ -574,6 +579,9 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
         state = d["train_state"]
     if config.forward_sigma not in FORWARD_SIGMA:
         raise TrainError(f"forward_sigma {config.forward_sigma!r}: choose one of {', '.join(FORWARD_SIGMA)}")
+    if config.forward_correction not in FORWARD_CORRECTIONS:
+        raise TrainError(f"forward_correction {config.forward_correction!r}: choose one of "
+                         f"{', '.join(FORWARD_CORRECTIONS)}")
     if config.labels not in ("label", "true"):
         raise TrainError(f"labels {config.labels!r}: use 'label' (commanded) or 'true'")
     if config.value_loss not in ("mse", "beta_nll"):
@@ -743,6 +751,50 @@ def _apply_sigma_floor(model, pre, X, Y, joints, calibration: dict) -> None:
 #: time than the next block is, so still somewhat optimistic);
 #: ``in-sample``: from the residuals it is scored on (optimistic: the line's error is not in σ).
 FORWARD_SIGMA = ("next", "cross", "in-sample")
+#: The drift models a forward split can fit (``TrainConfig.forward_correction``).
+FORWARD_CORRECTIONS = ("line", "sides")
+
+
+class _Drift:
+    """One joint's drift over one block: a line ``a + k·v`` or sides (an offset each side of a split).
+
+    ``apply(v)`` corrects readings [N] (rad); ``gain`` is the factor it puts on σ (k for the
+    line, 1 for sides: offsets do not stretch the reading)."""
+
+    def __init__(self, kind: str, pred: np.ndarray, truth: np.ndarray) -> None:
+        from i2j.adapt import fit_offset, fit_sides
+
+        self.kind = kind
+        if kind == "line":
+            self.a, self.k = _drift_line(pred, truth)
+            self.fit = None
+        else:
+            self.a, self.k = 0.0, 1.0
+            # at least a tenth of the block a side: a split at the very end is no tendon's drift
+            self.fit = fit_sides(pred, truth, prior=1.0, min_side=max(3, len(pred) // 10)) or fit_offset(pred, truth, 1.0)
+
+    @classmethod
+    def identity(cls, kind: str) -> "_Drift":
+        d = cls.__new__(cls)
+        d.kind, d.a, d.k = kind, 0.0, 1.0
+        d.fit = {"x": [0.0, 1.0], "y": [0.0, 1.0], "below": 0.0, "above": 0.0} if kind == "sides" else None
+        return d
+
+    def apply(self, v: np.ndarray) -> np.ndarray:
+        from i2j.adapt import apply_sides
+
+        return self.a + self.k * np.asarray(v, float) if self.fit is None else apply_sides(v, self.fit)
+
+    @property
+    def gain(self) -> float:
+        return self.k
+
+    def record(self, prefix: str = "") -> dict:
+        """The parameters, for the checkpoint's calibration."""
+        if self.fit is None:
+            return {f"{prefix}drift_gain": self.k, f"{prefix}drift_offset": self.a}
+        return {f"{prefix}drift_below": self.fit["below"], f"{prefix}drift_above": self.fit["above"],
+                f"{prefix}drift_split": list(self.fit["x"])}
 
 
 def _drift_line(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -766,8 +818,9 @@ def _forward_predict(pre, X, Y, config, joints, stop, block, progress):
 def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx, val=None) -> dict:
     """Fit the one-block drift on a forward split and apply it to ``model`` (see ``forward_block``).
 
-    The line ``true ≈ a + k·predicted`` fitted on the newest block (by a model trained without
-    it) is folded into ``model``'s output map; σ's scale is fitted per ``config.forward_sigma``
+    The drift fitted on the newest block (by a model trained without it) is applied to
+    ``model``: a line ``true ≈ a + k·predicted`` folded into its output map, or sides
+    (``config.forward_correction``) stored as the joint's value map; σ's scale is fitted per ``config.forward_sigma``
     (:data:`FORWARD_SIGMA`) so that 2σ of the served σ holds 94 % of the corrected residuals.
     A joint whose labels barely vary in the forward block (:func:`flat_block`) keeps the identity
     (no drift line) and takes its σ scale from the validation set, or else from the final model's
@@ -817,41 +870,47 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
             cal[name] = dict(c, drift_gain=1.0, drift_offset=0.0, forward_flat=True,
                              forward_mae=float(np.abs(vf[:, j] - yf[:, j]).mean()))
             continue
-        a, k = _drift_line(vf[:, j], yf[:, j])
+        kind = config.forward_correction
+        drift = _Drift(kind, vf[:, j], yf[:, j])
         extra: dict = {}
-        # per method, the (offset [fb], gain [fb]) of the line that scores each sample of the block
-        lines = {"in-sample": (np.full(fb, a), np.full(fb, k))}
-        la, lk = np.empty(fb), np.empty(fb)
+        # per method, the drift (fitted elsewhere) that scores each sample of the block
+        scored = {"in-sample": (drift.apply(vf[:, j]), np.full(fb, drift.gain))}
+        cv, cg = np.empty(fb), np.empty(fb)
         halves = (np.arange(fb) < fb // 2, np.arange(fb) >= fb // 2)
         for fit_on, score in (halves, halves[::-1]):
-            la[score], lk[score] = _drift_line(vf[fit_on, j], yf[fit_on, j])
-        lines["cross"] = (la, lk)
+            d_half = _Drift(kind, vf[fit_on, j], yf[fit_on, j])
+            cv[score], cg[score] = d_half.apply(vf[score, j]), d_half.gain
+        scored["cross"] = (cv, cg)
         if method == "next":
-            if flat_block(yp[:, j], Y[:, j]):  # the block before shows no line: judge the identity
-                ap, kp = 0.0, 1.0
+            if flat_block(yp[:, j], Y[:, j]):  # the block before shows no drift: judge the identity
+                d_prev = _Drift.identity(kind)
                 extra["prev_flat"] = True
             else:
-                ap, kp = _drift_line(vp[:, j], yp[:, j])
-            lines["next"] = (np.full(fb, ap), np.full(fb, kp))
-            extra.update(prev_block=prev, prev_drift_gain=kp, prev_drift_offset=ap,
+                d_prev = _Drift(kind, vp[:, j], yp[:, j])
+            scored["next"] = (d_prev.apply(vf[:, j]), np.full(fb, d_prev.gain))
+            extra.update(prev_block=prev, **d_prev.record("prev_"),
                          prev_mae_uncorrected=float(np.abs(vp[:, j] - yp[:, j]).mean()))
-        on = {"in-sample": (f"forward split: trained without samples {block}, scored on them after the line "
+        what = "line" if kind == "line" else "sides correction"
+        on = {"in-sample": (f"forward split: trained without samples {block}, scored on them after the {what} "
                             "fitted on the same residuals (in-sample: optimistic about the next block)"),
               "cross": (f"forward split: trained without samples {block}, scored on them, each half after the "
-                        "line fitted on the other half (cross-fitted)"),
-              "next": (f"forward split: trained without samples {block}, scored on them after the drift line of "
+                        f"{what} fitted on the other half (cross-fitted)"),
+              "next": (f"forward split: trained without samples {block}, scored on them after the drift {what} of "
                        f"the block before ({extra.get('prev_block')}, from a model trained without it): out of "
-                       "sample for the line")}
-        # σ of the corrected reading is k·σ_net (the gain is folded into the output map, which
-        # scales σ too): calibrate exactly that, so the served σ is the calibrated one
-        fitted = {m: calibrate((la_ + lk_ * vf[:, j])[:, None], (lk_ * sf[:, j])[:, None], yf[:, [j]], [name],
-                               on=on[m])[name] for m, (la_, lk_) in lines.items()}
-        cal[name] = dict(fitted[method], sigma_method=method, drift_gain=k, drift_offset=a,
+                       "sample for the drift")}
+        # σ of the corrected reading is gain·σ_net (a line's gain is folded into the output map,
+        # which scales σ too; sides only shift): calibrate exactly that, so the served σ is the calibrated one
+        fitted = {m: calibrate(cv_[:, None], (cg_ * sf[:, j])[:, None], yf[:, [j]], [name], on=on[m])[name]
+                  for m, (cv_, cg_) in scored.items()}
+        cal[name] = dict(fitted[method], sigma_method=method, drift_correction=kind, **drift.record(),
                          forward_mae=float(np.abs(vf[:, j] - yf[:, j]).mean()),
-                         mae_corrected=float(np.abs(a + k * vf[:, j] - yf[:, j]).mean()),
+                         mae_corrected=float(np.abs(drift.apply(vf[:, j]) - yf[:, j]).mean()),
                          # the other methods' scales on the same block, for comparison only (not applied)
                          sigma_scale_by_method={m: c["sigma_scale"] for m, c in fitted.items()}, **extra)
-        off[j], sc[j] = a + k * off[j], k * sc[j]
+        if drift.fit is None:
+            off[j], sc[j] = drift.a + drift.k * off[j], drift.k * sc[j]
+        else:
+            cal[name]["value_map"] = {"x": list(drift.fit["x"]), "y": list(drift.fit["y"])}
     model.set_output_affine(off, sc)
     provenance["forward_block"] = block
     provenance["forward_sigma"] = method
@@ -889,7 +948,7 @@ def cli(args: argparse.Namespace) -> dict:
     for k in ("epochs", "seed", "weights"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
-    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "forward_sigma", "jitter", "sigma_bins", "value_loss", "value_map"):
+    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "forward_sigma", "forward_correction", "jitter", "sigma_bins", "value_loss", "value_map"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     if getattr(args, "slack", None):

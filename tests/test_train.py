@@ -118,6 +118,36 @@ def test_forward_sigma_serves_what_was_calibrated_with_the_drift_gain_counted_on
     assert sig[:, 1] == pytest.approx(np.maximum(k * s0[:, 1] * s, floor), rel=1e-4)
 
 
+def test_forward_correction_sides_serves_an_offset_each_side_and_sigma_without_a_gain(tmp_path):
+    from i2j.adapt import apply_sides, fit_sides
+    from i2j.train import _forward_predict, predict_arrays
+
+    ds, cfg, X, Y = _forward_setup(tmp_path, "next")
+    cfg = replace(cfg, forward_correction="sides")
+    res = train(ds, range(60), None, cfg, None, progress=False)
+    c = res.calibration["b"]
+    assert c["drift_correction"] == "sides" and "drift_gain" not in c and c["sigma_method"] == "next"
+    pre = cfg.preprocess()
+    vf, sf = _forward_predict(pre, X, Y, cfg, ["a", "b"], 40, slice(40, 60), False)
+    fit = fit_sides(vf[:, 1], Y[40:, 1], prior=1.0, min_side=3)  # the newest block's own sides are served
+    assert c["value_map"] == {"x": pytest.approx(fit["x"]), "y": pytest.approx(fit["y"])}
+    assert (c["drift_below"], c["drift_above"]) == pytest.approx((fit["below"], fit["above"]))
+    # σ: the block before's sides judged on the newest block, σ_net not stretched (offsets only)
+    vp, _ = _forward_predict(pre, X, Y, cfg, ["a", "b"], 20, slice(20, 40), False)
+    prev = fit_sides(vp[:, 1], Y[20:40, 1], prior=1.0, min_side=3)
+    assert (c["prev_drift_below"], c["prev_drift_above"]) == pytest.approx((prev["below"], prev["above"]))
+    z = np.abs(Y[40:, 1] - apply_sides(vf[:, 1], prev)) / sf[:, 1]
+    assert c["sigma_scale"] == pytest.approx(np.quantile(z, 0.94) / 2, rel=1e-9)
+    # end to end: the sensor serves the uncorrected final model's reading through the sides map
+    base = train(ds, range(60), None, replace(cfg, forward_block=0), None, progress=False)
+    v0, s0 = predict_arrays(base.sensor.model, pre, X[40:])
+    v, sig = res.sensor.predict_prepared(X[40:])
+    assert v[:, 1] == pytest.approx(apply_sides(v0[:, 1], fit), rel=1e-4, abs=1e-5)
+    assert sig[:, 1] == pytest.approx(np.maximum(s0[:, 1] * c["sigma_scale"], c["sigma_floor"]), rel=1e-4)
+    with pytest.raises(TrainError, match="forward_correction"):
+        train(ds, range(60), None, replace(cfg, forward_correction="spline"), None, progress=False)
+
+
 def test_forward_sigma_next_judges_the_line_of_the_block_before_on_the_newest_block(tmp_path):
     from i2j.train import _drift_line, _forward_predict
 
@@ -390,9 +420,18 @@ def test_value_map_undoes_a_compressed_reading_and_the_sensor_serves_it(bars, tm
     assert np.allclose(v_map[:, 1], apply_value_map(v_raw[:, 1], np.asarray(vm["x"]), np.asarray(vm["y"])), atol=1e-5)
     from i2j.adapt import AdaptConfig, adapt_checkpoint
 
-    with pytest.warns(UserWarning, match="value map of the model was dropped"):  # adapting refits the line itself
-        adapt_checkpoint(str(tmp_path / "m.pt"), bars_val, range(40, 50), tmp_path / "ad.pt", AdaptConfig(full_steps=2))
+    with pytest.warns(UserWarning, match="value map of the model was dropped"):  # the line is refitted on the raw output
+        adapt_checkpoint(str(tmp_path / "m.pt"), bars_val, range(40, 50), tmp_path / "ad.pt",
+                         AdaptConfig(correction="line", full_steps=2))
     assert all("value_map" not in c for c in load_checkpoint(tmp_path / "ad.pt")[1]["calibration"].values())
+    # the sides correction is fitted on the mapped reading and composed with the map
+    info = adapt_checkpoint(str(tmp_path / "m.pt"), bars_val, range(40, 56), tmp_path / "ads.pt", AdaptConfig())
+    jb = info["joints"]["b"]
+    assert jb["correction"] == "sides"
+    x0, x1 = jb["split"]
+    v_ad, _ = JointSensor.load(tmp_path / "ads.pt").predict(imgs)
+    want = apply_value_map(v_map[:, 1], np.array([x0, x1]), np.array([x0 + jb["offset_below"], x1 + jb["offset_above"]]))
+    assert np.allclose(v_ad[:, 1], want, atol=1e-5)
     d["calibration"]["b"]["value_map"] = {"x": [1.0, 0.0], "y": [0.0, 1.0]}
     save_checkpoint(tmp_path / "bad.pt", d)
     with pytest.raises(CheckpointError, match="value_map"):
