@@ -15,7 +15,7 @@ mkdir -p "$WORK"
 [ -d "$WORK/ccr-real" ] || i2j dataset import --format ccr "$SRC" --out "$WORK/ccr-real"
 i2j train --data "$WORK/ccr-real" --out "$WORK/ccr-real.pt" --train-range 0:800 \
     --input 64x48 --crop 0.25,0,1,0.8 --halflife 150 --augment none --jitter 0 --epochs 30 \
-    --forward-block 100 --threads 1 --seed 0
+    --forward-block 100 --forward-correction sides --threads 1 --seed 0
 python -c "from i2j.checkpoint import strip_training_state as s; s('$WORK/ccr-real.pt', '$ROOT/i2j/weights/ccr-real.pt')"
 
 # sim: 4000 frames of the simulated rig's own camera (480x330, as the loop sees it), true joint values;
