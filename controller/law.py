@@ -127,6 +127,18 @@ class JointLaw:
         static map."""
         return self._rest_since is not None and t - self._rest_since >= self.settle_time
 
+    def rest_age(self, t: float) -> float:
+        """Seconds the reference model has rested on the feed-forward goal at time ``t`` (−inf
+        while it moves)."""
+        return t - self._rest_since if self._rest_since is not None else -math.inf
+
+    @property
+    def static_time(self) -> float:
+        """Seconds after the reference model arrives by which the joint itself is still and its
+        image has reached the loop: dead time, one lag and the loop's delay (in ``i2j bench loop``
+        two lags and two frames placed the blind targets no better, and later)."""
+        return self.plant.dead_time + self.plant.tau + self.design.loop_delay
+
     def set_map(self, offset: float, gain: float) -> None:
         """Replace the plant's static map (``q = offset + gain·u``) while at rest, without
         changing the command: the feed-forward's change moves out of the integrator, and the

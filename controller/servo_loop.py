@@ -42,6 +42,7 @@ from __future__ import annotations
 import inspect
 import logging
 import math
+from collections import deque
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Mapping
@@ -200,6 +201,19 @@ class ServoLoop:
             measured the map with designed excitation, and refitting it from the poses a run
             visits would only import the network's error at those poses.
         filter_joint_space: tell the filter joint-space goals (its servo model: offset 0, gain 1).
+        anchor_margin: rad, or None to turn it off. Where the sensor is blind (its
+            ``blind_zones``: tendon slack, ``i2j train --slack``) the joint is placed by dead
+            reckoning through the static map, and the map's error there is the joint's error. So a
+            target inside a blind zone is approached via the zone's edge ``anchor_margin`` beyond
+            it on the side the joint comes from, where the camera reads it sharply. The loop goes
+            there on the feed-forward alone (feedback would overshoot and come back, leaving the
+            backlash on the wrong side), waits until the joint is still (``JointLaw.static_time``)
+            and for ``anchor_frames`` more frames, shifts the map's offset so that it passes
+            through those readings (``anchor``), and continues in the same direction, the backlash
+            still taken up. What is left is the map's gain error over the last leg. The shift
+            holds while the joint stays in that zone; the next target outside it goes back to the
+            online fit. Measured in docs/controller.md ("Targets the camera cannot see").
+        anchor_frames: frames read at the waypoint for the anchor.
     """
 
     def __init__(self, camera, sensor, filter, servos: Mapping, limits: Mapping, law: ControlLaw,
@@ -207,7 +221,8 @@ class ServoLoop:
                  tolerance: float = 0.05, hold_frames: int = 10, stale_after: float = 0.3,
                  log_images: bool = True, image_every: int = 1, compute_latency: float | str = 0.015,
                  adapt_map: bool = True, map_prior_sigma: Mapping | None = None,
-                 filter_joint_space: bool = True) -> None:
+                 filter_joint_space: bool = True, anchor_margin: float | None = 0.75,
+                 anchor_frames: int = 1) -> None:
         self.camera, self.sensor, self.filter = camera, sensor, filter
         self.servos = dict(servos)
         self.limits: dict[str, JointLimits] = as_limits(limits)
@@ -237,6 +252,16 @@ class ServoLoop:
         self._started = False
         self._targets: dict[str, float] = {}  # the last target of each joint (a joint left out keeps it)
         self._log_kw = _recorder_keywords(recorder)
+        if anchor_margin is not None and not (math.isfinite(anchor_margin) and anchor_margin > 0):
+            raise ValueError(f"anchor_margin = {anchor_margin!r}: a positive number of rad, or None (off)")
+        self.anchor_margin = anchor_margin
+        self.anchor_frames = max(1, int(anchor_frames))
+        zones = getattr(sensor, "blind_zones", None)
+        self.blind_zones = {n: [(float(lo), float(hi)) for lo, hi in z] for n, z in (zones or {}).items()
+                            if n in self.servos} if isinstance(zones, Mapping) else {}
+        # each joint's latest readings (value, σ), for the anchor; the joints whose map is anchored
+        self._readings = {n: deque(maxlen=self.anchor_frames) for n in self.servos}
+        self._anchored: set[str] = set()
         # Online static map (controller.static_map): fitted from resting frames, moved into the
         # law's feed-forward. The filter is then told the joint value each command should give
         # (its own servo model has offset 0, gain 1), so it shares the law's latest map.
@@ -409,16 +434,22 @@ class ServoLoop:
                 return q
         raise LoopStopped("stale", f"no sensor reading accepted in {max_frames} frames at start")
 
-    def step(self, targets: Mapping[str, float]) -> FrameLog:
-        """One frame of the loop toward ``targets`` (checked by ``run``)."""
+    def step(self, targets: Mapping[str, float], hold_feedback: set | frozenset = frozenset()) -> FrameLog:
+        """One frame of the loop toward ``targets`` (checked by ``run``); the joints in
+        ``hold_feedback`` are driven by the feed-forward alone this frame (no feedback)."""
         frame = self._read_frame()
         m, accepted, q, qd, dt_sensor, dt_filter = self._estimate(frame)
         now = self.clock.now()
         stale = self.filter.staleness(now)
         if stale > self.stale_after:
             raise LoopStopped("stale", f"estimate stale for {stale:.3f} s (bound {self.stale_after} s)")
+        for n, buf in self._readings.items():
+            buf.append((m.q.get(n, math.nan), m.sigma.get(n, math.nan)))
         t0 = time.perf_counter()
-        cmd = self._limit(self.law.step(now, targets, q, now, self.filter.sigma), now)
+        sigma = self.filter.sigma
+        if hold_feedback:
+            sigma = {n: (math.inf if n in hold_feedback else v) for n, v in sigma.items()}
+        cmd = self._limit(self.law.step(now, targets, q, now, sigma), now)
         if self.adapt_map:
             self._adapt(m, now)
         t1 = time.perf_counter()
@@ -459,6 +490,54 @@ class ServoLoop:
                     self.event(f"telemetry failed ({e}); recording off", "error")
                     self.recorder = None
 
+    # ------------------------------------------------------------------ blind zones
+    def waypoint(self, name: str, q_now: float, target: float) -> float | None:
+        """Where joint ``name`` should stop on its way from ``q_now`` to ``target`` (rad): for a
+        target inside a blind zone, the zone's edge ``anchor_margin`` outside it on ``q_now``'s
+        side — or None (the target is seen, the joint is already in that zone or nearer to it
+        than the waypoint, or the waypoint lies outside the joint's limits)."""
+        m = self.anchor_margin
+        if m is None or not (math.isfinite(q_now) and math.isfinite(target)):
+            return None
+        for lo, hi in self.blind_zones.get(name, ()):
+            if not lo <= target <= hi or lo <= q_now <= hi:
+                continue
+            e = hi + m if q_now > hi else lo - m
+            lim = self.limits[name]
+            if not (math.isfinite(e) and lim.lo <= e <= lim.hi and (q_now - e) * (e - target) > 0):
+                return None
+            return e
+        return None
+
+    def anchor(self, name: str) -> float | None:
+        """Shift joint ``name``'s static map so that it passes through the joint's latest
+        trusted readings at the present command (the law's ``set_map``; the command does not
+        change). Returns the shift (rad), or None when fewer than half the latest frames were
+        read sharply enough for the law to trust."""
+        law = self.law.joints[name]
+        good = [z for z, s in self._readings[name] if math.isfinite(z) and math.isfinite(s) and s <= law.sigma_max]
+        if name not in self.command or len(good) < max(1, len(self._readings[name]) // 2):
+            return None
+        delta = float(np.mean(good)) - law.plant.joint_of_command(self.command[name])
+        law.set_map(law.plant.offset + delta, law.plant.gain)
+        self._anchored.add(name)
+        return delta
+
+    def _zone_of(self, name: str, q: float) -> tuple[float, float] | None:
+        return next(((lo, hi) for lo, hi in self.blind_zones.get(name, ()) if lo <= q <= hi), None)
+
+    def _unanchor(self, q_now: Mapping[str, float], targets: Mapping[str, float]) -> None:
+        """Back to the online map's global fit for every anchored joint that leaves its zone
+        (an anchor holds at that pose only; off it, the filter would take the map's shift there
+        for a sensor bias)."""
+        for n in list(self._anchored):
+            z = self._zone_of(n, q_now[n])
+            if z is not None and z == self._zone_of(n, targets[n]):
+                continue  # from one blind target to another in the same zone: dead reckoning on
+            if n in self.maps:
+                self.law.joints[n].set_map(*self.maps[n].estimate)
+            self._anchored.discard(n)
+
     # ------------------------------------------------------------------ a run
     def run(self, targets: Mapping[str, float], timeout: float = 10.0) -> LoopResult:
         """Drive every joint to ``targets`` (rad; a joint left out keeps its previous target, or
@@ -481,6 +560,29 @@ class ServoLoop:
             hist: list[FrameLog] = []
             inside = 0
             result = LoopResult(False, 0, full, start, t_start, t_start, hist, tolerance=self.tolerance)
+            self._unanchor(q0, full)
+            via = {n: e for n in self.joints if (e := self.waypoint(n, q0[n], full[n])) is not None}
+            if via:
+                self.event(f"target {', '.join(f'{n}={full[n]:.3f}' for n in via)} rad in the sensor's blind zone: "
+                           f"via {', '.join(f'{n}={e:.3f}' for n, e in via.items())} rad, where the camera sees it",
+                           "info", t_start)
+                legs = dict(full, **via)
+                rested = 0
+                while True:
+                    # open loop to the waypoint: feedback would overshoot and come back, and the
+                    # reversal would leave the backlash on the other side for the last leg
+                    fl = self.step(legs, hold_feedback=set(via))
+                    hist.append(fl)
+                    still = all(self.law.joints[n].rest_age(fl.t) >= self.law.joints[n].static_time for n in via)
+                    rested = rested + 1 if still else 0
+                    if rested >= self.anchor_frames or fl.t - t_start >= timeout:
+                        break
+                for n in via:
+                    d = self.anchor(n)
+                    if d is not None:
+                        self.event(f"joint {n}: static map anchored at {via[n]:.3f} rad (offset {d:+.4f} rad)",
+                                   "info", fl.t)
+                inside = 0
             while True:
                 fl = self.step(full)
                 hist.append(fl)
@@ -601,6 +703,11 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
             if n in calib["joint"]:
                 plants[n] = plants[n].calibrated(plant_figures(calib, n))
         vision_latency = float(calib.get("calibration", {}).get("vision_latency", vision_latency))
+        if "anchor_margin" not in loop_kw:
+            # a trusted calibration measured the map with designed excitation and its compensator
+            # takes up the backlash: an anchor would only swap that map for the network's error
+            # at the waypoint (measured: docs/controller.md, "Targets the camera cannot see")
+            loop_kw = dict(loop_kw, anchor_margin=None)
         if "map_prior_sigma" not in loop_kw:
             # the compensated servo's map is the calibration's: the online fit starts from it with
             # the calibration's own σ (floored at 1 mrad), not the nominal prior's (docs/controller.md)

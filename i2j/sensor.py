@@ -220,6 +220,14 @@ class JointSensor:
         sigma = np.maximum(sigma, self.sigma_floor)
         return values, sigma
 
+    @property
+    def blind_zones(self) -> dict[str, list[tuple[float, float]]]:
+        """``{joint: [(lo, hi), ...]}`` (rad; ``lo`` may be −inf, ``hi`` +inf): where the picture
+        cannot tell the joint (tendon slack), as the checkpoint's slack calibration says
+        (``i2j train --slack``); a reading there is a wide posterior, not a measurement. Empty
+        for a model trained without slack zones."""
+        return {self.joints[k]: list(reader.zones) for k, reader in self._slack}
+
     def measure(self, frame) -> Measurement:
         """A :class:`rig.frame.Frame` (``image``, ``t``, ``index``) → :class:`Measurement`."""
         t0 = time.perf_counter()

@@ -172,6 +172,7 @@ class SlackReader:
         self.y = np.asarray(cal["value_map"]["y"], float)
         self.scale = float(cal["sigma_scale_v"])
         zones = [tuple(z) for z in cal["zones"]]
+        self.zones = [(float(lo), float(hi)) for lo, hi in zones]
         self._grid = _grid(zones, tuple(cal["span"]), GRID_POINTS, float(cal.get("zone_weight", 1.0)))
 
     def __call__(self, v_raw: np.ndarray, sigma_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

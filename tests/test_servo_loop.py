@@ -221,3 +221,67 @@ def test_a_sharp_sensor_and_an_uncalibrated_plant_do_not_stop_the_loop_stale():
     assert [s for s, _ in outcomes["loop tuning"]] == [None] * 6
     assert max(e for _, e in outcomes["loop tuning"]) < 0.05
     assert "stale" in [s for s, _ in outcomes["old tuning"]]
+
+
+class MockBlindZoneSensor:
+    """The truth-reading stand-in (``replay_helpers.MockSensor``: no vision) that also says where
+    it is blind, as a slack-trained ``JointSensor`` does (``blind_zones``: b's slack zones)."""
+
+    def __init__(self, truth, **kw):
+        from replay_helpers import MockSensor
+        from rig.sim.arm import slack_zones
+
+        self._inner = MockSensor(truth, **kw)
+        self.joints = self._inner.joints
+        self.blind_zones = {"b": slack_zones()["b"]}
+
+    def measure(self, frame):
+        return self._inner.measure(frame)
+
+
+def test_waypoint_rules():
+    with _rig() as rig:
+        loop = build_loop(rig, MockBlindZoneSensor(rig.truth))
+        lo_edge = -3.6 + 0.75  # the lower zone is (-inf, -3.6) (rig.sim.arm), the default margin 0.75
+        assert loop.waypoint("b", 2.0, -4.3) == pytest.approx(lo_edge)  # from the seen side: stop at the edge
+        assert loop.waypoint("b", -4.0, -4.5) is None  # already in the zone: dead reckoning on
+        assert loop.waypoint("b", -3.0, -4.3) is None  # nearer to the zone than the edge: no way back
+        assert loop.waypoint("b", 2.0, -2.0) is None  # a seen target
+        assert loop.waypoint("b", -2.0, 1.0) == pytest.approx(-0.75)  # the upper zone (0, 1.75) from below
+        assert loop.waypoint("b", 4.0, 1.0) == pytest.approx(1.75 + 0.75)  # and from above
+        assert loop.waypoint("a", 10.0, 10.5) is None  # a joint without zones
+        assert build_loop(rig, MockBlindZoneSensor(rig.truth), anchor_margin=None).waypoint("b", 2.0, -4.3) is None
+        with pytest.raises(ValueError, match="anchor_margin"):
+            build_loop(rig, MockBlindZoneSensor(rig.truth), anchor_margin=0.0)
+
+
+def _blind_run(anchor_margin):
+    """A fresh loop (nominal map: off by the rig's offset and gain) sent into b's lower slack."""
+    with _rig() as rig:
+        loop = build_loop(rig, MockBlindZoneSensor(rig.truth, noise=0.01, seed=1), anchor_margin=anchor_margin)
+        res = loop.run({"a": 10.6, "b": -4.4}, timeout=8.0)
+        tr = rig.truth()
+        # then a seen target: the map goes back to its online fit
+        offset_anchored = loop.law.joints["b"].plant.offset
+        res2 = loop.run({"a": 10.6, "b": 2.0}, timeout=8.0)
+        return res, tr, loop, offset_anchored, res2
+
+
+def test_a_target_the_camera_cannot_see_is_placed_from_the_zone_edge():
+    res, tr, loop, offset_anchored, res2 = _blind_run(0.75)
+    texts = [e["text"] for e in loop.events]
+    assert any("blind zone: via b=-2.850" in t for t in texts), texts
+    assert any("static map anchored at -2.850" in t for t in texts), texts
+    assert res.reached and not res.stopped
+    est = np.array([h.estimate["b"] for h in res.history])
+    assert np.abs(est + 2.85).min() < 0.05  # it did stop at the edge on the way
+    err = abs(tr["b"] + 4.4)
+    assert err < 0.05, err
+    # without the anchor the same fresh loop places the joint with the nominal map's error
+    res_n, tr_n, _loop_n, _o, _r = _blind_run(None)
+    assert res_n.reached and abs(tr_n["b"] + 4.4) > err + 0.02, (tr_n["b"], err)
+    # back on the seen side the map is the online fit again, not the anchor
+    assert res2.reached
+    est_map = loop.maps["b"].estimate
+    assert loop.law.joints["b"].plant.offset == pytest.approx(est_map[0], abs=1e-9)
+    assert offset_anchored != pytest.approx(est_map[0], abs=1e-6)

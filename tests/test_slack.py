@@ -78,10 +78,12 @@ def test_training_with_slack_zones_serves_the_joint_and_refuses_what_cannot_work
     # the network's own output is the visible coordinate; the sensor serves the joint
     imgs = [ds.image(i) for i in range(40, 64)]
     v, s = res.sensor.predict(imgs)
+    assert res.sensor.blind_zones == {"b": [(0.2, 0.5)]}  # what a loop must not expect to see
     raw = dict(d, calibration={j: {k: x for k, x in cc.items() if k not in ("slack", "sigma_bins")}
                                for j, cc in d["calibration"].items()})
     raw["calibration"]["b"]["sigma_scale"] = 1.0
     vr, sr = JointSensor.from_checkpoint(raw).predict(imgs)
+    assert JointSensor.from_checkpoint(raw).blind_zones == {}
     q, sq = serve(vr[:, 1], sr[:, 1], c)
     assert np.allclose(v[:, 1], q, atol=1e-6)
     assert np.allclose(s[:, 1], np.maximum(sq * d["calibration"]["b"]["sigma_scale"], d["calibration"]["b"]["sigma_floor"]),
