@@ -123,8 +123,8 @@ class JointLaw:
 
     def resting(self, t: float) -> bool:
         """True once the reference model has been at rest on the feed-forward goal for
-        ``settle_time`` s: the joint should be still, so (command, reading) pairs describe the
-        static map."""
+        ``settle_time`` s (four lags: conservative; the loop's online map and its anchor take
+        frames from ``static_time`` on, see ``rest_age``)."""
         return self._rest_since is not None and t - self._rest_since >= self.settle_time
 
     def rest_age(self, t: float) -> float:

@@ -402,7 +402,11 @@ class ServoLoop:
     def _adapt(self, m, now: float) -> None:
         for n, est in self.maps.items():
             law = self.law.joints[n]
-            if not law.resting(now) or n not in self.command:
+            # still, as the waypoint's anchor waits for (JointLaw.static_time), not the law's longer
+            # settle_time: a run ends 10 frames after its estimate enters the band, and with the
+            # settle time the map got about one sample a target (none in the first 14 of one bench
+            # seed), fitted the offset 0.1 rad off, and the filter took the map's error for a bias
+            if law.rest_age(now) < law.static_time or n not in self.command:
                 continue
             z, s = m.q.get(n), m.sigma.get(n)
             # Only readings the law itself would trust: a wide σ means the image cannot tell the
