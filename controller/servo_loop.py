@@ -42,8 +42,8 @@ from __future__ import annotations
 import inspect
 import logging
 import math
-from collections import deque
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Mapping
 
@@ -581,7 +581,7 @@ class ServoLoop:
                     rested = rested + 1 if still else 0
                     if rested >= self.anchor_frames or fl.t - t_start >= timeout:
                         break
-                for n in via:
+                for n in via if rested >= self.anchor_frames else ():  # timed out moving: no anchor
                     d = self.anchor(n)
                     if d is not None:
                         self.event(f"joint {n}: static map anchored at {via[n]:.3f} rad (offset {d:+.4f} rad)",

@@ -233,13 +233,13 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
     J = Y.shape[1]
     maps = list(value_maps) if value_maps is not None else [None] * J
 
-    def mapped(v: np.ndarray, k: int, vmap: dict | None) -> np.ndarray:
+    def mapped(v: np.ndarray, vmap: dict | None) -> np.ndarray:
         return apply_value_map(v, np.asarray(vmap["x"], float), np.asarray(vmap["y"], float)) if vmap else v
 
     model = copy.deepcopy(model).eval()
     if cfg.full_steps > 0:
         _finetune_all(model, pre, X, Y, cfg)
-    v0, s0 = predict_arrays(model, pre, X)
+    v0, _ = predict_arrays(model, pre, X)
     info: dict = {"n": int(len(X)), "correction": cfg.correction, "joints": {}}
     off = model.out_offset.numpy().astype(float).copy()
     sc = model.out_scale.numpy().astype(float).copy()
@@ -250,10 +250,10 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
             off[j] = a + k * off[j]
             sc[j] = k * sc[j]
             info["joints"][j] = {"correction": "line", "gain": k, "offset": a,
-                                 "mae_before": float(np.abs(mapped(v0[:, j], j, maps[j]) - Y[:, j]).mean())}
+                                 "mae_before": float(np.abs(mapped(v0[:, j], maps[j]) - Y[:, j]).mean())}
             new_maps.append(None)
         else:
-            m0 = mapped(v0[:, j], j, maps[j])
+            m0 = mapped(v0[:, j], maps[j])
             fit = fit_sides(m0, Y[:, j], 2 * cfg.prior, cfg.min_side)
             kind = "sides" if fit else "offset (no split with enough frames a side)"
             fit = fit or fit_offset(m0, Y[:, j], 2 * cfg.prior)
@@ -286,13 +286,13 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
     v1, s1 = predict_arrays(model, pre, X)
     scales = []
     for j in range(J):
-        served = mapped(v1[:, j], j, new_maps[j])
+        served = mapped(v1[:, j], new_maps[j])
         if cfg.head_steps > 0:
             res = np.abs(Y[:, j] - served)  # in-sample after fine-tune: widened by the prior below
         elif cfg.correction == "line":
             res = np.abs(loo_affine_residuals(v0[:, j], Y[:, j], cfg.prior))
         else:
-            res = np.abs(loo_sides_residuals(mapped(v0[:, j], j, maps[j]), Y[:, j], 2 * cfg.prior, cfg.min_side))
+            res = np.abs(loo_sides_residuals(mapped(v0[:, j], maps[j]), Y[:, j], 2 * cfg.prior, cfg.min_side))
         z = res / np.maximum(s1[:, j], 1e-9)
         bins = sigma_bins[j] if sigma_bins is not None else None
         if bins:
