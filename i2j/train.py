@@ -758,36 +758,24 @@ FORWARD_CORRECTIONS = ("line", "sides")
 class _Drift:
     """One joint's drift over one block: a line ``a + k·v`` or sides (an offset each side of a split).
 
-    ``apply(v)`` corrects readings [N] (rad); ``gain`` is the factor it puts on σ (k for the
-    line, 1 for sides: offsets do not stretch the reading)."""
+    ``apply(v)`` corrects readings [N] (rad); ``k`` is the factor it puts on σ (the line's gain;
+    1 for sides: offsets do not stretch the reading). Without ``pred``/``truth``: the identity."""
 
-    def __init__(self, kind: str, pred: np.ndarray, truth: np.ndarray) -> None:
+    def __init__(self, kind: str, pred: np.ndarray | None = None, truth: np.ndarray | None = None) -> None:
         from i2j.adapt import fit_offset, fit_sides
 
-        self.kind = kind
-        if kind == "line":
+        self.a, self.k, self.fit = 0.0, 1.0, None
+        if kind == "line" and pred is not None:
             self.a, self.k = _drift_line(pred, truth)
-            self.fit = None
-        else:
-            self.a, self.k = 0.0, 1.0
+        elif kind == "sides":
             # at least a tenth of the block a side: a split at the very end is no tendon's drift
-            self.fit = fit_sides(pred, truth, prior=1.0, min_side=max(3, len(pred) // 10)) or fit_offset(pred, truth, 1.0)
-
-    @classmethod
-    def identity(cls, kind: str) -> "_Drift":
-        d = cls.__new__(cls)
-        d.kind, d.a, d.k = kind, 0.0, 1.0
-        d.fit = {"x": [0.0, 1.0], "y": [0.0, 1.0], "below": 0.0, "above": 0.0} if kind == "sides" else None
-        return d
+            self.fit = ({"x": [0.0, 1.0], "y": [0.0, 1.0], "below": 0.0, "above": 0.0} if pred is None else
+                        fit_sides(pred, truth, prior=1.0, min_side=max(3, len(pred) // 10)) or fit_offset(pred, truth, 1.0))
 
     def apply(self, v: np.ndarray) -> np.ndarray:
         from i2j.adapt import apply_sides
 
         return self.a + self.k * np.asarray(v, float) if self.fit is None else apply_sides(v, self.fit)
-
-    @property
-    def gain(self) -> float:
-        return self.k
 
     def record(self, prefix: str = "") -> dict:
         """The parameters, for the checkpoint's calibration."""
@@ -874,20 +862,20 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
         drift = _Drift(kind, vf[:, j], yf[:, j])
         extra: dict = {}
         # per method, the drift (fitted elsewhere) that scores each sample of the block
-        scored = {"in-sample": (drift.apply(vf[:, j]), np.full(fb, drift.gain))}
+        scored = {"in-sample": (drift.apply(vf[:, j]), np.full(fb, drift.k))}
         cv, cg = np.empty(fb), np.empty(fb)
         halves = (np.arange(fb) < fb // 2, np.arange(fb) >= fb // 2)
         for fit_on, score in (halves, halves[::-1]):
             d_half = _Drift(kind, vf[fit_on, j], yf[fit_on, j])
-            cv[score], cg[score] = d_half.apply(vf[score, j]), d_half.gain
+            cv[score], cg[score] = d_half.apply(vf[score, j]), d_half.k
         scored["cross"] = (cv, cg)
         if method == "next":
             if flat_block(yp[:, j], Y[:, j]):  # the block before shows no drift: judge the identity
-                d_prev = _Drift.identity(kind)
+                d_prev = _Drift(kind)
                 extra["prev_flat"] = True
             else:
                 d_prev = _Drift(kind, vp[:, j], yp[:, j])
-            scored["next"] = (d_prev.apply(vf[:, j]), np.full(fb, d_prev.gain))
+            scored["next"] = (d_prev.apply(vf[:, j]), np.full(fb, d_prev.k))
             extra.update(prev_block=prev, **d_prev.record("prev_"),
                          prev_mae_uncorrected=float(np.abs(vp[:, j] - yp[:, j]).mean()))
         what = "line" if kind == "line" else "sides correction"
