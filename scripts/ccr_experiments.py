@@ -27,6 +27,11 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from i2j.adapt import AdaptConfig, adapt_model  # noqa: E402
+
+# The adaptation these rows were measured with (docs/sensor.md rows 1-9): a fine-tune of every
+# weight, then one line per joint folded into the model. adapt_model's default is now the sides
+# correction, which lives in the returned value map, not in the model that predict_arrays runs.
+LINE_ADAPT = {"correction": "line", "full_steps": 40}
 from i2j.models import build_model  # noqa: E402
 from i2j.preprocess import Preprocess  # noqa: E402
 from i2j.train import TrainConfig, calibrate, fit, load_inputs, predict_arrays  # noqa: E402
@@ -138,14 +143,14 @@ def run(name, ds, Y, cache, epochs, seed):
             row[f"{tag}_cover2s"] = float(np.mean(ea <= 2 * sc * sa[:, B]))
 
     for steps in (0, 60):
-        m2, info = adapt_model(model, pre, Xa, Ya, AdaptConfig(head_steps=steps))
+        m2, info = adapt_model(model, pre, Xa, Ya, AdaptConfig(head_steps=steps, **LINE_ADAPT))
         va, sa = predict_arrays(m2, pre, Xt)
         score(f"affine_head{steps}", va, sa, info["sigma_scale"][B])
-    m3, _ = adapt_model(model, pre, Xa, Ya, AdaptConfig())
+    m3, _ = adapt_model(model, pre, Xa, Ya, AdaptConfig(**LINE_ADAPT))
     score("affine_knn", knn_correct(m3, pre, Xa, Ya, Xt)[0])
     m4 = finetune_all(model, pre, Xa, Ya)
     score("finetune_all", predict_arrays(m4, pre, Xt)[0])
-    m5, _ = adapt_model(m4, pre, Xa, Ya, AdaptConfig())
+    m5, _ = adapt_model(m4, pre, Xa, Ya, AdaptConfig(**LINE_ADAPT))
     score("finetune_all_affine", predict_arrays(m5, pre, Xt)[0])
     return row, model
 
