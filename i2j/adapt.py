@@ -220,7 +220,6 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
     frames' MAE before and after, and the new ``sigma_scale``.
     """
     from i2j.train import predict_arrays
-    from i2j.value_map import apply_value_map
 
     cfg = config or AdaptConfig()
     if cfg.correction not in CORRECTIONS:
@@ -234,7 +233,7 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
     maps = list(value_maps) if value_maps is not None else [None] * J
 
     def mapped(v: np.ndarray, vmap: dict | None) -> np.ndarray:
-        return apply_value_map(v, np.asarray(vmap["x"], float), np.asarray(vmap["y"], float)) if vmap else v
+        return apply_sides(v, vmap) if vmap else v  # any {"x", "y"} knots, as the sensor applies them
 
     model = copy.deepcopy(model).eval()
     if cfg.full_steps > 0:
@@ -341,12 +340,11 @@ def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: A
     old_scale = [float((d.get("calibration") or {}).get(j, {}).get("sigma_scale", 1.0)) for j in joints]
     old_bins = [((d.get("calibration") or {}).get(j) or {}).get("sigma_bins") for j in joints]
     old_maps = [((d.get("calibration") or {}).get(j) or {}).get("value_map") for j in joints]
-    if old_maps and any(old_maps):
-        from i2j.value_map import check_value_map
+    from i2j.value_map import check_value_map
 
-        for j, vm in zip(joints, old_maps):
-            if vm:
-                check_value_map(vm, f"{path}: joint {j}'s value_map")
+    for j, vm in zip(joints, old_maps):
+        if vm:
+            check_value_map(vm, f"{path}: joint {j}'s value_map")
     cfg = config or AdaptConfig()
     new_model, info = adapt_model(model, pre, X, Y, cfg, sigma_scale=old_scale, sigma_bins=old_bins, value_maps=old_maps)
     cal = dict(d.get("calibration") or {})
@@ -356,8 +354,7 @@ def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: A
         ji = info["joints"][k]
         cal[j] = dict(cal.get(j) or {}, sigma_scale=ji["sigma_scale"], on=f"adaptation ({len(indices)} frames, leave-one-out)")
         if cfg.correction == "sides":
-            if ji.get("value_map"):
-                cal[j]["value_map"] = ji["value_map"]
+            cal[j]["value_map"] = ji["value_map"]  # the old map with the sides on top
         elif cal[j].pop("value_map", None) is not None:
             # the map corrected the old network's reading; the adapted line is fitted on the
             # network's own output and replaces it (a map on top would correct twice)
