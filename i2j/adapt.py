@@ -362,6 +362,15 @@ def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: A
             warnings.warn(msg, stacklevel=2)
             prov["warnings"] = list(prov.get("warnings") or []) + [msg]
         jinfo[j] = {kk: v for kk, v in ji.items() if kk != "value_map"}
+    dropped = [j for j, c in cal.items() if isinstance(c, dict) and c.get("coupled_map")]
+    if dropped:
+        # a coupled map (i2j coupled-map) was fitted on the readings before this adaptation, of
+        # both joints it couples: on today's readings it would correct the wrong error
+        cal = {j: ({k: v for k, v in c.items() if k != "coupled_map"} if isinstance(c, dict) else c) for j, c in cal.items()}
+        msg = (f"joint(s) {', '.join(dropped)}: the coupled map was dropped (fitted on the readings before the "
+               "adaptation); fit it again with 'i2j coupled-map' on held-out frames of today's rig")
+        warnings.warn(msg, stacklevel=2)
+        prov["warnings"] = list(prov.get("warnings") or []) + [msg]
     prov["adapted_on"] = list(prov.get("adapted_on") or []) + [{
         "dataset": str(ds.root), "dataset_name": Path(str(ds.root)).name, "range": _ranges(indices),
         "n": len(indices), "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

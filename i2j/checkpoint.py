@@ -115,6 +115,8 @@ def strip_training_state(src: str | os.PathLike, dst: str | os.PathLike) -> Path
     if "dataset" in prov:
         prov["dataset"] = Path(str(prov["dataset"])).name
     prov["adapted_on"] = [dict(a, dataset=Path(str(a.get("dataset", ""))).name) for a in prov.get("adapted_on") or []]
+    if isinstance(prov.get("coupled_map"), dict):
+        prov["coupled_map"] = dict(prov["coupled_map"], dataset=Path(str(prov["coupled_map"].get("dataset", ""))).name)
     d["provenance"] = prov
     for k in ("format", "format_version", "saved"):
         d.pop(k, None)

@@ -203,6 +203,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--head-steps", type=int, help="fine-tune steps of the head after the correction (default 0)")
     p.add_argument("--full-steps", type=int, help="fine-tune steps of every weight before the correction (default 0)")
 
+    p = _add(sub, "coupled-map", "i2j.coupled_map:cli",
+             "correct a joint's reading by two joints' readings, fitted on held-out labelled frames")
+    p.add_argument("--model", required=True, help="checkpoint path or shipped name")
+    p.add_argument("--data", required=True, help="data-set folder of labelled frames the model was not trained on")
+    p.add_argument("--range", dest="map_range", help="samples to fit on, as START:STOP (default: all)")
+    p.add_argument("--out", required=True, help="checkpoint to write (.pt)")
+    p.add_argument("--joint", action="append", help="NAME[:OTHER]: correct NAME by OTHER's reading (repeatable; "
+                   "default: each joint of a 2-joint model by the other)")
+    p.add_argument("--truth", choices=["auto", "true", "label"], default="auto",
+                   help="fit to the true values (simulation) or the labels (default: true where every frame has them)")
+    p.add_argument("--other-knots", type=int, help="knots across the other joint's readings (default 10)")
+    p.add_argument("--spacing", type=float, help="knot spacing across the joint's own readings, rad (default 0.25)")
+    p.add_argument("--smooth", type=float, help="neighbour-difference penalty (default 3)")
+    p.add_argument("--max-error", type=float, help="leave out frames read worse than this, rad (default 0.3)")
+
     p = _add(sub, "servo", "controller.demo:cli_servo", "drive joints to a target using only the camera")
     p.add_argument("--rig", required=True, help="rig file (TOML) or 'sim'")
     p.add_argument("--model", required=True, help="checkpoint path or shipped name")

@@ -28,6 +28,7 @@ from i2j.checkpoint import load_checkpoint, model_from_checkpoint
 from i2j.errors import CheckpointError, SensorError
 from i2j.models import JointNet
 from i2j.preprocess import Preprocess
+from i2j.coupled_map import apply_coupled_map, check_coupled_map
 from i2j.slack import SlackReader, check_slack_calibration
 from i2j.value_map import apply_value_map, check_value_map
 
@@ -111,6 +112,11 @@ class JointSensor:
         # the reading's monotone correction fitted on held-out frames (i2j.value_map), before the bands
         self._maps = [(k, *check_value_map(cal[j]["value_map"], f"{path or 'checkpoint'}: joint {j}'s value_map"))
                       for k, j in enumerate(self.joints) if (cal.get(j) or {}).get("value_map")]
+        # a joint's reading corrected by two joints' readings (i2j.coupled_map), after the value maps:
+        # [(joint column, other joint column, other knots, knots, correction)]
+        self._coupled = [(k, *check_coupled_map(cal[j]["coupled_map"], self.joints,
+                                                f"{path or 'checkpoint'}: joint {j}'s coupled_map"))
+                         for k, j in enumerate(self.joints) if (cal.get(j) or {}).get("coupled_map")]
         # joints read through their visible coordinate (i2j.slack): map, inversion, then scale and bands
         self._slack = [(k, SlackReader(check_slack_calibration(cal[j]["slack"], f"{path or 'checkpoint'}: joint {j}'s slack")))
                        for k, j in enumerate(self.joints) if (cal.get(j) or {}).get("slack")]
@@ -215,6 +221,10 @@ class JointSensor:
             sigma[:, j] = sq * self.sigma_scale[j]
         for j, knots_x, knots_y in self._maps:
             values[:, j] = apply_value_map(values[:, j], knots_x, knots_y)
+        if self._coupled:  # every joint's correction from the same readings
+            served = values.copy()
+            for j, o, ko, k, c in self._coupled:
+                values[:, j] = apply_coupled_map(served[:, j], served[:, o], ko, k, c)
         for j, edges, factor in self._bands:
             sigma[:, j] *= factor[np.searchsorted(edges, values[:, j])]
         sigma = np.maximum(sigma, self.sigma_floor)

@@ -4,7 +4,7 @@
 #   scripts/train_shipped.sh CCR_SRC [WORK]
 #
 # CCR_SRC: the publisher's photographs (folder with imgs/ and labels.csv); WORK: a scratch folder
-# outside the checkout (default $TMPDIR/i2j-shipped). About 3 + 15 minutes at low load, several times that on 2 shared CPU cores.
+# outside the checkout (default $TMPDIR/i2j-shipped). About 3 + 16 minutes at low load, several times that on 2 shared CPU cores.
 set -euo pipefail
 SRC=${1:?usage: scripts/train_shipped.sh CCR_SRC [WORK]}
 WORK=${2:-${TMPDIR:-/tmp}/i2j-shipped}
@@ -27,5 +27,9 @@ python -c "from i2j.checkpoint import strip_training_state as s; s('$WORK/ccr-re
 i2j train --data "$WORK/sim-plain" --out "$WORK/sim.pt" --arch fast_ensemble --members 3 --labels true \
     --train-range 0:3700 --val-range 3700:4000 --input 144x96 --halflife 0 --augment all --jitter 0 \
     --value-map 40 --sigma-bins 8 --slack sim --epochs 40 --threads 2 --seed 0
-python -c "from i2j.checkpoint import strip_training_state as s; s('$WORK/sim.pt', '$ROOT/i2j/weights/sim.pt')"
+# then the coupled map (i2j.coupled_map: each joint's reading corrected by both joints' readings),
+# fitted on 3000 frames of another seed, which the network never saw. About 20 s.
+[ -d "$WORK/sim-coupled" ] || i2j dataset simulate --out "$WORK/sim-coupled" --n 3000 --seed 12
+i2j coupled-map --model "$WORK/sim.pt" --data "$WORK/sim-coupled" --out "$WORK/sim-coupled.pt"
+python -c "from i2j.checkpoint import strip_training_state as s; s('$WORK/sim-coupled.pt', '$ROOT/i2j/weights/sim.pt')"
 ls -l "$ROOT/i2j/weights"

@@ -160,3 +160,19 @@ def test_sides_adaptation_corrects_each_tendons_drift_and_writes_a_value_map(tra
     assert (np.abs(after_s - y) < 2 * sig_s).mean() > 0.8
     with pytest.raises(TrainError, match="unknown adaptation correction"):
         adapt_checkpoint(str(res.checkpoint_path), new, range(12), tmp_path / "x.pt", AdaptConfig(correction="spline"))
+
+
+def test_adaptation_drops_a_coupled_map_and_says_so(trained, tmp_path):
+    root, res = trained
+    from i2j.checkpoint import read_checkpoint, save_checkpoint
+
+    d = read_checkpoint(res.checkpoint_path)
+    cmap = {"other": "a", "other_knots": [-1.0, 1.0], "knots": [-2.0, 2.0], "correction": [[0.0, 0.05], [0.0, -0.05]]}
+    d["calibration"]["b"]["coupled_map"] = cmap
+    src = save_checkpoint(tmp_path / "coupled.pt", d)
+    new = Dataset(make_bar_dataset(tmp_path / "new", n=10, seed=5, gain=1.1))
+    with pytest.warns(UserWarning, match="coupled map was dropped"):
+        adapt_checkpoint(str(src), new, range(8), tmp_path / "out.pt", AdaptConfig())
+    out = read_checkpoint(tmp_path / "out.pt")
+    assert "coupled_map" not in out["calibration"]["b"]
+    assert any("coupled map" in w for w in out["provenance"]["warnings"])
