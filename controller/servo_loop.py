@@ -209,8 +209,9 @@ class ServoLoop:
             there on the feed-forward alone (feedback would overshoot and come back, leaving the
             backlash on the wrong side), waits until the joint is still (``JointLaw.static_time``)
             and for ``anchor_frames`` more frames, shifts the map's offset so that it passes
-            through those readings (``anchor``), and continues in the same direction, the backlash
-            still taken up. What is left is the map's gain error over the last leg. The shift
+            through those readings (``anchor``; the integrator is cleared), and continues in the
+            same direction, the backlash still taken up, on the feed-forward alone again. What is
+            left is the map's gain error over the last leg. The shift
             holds while the joint stays in that zone; the next target outside it goes back to the
             online fit. Measured in docs/controller.md ("Targets the camera cannot see").
         anchor_frames: frames read at the waypoint for the anchor.
@@ -516,14 +517,18 @@ class ServoLoop:
     def anchor(self, name: str) -> float | None:
         """Shift joint ``name``'s static map so that it passes through the joint's latest
         trusted readings at the present command (the law's ``set_map``; the command does not
-        change). Returns the shift (rad), or None when fewer than half the latest frames were
-        read sharply enough for the law to trust."""
+        change) and clear the law's integrator. Returns the shift (rad), or None when fewer than
+        half the latest frames were read sharply enough for the law to trust."""
         law = self.law.joints[name]
         good = [z for z, s in self._readings[name] if math.isfinite(z) and math.isfinite(s) and s <= law.sigma_max]
         if name not in self.command or len(good) < max(1, len(self._readings[name]) // 2):
             return None
         delta = float(np.mean(good)) - law.plant.joint_of_command(self.command[name])
         law.set_map(law.plant.offset + delta, law.plant.gain)
+        # the map now passes through the reading here: whatever the integrator held (the law keeps
+        # the command through set_map by moving the shift into it) is superseded, and left in it
+        # the rest of the move would carry it into the zone, where no feedback takes it out again
+        law.x_i = 0.0
         self._anchored.add(name)
         return delta
 
@@ -587,8 +592,13 @@ class ServoLoop:
                         self.event(f"joint {n}: static map anchored at {via[n]:.3f} rad (offset {d:+.4f} rad)",
                                    "info", fl.t)
                 inside = 0
+            # dead reckoning from an anchor into its zone: feed-forward alone, as on the way to the
+            # waypoint — feedback on the sharp readings before the zone acts on the servo's lag (the
+            # estimate trails the reference model during the slew), and the integrator would carry
+            # that into the zone (measured: b 0.06 rad past a target in the lower zone)
+            held = {n for n in self._anchored if self._zone_of(n, full[n]) is not None}
             while True:
-                fl = self.step(full)
+                fl = self.step(full, hold_feedback=held)
                 hist.append(fl)
                 ok = all(abs(fl.estimate[n] - full[n]) <= self.tolerance for n in self.joints)
                 inside = inside + 1 if ok else 0

@@ -263,6 +263,7 @@ def _blind_run(anchor_margin):
         tr = rig.truth()
         # then a seen target: the map goes back to its online fit
         offset_anchored = loop.law.joints["b"].plant.offset
+        loop.integral_after = loop.law.joints["b"].x_i
         res2 = loop.run({"a": 10.6, "b": 2.0}, timeout=8.0)
         return res, tr, loop, offset_anchored, res2
 
@@ -277,6 +278,10 @@ def test_a_target_the_camera_cannot_see_is_placed_from_the_zone_edge():
     assert np.abs(est + 2.85).min() < 0.05  # it did stop at the edge on the way
     err = abs(tr["b"] + 4.4)
     assert err < 0.05, err
+    # the anchor superseded the integrator, and the last leg into the zone ran on the feed-forward
+    # alone: nothing was integrated after it (feedback on the lagging readings before the zone
+    # would have been, and then carried into the zone)
+    assert loop.integral_after == 0.0
     # without the anchor the same fresh loop places the joint with the nominal map's error
     res_n, tr_n, _loop_n, _o, _r = _blind_run(None)
     assert res_n.reached and abs(tr_n["b"] + 4.4) > err + 0.02, (tr_n["b"], err)
