@@ -33,7 +33,7 @@ DEFAULT_OTHER_KNOTS = 10
 DEFAULT_SPACING = 0.25
 DEFAULT_SMOOTH = 3.0
 DEFAULT_MAX_ERROR = 0.3
-#: labelled frames a fit needs at least per coefficient-free degree of the grid (a sanity bound)
+#: usable labelled frames a fit needs at least (a sanity bound; the penalty fills the grid's gaps)
 MIN_FRAMES = 200
 
 
@@ -141,11 +141,8 @@ def check_coupled_map(cmap: dict, joints: list[str], what: str = "coupled_map") 
 
 def apply_coupled_map(own: np.ndarray, other: np.ndarray, ko: np.ndarray, k: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Readings ``own [N]`` (rad) corrected by the map at (``other [N]``, ``own``)."""
-    io, wo = _hat(np.asarray(other, dtype=np.float64), ko)
-    i, w = _hat(np.asarray(own, dtype=np.float64), k)
-    corr = ((1 - wo) * (1 - w) * c[io, i] + wo * (1 - w) * c[io + 1, i]
-            + (1 - wo) * w * c[io, i + 1] + wo * w * c[io + 1, i + 1])
-    return own + corr
+    own = np.asarray(own, dtype=np.float64)
+    return own + _basis(np.asarray(other, dtype=np.float64), own, ko, k) @ np.asarray(c).ravel()
 
 
 # ------------------------------------------------------------------------------------------
