@@ -227,8 +227,14 @@ def coupled_map_checkpoint(model: str, ds, indices, out: str, *, pairs: list[str
     for name, other in todo:
         j, o = joints.index(name), joints.index(other)
         entry = {"other": other}
+        m = None
         if 0 < holdout < 1 and len(V) - n_fit >= 20:
-            m = fit_coupled_map(V[:n_fit, j], V[:n_fit, o], Y[:n_fit, j], other_name=other, **fit_kw)
+            try:
+                m = fit_coupled_map(V[:n_fit, j], V[:n_fit, o], Y[:n_fit, j], other_name=other, **fit_kw)
+            except TrainError as e:  # enough frames for the map, too few to hold some back: say so
+                entry["held_out"] = None
+                entry["not_scored"] = f"no held-out score: {e}"
+        if m is not None:
             _, ko, kk, c = check_coupled_map(m, joints)
             e0 = V[n_fit:, j] - Y[n_fit:, j]
             e1 = apply_coupled_map(V[n_fit:, j], V[n_fit:, o], ko, kk, c) - Y[n_fit:, j]

@@ -131,6 +131,12 @@ def test_coupled_map_command_fits_reports_held_out_figures_and_refits_in_place(t
     # what ships names the data set, not the folder it lay in on this machine
     shipped = strip_training_state(out, tmp_path / "ship.pt")
     assert read_checkpoint(shipped)["provenance"]["coupled_map"]["dataset"] == "held-out"
+    # enough frames for the map but too few to hold a fifth back: the map is written, unscored
+    assert main(["coupled-map", "--model", str(base), "--data", str(data), "--out", str(tmp_path / "few.pt"),
+                 "--range", "0:300", "--joint", "b", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["joints"]["b"]["held_out"] is None and "need at least 200" in rep["joints"]["b"]["not_scored"]
+    assert read_checkpoint(tmp_path / "few.pt")["calibration"]["b"]["coupled_map"]["fit"]["frames"] >= 200
     # one joint only, and a joint the model does not read
     assert main(["coupled-map", "--model", str(base), "--data", str(data), "--out", str(tmp_path / "b.pt"),
                  "--joint", "b", "--json"]) == 0
