@@ -183,8 +183,8 @@ def coupled_map_checkpoint(model: str, ds, indices, out: str, *, pairs: list[str
     from pathlib import Path
 
     from i2j.checkpoint import read_checkpoint, save_checkpoint
+    from i2j.evaluate import EvaluationError, predict_conditions, truth_of
     from i2j.sensor import JointSensor, resolve_model_path
-    from i2j.train import load_inputs
 
     t0 = time.time()
     path = resolve_model_path(model)
@@ -192,35 +192,19 @@ def coupled_map_checkpoint(model: str, ds, indices, out: str, *, pairs: list[str
     joints = list(d["joints"])
     todo = _pairs(pairs, joints)
     indices = list(indices)
-    missing = [j for j in joints if j not in ds.joints]
-    if missing:
-        raise TrainError(f"the data set {ds.root} has no labels of joint(s) {missing} that {path} reads")
-    if truth == "auto":
-        truth = "true" if np.isfinite(ds.labels(true=True)[indices]).all() else "label"
-    if truth not in ("true", "label"):
-        raise TrainError(f"truth {truth!r}: use 'true' (simulation), 'label' (commanded) or 'auto'")
-    Y = ds.labels(true=truth == "true")[indices][:, [list(ds.joints).index(j) for j in joints]]
+    if truth == "auto":  # the true values where every frame has them (simulation), else the labels
+        try:
+            truth = "true" if np.isfinite(truth_of(ds, indices, joints, "true")).all() else "label"
+        except EvaluationError:  # none at all (a real rig); a missing joint is named below
+            truth = "label"
+    Y = truth_of(ds, indices, joints, truth)  # names a missing joint or a bad `truth`
     if not np.isfinite(Y).all():
         raise TrainError(f"the data set {ds.root} has no {truth} values for some of the frames: use --truth label")
     # the readings as the sensor serves them, without the maps being (re)fitted
     base = dict(d, calibration={j: {k: v for k, v in (c or {}).items() if not (k == "coupled_map" and j in dict(todo))}
                                 for j, c in (d.get("calibration") or {}).items()})
     sensor = JointSensor.from_checkpoint(base, fast=False)
-    V = []
-    bar = None
-    if progress:
-        import sys
-
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(indices), desc="read", unit="img", file=sys.stderr, leave=False)
-    for k in range(0, len(indices), 256):
-        V.append(sensor.predict_prepared(load_inputs(ds, indices[k:k + 256], sensor.preprocess))[0])
-        if bar is not None:
-            bar.update(len(V[-1]))
-    if bar is not None:
-        bar.close()
-    V = np.concatenate(V) if V else np.zeros((0, len(joints)))
+    V = predict_conditions(sensor, ds, indices, batch=256, progress=progress)["clean"]["pred"]
     n_fit = int(round(len(V) * (1 - holdout)))
     cal = {j: dict(c or {}) for j, c in (d.get("calibration") or {}).items()}
     report = {}
