@@ -435,8 +435,14 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
             raise RecordingError(f"recording {path} has no sensor readings (sensor/q); pass --model to compute them")
         sig = old["sigma"] if old["sigma"] is not None else {n: np.full(len(frames), 0.05) for n in joints}
         for i, f in enumerate(frames):
-            readings[int(f)] = _Reading(float(t[i]), {n: float(old["sensor"][n][i]) for n in joints},
-                                        {n: float(sig[n][i]) for n in joints}, int(f))
+            q = {n: float(old["sensor"][n][i]) for n in joints}
+            s = {n: float(sig[n][i]) for n in joints}
+            for n in joints:
+                if math.isnan(q[n]) or math.isnan(s[n]):
+                    # a reading logged without its σ (or a σ without its reading): a run killed between
+                    # the two writes leaves one; it cannot be weighed, so it is a gap, no information
+                    q[n] = s[n] = math.nan
+            readings[int(f)] = _Reading(float(t[i]), q, s, int(f))
         model_name = None
     if not joints:
         raise RecordingError(f"recording {path} names no joints (no sensor/q or estimate/q)")

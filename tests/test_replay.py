@@ -120,6 +120,28 @@ def test_replay_of_a_run_killed_with_sigkill(tmp_path):
     assert js["truncated"] is True and js["frames"] == s["frames"]
 
 
+def test_a_reading_recorded_without_its_sigma_is_a_gap(tmp_path):
+    # a run killed between the two writes of a frame leaves its reading without its σ (CI met
+    # this: SIGKILL between sensor/q and sensor/sigma); replay takes it as no information
+    from rig.telemetry import Recorder
+
+    path = tmp_path / "half.rrd"
+    img = np.zeros((66, 96, 3), np.uint8)
+    n = 40
+    with Recorder(path, joints=["a", "b"]) as rec:
+        for i in range(n):
+            t = i / 30.0
+            q = {"a": 10.68, "b": -1.0 + 0.01 * i}
+            last = i == n - 1
+            rec.log_frame(i, t, img, sensor=q, sensor_sigma=None if last else {"a": 0.01, "b": 0.03},
+                          command=q, truth=q)
+    res = replay(path)
+    assert res.summary()["frames"] == n
+    assert np.isnan(res.new["sensor"]["b"][-1]) and np.isnan(res.new["sigma"]["b"][-1])
+    assert np.isfinite(res.new["sensor"]["b"][:-1]).all()
+    assert np.isfinite(res.new["estimate"]["b"][-1])  # the filter went on, predicting over the gap
+
+
 def test_recording_of_another_rerun_version_is_refused_clearly(run_rrd, tmp_path):
     path, _ = run_rrd
     data = bytearray(path.read_bytes())
