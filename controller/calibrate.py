@@ -671,7 +671,7 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
                                     "span": list(fit.span)}}
         model = getattr(sensor, "name", None) or getattr(sensor, "path", None) or type(sensor).__name__
         out["calibration"] = new_calibration(tables, rig=rig_cfg.path, model=str(model),
-                                             vision_latency=latency)
+                                             vision_latency=latency, camera_latency=out["delivery_p50"])
     return out
 
 

@@ -19,6 +19,7 @@ Format (TOML; rad, s)::
     rig = "sim"                 # the rig file it was measured on
     model = "sim"               # the sensor model that measured it
     vision_latency = 0.004      # s, image time → measurement available (camera + network)
+    camera_latency = 0.0        # s, image time → frame in hand (the camera's share; the loop's delay)
 
     [joint.b]
     offset = 0.1012             # rad: joint value at command 0
@@ -117,19 +118,25 @@ def save_calibration(calib: dict, path: str | os.PathLike) -> Path:
     return p
 
 
-def new_calibration(joints: dict[str, dict], *, rig: str, model: str, vision_latency: float) -> dict:
-    """A calibration dict from per-joint tables (each with ``JOINT_KEYS``, optional ``sigma``/``fit``)."""
-    return {
-        "calibration": {
-            "format": FORMAT,
-            "trusted": True,
-            "created": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "rig": str(rig),
-            "model": str(model),
-            "vision_latency": float(vision_latency),
-        },
-        "joint": joints,
+def new_calibration(joints: dict[str, dict], *, rig: str, model: str, vision_latency: float,
+                    camera_latency: float | None = None) -> dict:
+    """A calibration dict from per-joint tables (each with ``JOINT_KEYS``, optional ``sigma``/``fit``).
+
+    ``vision_latency`` (s): image time → measurement available, the camera's delivery and the
+    network's computation (wall clock); ``camera_latency`` (s): the delivery alone, on the rig's
+    clock. The loop takes the latter for its delay and bounds its own computation separately
+    (``controller.servo_loop.COMPUTE_BUDGET``)."""
+    head = {
+        "format": FORMAT,
+        "trusted": True,
+        "created": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "rig": str(rig),
+        "model": str(model),
+        "vision_latency": float(vision_latency),
     }
+    if camera_latency is not None:
+        head["camera_latency"] = float(camera_latency)
+    return {"calibration": head, "joint": joints}
 
 
 def validate(calib: dict, where: str = "<calibration>") -> dict:
@@ -142,6 +149,10 @@ def validate(calib: dict, where: str = "<calibration>") -> dict:
                                "Run `i2j calibrate` again to write a current file")
     if head.get("trusted") is not True:
         raise CalibrationError(f"{where}: the calibration is not marked trusted; run `i2j calibrate` again")
+    for k in ("vision_latency", "camera_latency"):
+        v = head.get(k, 0.0)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+            raise CalibrationError(f"{where} [calibration]: {k} = {v!r} must be a number of seconds ≥ 0")
     joints = calib.get("joint")
     if not isinstance(joints, dict) or not joints:
         raise CalibrationError(f"{where}: needs at least one [joint.NAME] table")

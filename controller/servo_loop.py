@@ -680,8 +680,8 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
       driven through ``compensated_servos`` and each plant is the compensated, ideal servo with
       the fitted lag, dead time and speed.
     - Design: at the camera's frame period, with the camera latency (the simulated camera's
-      ``latency``; one frame period for a real camera, or the calibration's ``vision_latency``)
-      plus the compute budget as the loop delay.
+      ``latency``; one frame period for a real camera, or the calibration's measured
+      ``camera_latency``) plus the compute budget as the loop delay.
     - Filter: ``estimation.JointFilter`` over the rig's joints with the plants' lag, dead time and
       speed, and an ideal static map (the loop tells it joint-space goals; see ``ServoLoop``);
       ``filter_kw`` overrides its settings (defaults here: ``LOOP_FILTER_TUNING``).
@@ -716,7 +716,12 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
         for n in joints:
             if n in calib["joint"]:
                 plants[n] = plants[n].calibrated(plant_figures(calib, n))
-        vision_latency = float(calib.get("calibration", {}).get("vision_latency", vision_latency))
+        head = calib.get("calibration", {})
+        # the camera's measured delivery; the loop's own computation is COMPUTE_BUDGET below. The
+        # calibration's vision_latency also holds the network's median wall-clock time on the
+        # machine that calibrated: counted twice, and it made two calibrated runs differ (files
+        # written before camera_latency existed still use it)
+        vision_latency = float(head.get("camera_latency", head.get("vision_latency", vision_latency)))
         if "anchor_margin" not in loop_kw:
             # a trusted calibration measured the map with designed excitation and its compensator
             # takes up the backlash: an anchor would only swap that map for the network's error

@@ -126,6 +126,9 @@ def test_calibration_file_round_trip_and_refusals(tmp_path):
     bad.write_text(path.read_text().replace("trusted = true", "trusted = false"))
     with pytest.raises(CalibrationError, match="not marked trusted"):
         load_calibration(bad)
+    bad.write_text(path.read_text().replace("vision_latency = ", "vision_latency = -"))
+    with pytest.raises(CalibrationError, match="vision_latency"):
+        load_calibration(bad)
     with pytest.raises(CalibrationError, match="does not exist"):
         load_calibration(tmp_path / "none.toml")
     c = _calib()

@@ -171,7 +171,7 @@ def test_watchdog_stops_on_a_stale_estimate(sensor):
 def test_the_same_loop_runs_through_a_calibration_file(sensor, tmp_path):
     """The calibration hook: a CALIB.toml (here with the simulated rig's true figures) puts the
     servos behind their compensation and the plants on the fitted lag and dead time."""
-    from controller.calibration import CompensatedServo, new_calibration, save_calibration
+    from controller.calibration import CompensatedServo, load_calibration, new_calibration, save_calibration
     from rig.sim.default import DEFAULT_IMPERFECTIONS
 
     calib = new_calibration({n: dict(v) for n, v in DEFAULT_IMPERFECTIONS.items()}, rig="sim", model="sim",
@@ -187,6 +187,21 @@ def test_the_same_loop_runs_through_a_calibration_file(sensor, tmp_path):
         assert np.allclose(loop.maps["b"].L0, np.diag([1 / 0.5**2, 1 / 0.15**2]))
         res = loop.run({"a": 10.2, "b": 1.5}, timeout=4.0)
         assert res.reached and not res.stopped
+    # the loop's delay is the camera's measured delivery plus the compute budget: the network's
+    # wall-clock time in vision_latency (it varies from run to run) does not enter the design
+    from controller.servo_loop import COMPUTE_BUDGET
+
+    delays = []
+    for vl, cl in ((0.004, 0.002), (0.009, 0.002), (0.009, 0.007)):
+        c2 = new_calibration({n: dict(v) for n, v in DEFAULT_IMPERFECTIONS.items()}, rig="sim", model="sim",
+                             vision_latency=vl, camera_latency=cl)
+        with _rig() as rig:
+            loop = build_loop(rig, sensor, calib=load_calibration(save_calibration(c2, tmp_path / "c2.toml")))
+            # (the design's delay also holds the servo's own dead time)
+            delays.append({n: law.design.loop_delay - law.plant.dead_time for n, law in loop.law.joints.items()})
+    assert delays[0] == delays[1]
+    assert delays[0]["b"] == pytest.approx(0.002 + COMPUTE_BUDGET)
+    assert delays[2]["b"] == pytest.approx(0.007 + COMPUTE_BUDGET)
     for n in calib["joint"]:
         calib["joint"][n]["sigma"] = {k: 0.002 for k in ("offset", "gain", "backlash", "deadband", "tau", "dead_time")}
     with _rig() as rig:
