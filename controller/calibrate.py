@@ -352,10 +352,16 @@ class JointFit:
     residuals: np.ndarray | None = None
     used: np.ndarray | None = None
     boot: np.ndarray | None = None
+    static_reason: str | None = None  # why the static map (offset, gain) is not trusted, if it is not
 
     @property
     def trusted(self) -> bool:
         return not self.reasons
+
+    @property
+    def static_trusted(self) -> bool:
+        """Whether the offset and gain are trusted too (the cross-check), not only the dynamics."""
+        return self.static_reason is None
 
     def values(self) -> dict[str, float]:
         return {k: getattr(self.params, k) for k in JOINT_KEYS}
@@ -595,7 +601,7 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
             raise CalibrationError(f"the sensor's joints {list(getattr(sensor, 'joints', []))} and the rig's "
                                    f"{rig_cfg.joint_names} have none in common")
         hold = {j.name: 0.5 * sum(_joint_range(j)) for j in rig_cfg.joints}
-        fits, records, probes, reasons, cuts = {}, {}, {}, [], {}
+        fits, records, probes, reasons, cuts, warnings = {}, {}, {}, [], {}, []
         for name in names:
             _sensor_joint_check(sensor, rig, name)
             jcfg = rig_cfg.joint(name)
@@ -642,12 +648,19 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
             if name in probes and fit.trusted:
                 fit.cross = cross_check(fit, probes[name], win, s_cut)
                 if fit.cross and fit.cross["rms"] > MAX_CROSS_RMS:
+                    # The cross-check tests the static map's extrapolation over the range; the
+                    # dynamics (backlash and dead band: up against down at the same pose, where a
+                    # pose-dependent sensor error cancels; τ, dead time and speed: the steps)
+                    # passed their own checks inside the window, so they stay trusted
                     c = fit.cross
-                    fit.reasons.append(
+                    fit.static_reason = (
                         f"the sensor disagrees with the fitted map by {c['rms']:.3f} rad RMS (bias {c['bias']:+.3f}) on "
                         f"the other stretch it sees, [{c['span'][0]:.2f}, {c['span'][1]:.2f}] rad of command, against "
                         f"{c['rms_inside']:.3f} rad inside the window: the network's own error (a gain or offset of its "
-                        f"reading), not the servo's, would go into the calibration (limit {MAX_CROSS_RMS} rad)")
+                        f"reading), not the servo's, would go into the static map (limit {MAX_CROSS_RMS} rad). The "
+                        "offset and gain are written as the loop's starting point only (static_map_trusted = false: "
+                        "the loop learns the map online); the dynamics are trusted")
+                    warnings.append(f"joint {name}: {fit.static_reason}")
             fits[name] = fit
             reasons += [f"joint {name}: {r}" for r in fit.reasons]
             rig.servos[name].command(hold[name])
@@ -657,7 +670,8 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
     finally:
         if own:
             rig.close()
-    out = {"trusted": not reasons, "reasons": reasons, "joints": fits, "names": names, "sigma_cut": cuts,
+    out = {"trusted": not reasons, "reasons": reasons, "warnings": warnings, "joints": fits, "names": names,
+           "sigma_cut": cuts,
            "records": records, "probes": probes,
            "vision_latency": latency, "delivery_p50": float(np.median(delivery)),
            "compute_p50": float(np.median(compute)), "calibration": None}
@@ -666,6 +680,8 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
         for name, fit in fits.items():
             v = fit.values()
             v["max_speed"] = fit.params.max_speed * abs(fit.params.gain)  # joint side, as controller.plant has it
+            if not fit.static_trusted:
+                v["static_map_trusted"] = False
             tables[name] = {**v, "sigma": {k: fit.sigma[k] for k in JOINT_KEYS},
                             "fit": {"residual_rms": fit.residual_rms, "chi2_dof": fit.chi2_dof, "frames": fit.frames,
                                     "span": list(fit.span)}}
@@ -694,6 +710,9 @@ def summary(result: dict, rig_cfg=None) -> dict:
         d["span"] = list(fit.span)
         d["sigma_cut"] = result.get("sigma_cut", {}).get(name)
         d["cross_check"] = fit.cross
+        d["static_map_trusted"] = bool(ok and fit.static_trusted)
+        if fit.static_reason:
+            d["static_map_reason"] = fit.static_reason
         if not ok:
             d["reasons"] = fit.reasons
         if rig_cfg is not None:
@@ -704,8 +723,8 @@ def summary(result: dict, rig_cfg=None) -> dict:
                 if ok:
                     d["error"] = {k: float(getattr(fit.params, k)) - inj[k] for k in JOINT_KEYS}
         joints[name] = d
-    return {"trusted": result["trusted"], "reasons": result["reasons"], "joints": joints,
-            "vision_latency": result["vision_latency"], "compute_p50": result["compute_p50"]}
+    return {"trusted": result["trusted"], "reasons": result["reasons"], "warnings": result.get("warnings", []),
+            "joints": joints, "vision_latency": result["vision_latency"], "compute_p50": result["compute_p50"]}
 
 
 # --------------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ Format (TOML; rad, s)::
     tau = 0.079                 # s: first-order time constant
     dead_time = 0.021           # s: transport delay command → motion
     max_speed = 6.1             # rad/s (command rad)
+    static_map_trusted = false  # optional (default true): offset and gain are only the loop's start
     [joint.b.sigma]             # one standard error per value above (bootstrap)
     offset = 0.003
     ...
@@ -168,6 +169,9 @@ def validate(calib: dict, where: str = "<calibration>") -> dict:
         for k in ("backlash", "deadband", "dead_time"):
             if j[k] < 0:
                 raise CalibrationError(f"{where} [joint.{name}]: {k} = {j[k]} must be ≥ 0")
+        if not isinstance(j.get("static_map_trusted", True), bool):
+            raise CalibrationError(f"{where} [joint.{name}]: static_map_trusted = {j['static_map_trusted']!r} must be "
+                                   "true or false")
     return calib
 
 

@@ -45,7 +45,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Mapping
+from typing import Callable, Iterable, Mapping
 
 import numpy as np
 
@@ -215,6 +215,7 @@ class ServoLoop:
             holds while the joint stays in that zone; the next target outside it goes back to the
             online fit. Measured in docs/controller.md ("Targets the camera cannot see").
         anchor_frames: frames read at the waypoint for the anchor.
+        anchor_joints: the joints that use waypoints and anchors (None: every joint).
     """
 
     def __init__(self, camera, sensor, filter, servos: Mapping, limits: Mapping, law: ControlLaw,
@@ -223,7 +224,7 @@ class ServoLoop:
                  log_images: bool = True, image_every: int = 1, compute_latency: float | str = 0.015,
                  adapt_map: bool = True, map_prior_sigma: Mapping | None = None,
                  filter_joint_space: bool = True, anchor_margin: float | None = 0.75,
-                 anchor_frames: int = 1) -> None:
+                 anchor_frames: int = 1, anchor_joints: Iterable[str] | None = None) -> None:
         self.camera, self.sensor, self.filter = camera, sensor, filter
         self.servos = dict(servos)
         self.limits: dict[str, JointLimits] = as_limits(limits)
@@ -256,6 +257,7 @@ class ServoLoop:
         if anchor_margin is not None and not (math.isfinite(anchor_margin) and anchor_margin > 0):
             raise ValueError(f"anchor_margin = {anchor_margin!r}: a positive number of rad, or None (off)")
         self.anchor_margin = anchor_margin
+        self.anchor_joints = None if anchor_joints is None else set(anchor_joints)
         self.anchor_frames = max(1, int(anchor_frames))
         zones = getattr(sensor, "blind_zones", None)
         self.blind_zones = {n: [(float(lo), float(hi)) for lo, hi in z] for n, z in (zones or {}).items()
@@ -504,6 +506,8 @@ class ServoLoop:
         m = self.anchor_margin
         if m is None or not (math.isfinite(q_now) and math.isfinite(target)):
             return None
+        if self.anchor_joints is not None and name not in self.anchor_joints:
+            return None
         for lo, hi in self.blind_zones.get(name, ()):
             if not lo <= target <= hi or lo <= q_now <= hi:
                 continue
@@ -722,18 +726,21 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
         # machine that calibrated: counted twice, and it made two calibrated runs differ (files
         # written before camera_latency existed still use it)
         vision_latency = float(head.get("camera_latency", head.get("vision_latency", vision_latency)))
-        if "anchor_margin" not in loop_kw:
+        # joints whose static map failed the calibration's cross-check: their offset and gain are
+        # only a starting point, learnt online from the nominal prior's σ, with the anchor
+        online = {n for n, c in calib["joint"].items() if n in joints and c.get("static_map_trusted") is False}
+        if "anchor_margin" not in loop_kw and "anchor_joints" not in loop_kw:
             # a trusted calibration measured the map with designed excitation and its compensator
             # takes up the backlash: an anchor would only swap that map for the network's error
             # at the waypoint (measured: docs/controller.md, "Targets the camera cannot see")
-            loop_kw = dict(loop_kw, anchor_margin=None)
+            loop_kw = dict(loop_kw, anchor_joints=online) if online else dict(loop_kw, anchor_margin=None)
         if "map_prior_sigma" not in loop_kw:
             # the compensated servo's map is the calibration's: the online fit starts from it with
             # the calibration's own σ (floored at 1 mrad), not the nominal prior's (docs/controller.md)
             loop_kw = dict(loop_kw, map_prior_sigma={
                 n: (max(float(c["sigma"]["offset"]), 1e-3), max(float(c["sigma"]["gain"]), 1e-3))
-                for n, c in calib["joint"].items() if n in joints and isinstance(c.get("sigma"), dict)
-                and {"offset", "gain"} <= set(c["sigma"])})
+                for n, c in calib["joint"].items() if n in joints and n not in online
+                and isinstance(c.get("sigma"), dict) and {"offset", "gain"} <= set(c["sigma"])})
     from controller.law import ControlLaw
 
     limits = limits_from_rig(cfg, plants=plants)

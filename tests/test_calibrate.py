@@ -274,7 +274,7 @@ class MockBentSensor(MockSensor):
         return m
 
 
-def test_a_sensor_whose_reading_bends_is_caught_by_the_cross_check():
+def test_a_sensor_whose_reading_bends_is_caught_by_the_cross_check(tmp_path):
     from controller.calibrate import calibrate, summary
     from rig.assembly import open_rig
 
@@ -282,10 +282,22 @@ def test_a_sensor_whose_reading_bends_is_caught_by_the_cross_check():
     with open_rig(cfg, seed=0) as rig:
         res = calibrate(cfg, MockBentSensor(rig.truth), joints=["b"], rig=rig, n_boot=6)
     s = summary(res, cfg)
-    assert s["trusted"] is False and res["calibration"] is None
-    assert any("disagrees with the fitted map" in r for r in s["reasons"]), s["reasons"]
-    c = s["joints"]["b"]["cross_check"]
+    b = s["joints"]["b"]
+    c = b["cross_check"]
     assert c["rms"] > 0.06 > c["rms_inside"]
+    # the cross-check decides the static map only: it is written as a starting point, flagged;
+    # the dynamics (measured inside the window, where this sensor is right) are trusted
+    assert b["static_map_trusted"] is False and "disagrees with the fitted map" in b["static_map_reason"]
+    assert any("disagrees with the fitted map" in w for w in s["warnings"]), s["warnings"]
+    assert s["trusted"] is True and res["calibration"] is not None
+    for k, tol in (("backlash", 0.2), ("deadband", 0.2), ("tau", 0.15)):
+        assert abs(b["error"][k]) < tol * INJECTED[k], (k, b["error"][k])
+    back = load_calibration(save_calibration(res["calibration"], tmp_path / "c.toml"))
+    assert back["joint"]["b"]["static_map_trusted"] is False
+    bad = tmp_path / "bad.toml"
+    bad.write_text((tmp_path / "c.toml").read_text().replace("static_map_trusted = false", 'static_map_trusted = "no"'))
+    with pytest.raises(CalibrationError, match="static_map_trusted"):
+        load_calibration(bad)
 
 
 def test_vision_latency_is_measured_and_kept_out_of_the_dead_time():

@@ -202,6 +202,26 @@ def test_the_same_loop_runs_through_a_calibration_file(sensor, tmp_path):
     assert delays[0] == delays[1]
     assert delays[0]["b"] == pytest.approx(0.002 + COMPUTE_BUDGET)
     assert delays[2]["b"] == pytest.approx(0.007 + COMPUTE_BUDGET)
+    # a joint whose static map failed the calibration's cross-check: its map is learnt online from
+    # the nominal prior, with the blind-zone anchor, while the other joint keeps its calibrated map
+    c3 = new_calibration({n: dict(v) | {"sigma": {k: 0.002 for k in ("offset", "gain")}}
+                          for n, v in DEFAULT_IMPERFECTIONS.items()}, rig="sim", model="sim", vision_latency=0.0)
+    c3["joint"]["b"]["static_map_trusted"] = False
+    with _rig() as rig:
+        loop = build_loop(rig, sensor, calib=c3)
+        assert loop.anchor_joints == {"b"} and loop.anchor_margin is not None
+        assert np.allclose(loop.maps["b"].L0, np.diag([1 / 0.5**2, 1 / 0.15**2]))
+        assert np.allclose(loop.maps["a"].L0, np.diag([1 / 0.002**2, 1 / 0.002**2]))
+        zone = loop.blind_zones["b"][0]
+        inside = 0.5 * (zone[0] + zone[1]) if all(map(math.isfinite, zone)) else zone[1] - 0.1
+        assert loop.waypoint("b", zone[1] + 1.5 if math.isfinite(zone[1]) else zone[0] - 1.5, inside) is not None
+        b_from, b_to = (zone[1] + 1.5 if math.isfinite(zone[1]) else zone[0] - 1.5), inside
+    c3["joint"]["b"]["static_map_trusted"] = True
+    c3["joint"]["a"]["static_map_trusted"] = False
+    with _rig() as rig:
+        loop = build_loop(rig, sensor, calib=c3)
+        assert loop.anchor_joints == {"a"}
+        assert loop.waypoint("b", b_from, b_to) is None  # b's calibrated map: no anchor for b
     for n in calib["joint"]:
         calib["joint"][n]["sigma"] = {k: 0.002 for k in ("offset", "gain", "backlash", "deadband", "tau", "dead_time")}
     with _rig() as rig:
