@@ -25,7 +25,10 @@ and the vision latency, in four steps:
    parameter is its stated σ.
 4. **Trust.** The calibration is trusted only if the window is wide enough, enough frames were
    usable, the residuals are small and every parameter's σ is inside its tolerance
-   (:data:`TOLERANCE`). Otherwise it says why and writes nothing.
+   (:data:`TOLERANCE`). Otherwise it says why and writes nothing. A cross-check against the
+   probe's readings outside the window decides the static map (offset, gain) alone: where it
+   fails, the joint is written with ``static_map_trusted = false`` (the loop learns that map
+   online) and the run warns.
 
 Output: ``CALIB.toml`` (format in ``controller.calibration``), a summary
 ``{"trusted", "joints": {joint: {"offset", "gain", "backlash", "deadband", "tau", "dead_time",

@@ -57,7 +57,10 @@ def main() -> None:
         s = summary(res, cfg)
         b = s["joints"]["b"]
         run = {"seed": seed, "trusted": s["trusted"], "reasons": s["reasons"], "wall_s": time.perf_counter() - t0,
-               "frames": b.get("frames"), "span": b.get("span"), "residual_rms": b.get("residual_rms")}
+               "frames": b.get("frames"), "span": b.get("span"), "residual_rms": b.get("residual_rms"),
+               # False: the cross-check refused the offset and gain (the loop learns them online)
+               "static_map_trusted": b.get("static_map_trusted"),
+               "cross_check_rms": (b.get("cross_check") or {}).get("rms")}
         if s["trusted"]:
             calib = calib or res["calibration"]
             run["values"] = {k: b[k] for k in INJECTED}
@@ -72,6 +75,7 @@ def main() -> None:
         out["max_abs"] = dict(zip(("offset_rad", "backlash_rel", "deadband_rel", "tau_rel"), r.max(0).tolist()))
         out["within_targets"] = int(np.sum((r[:, 0] < 0.02) & (r[:, 1] < 0.2) & (r[:, 2] < 0.2) & (r[:, 3] < 0.15)))
     out["trusted"] = sum(x["trusted"] for x in out["runs"])
+    out["static_map_trusted"] = sum(bool(x["static_map_trusted"]) for x in out["runs"])
     if args.loop and calib is not None:
         c = loop_comparison(injected_rig(w, h), make, calib, targets=args.loop, seed=1)
         out["loop"] = {k: {x: c[k][x] for x in ("reached", "settle_s", "steady_error", "unsettled")}
