@@ -45,6 +45,8 @@ def main() -> None:
         return
     for k in ("offset", "gain", "backlash", "deadband", "tau", "dead_time"):
         print(f"{k:10s} {b[k]:8.4f} ± {b['sigma'][k]:.4f}   (injected {b['injected'][k]:g})")
+    for w in s["warnings"]:  # a static map the cross-check refused: the loop learns it online
+        print("warning:", w)
     save_calibration(result["calibration"], args.out)
     print(f"wrote {args.out}; plots in {args.report}/")
 
