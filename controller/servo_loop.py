@@ -711,6 +711,7 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
     fps = float(getattr(camera, "fps", None) or cfg.camera.fps)
     cam_latency = getattr(camera, "latency", None)
     vision_latency = (float(cam_latency) if cam_latency is not None else 1.0 / fps)
+    online: set[str] = set()  # joints whose static map the loop learns from the camera alone
     if calib is not None:
         from controller.calibration import compensated_servos, load_calibration, plant_figures
 
@@ -769,8 +770,12 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
     law = ControlLaw.build(plants, {n: (lim.lo, lim.hi) for n, lim in limits.items()}, dt=1.0 / fps,
                            loop_delay=vision_latency + COMPUTE_BUDGET, **(law_kw or {}))
     filt = JointFilter(joints, loop_filter_params(plants), **{**LOOP_FILTER_TUNING, **(filter_kw or {})})
-    return ServoLoop(camera, sensor, filt, servos, limits, law, recorder, rig.clock,
+    loop = ServoLoop(camera, sensor, filt, servos, limits, law, recorder, rig.clock,
                      truth=rig.truth if rig.truth() is not None else None, **loop_kw)
+    for n in sorted(online):
+        loop.event(f"joint {n}: the calibration's static map failed its cross-check; the loop learns it "
+                   "online from the camera (the calibrated dynamics, dead band and backlash are used)")
+    return loop
 
 
 def loop_threads(n: int = 1) -> None:

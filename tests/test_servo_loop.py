@@ -210,6 +210,7 @@ def test_the_same_loop_runs_through_a_calibration_file(sensor, tmp_path):
     with _rig() as rig:
         loop = build_loop(rig, sensor, calib=c3)
         assert loop.anchor_joints == {"b"} and loop.anchor_margin is not None
+        assert any("joint b: the calibration's static map failed" in e["text"] for e in loop.events)
         assert np.allclose(loop.maps["b"].L0, np.diag([1 / 0.5**2, 1 / 0.15**2]))
         assert np.allclose(loop.maps["a"].L0, np.diag([1 / 0.002**2, 1 / 0.002**2]))
         zone = loop.blind_zones["b"][0]
