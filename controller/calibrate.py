@@ -588,8 +588,10 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
             where the sensor sees the joint.
         rig: an opened rig (default: ``rig.assembly.open_rig(rig_cfg, seed=seed)``, closed after).
 
-    Returns ``{"trusted", "reasons", "joints": {name: JointFit}, "records": {name: ExcitationRecord},
-    "probes": {...}, "vision_latency", "compute_p50", "calibration": dict | None}``.
+    Returns ``{"trusted", "reasons", "warnings", "joints": {name: JointFit}, "records": {name:
+    ExcitationRecord}, "probes": {...}, "vision_latency", "delivery_p50", "compute_p50",
+    "calibration": dict | None}``; ``warnings`` names each joint whose static map failed the
+    cross-check (trusted for its dynamics, ``static_map_trusted = false`` in the calibration).
     """
     plan = plan or ExcitationPlan(seed=seed)
     say = progress or (lambda s: None)
@@ -695,9 +697,11 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
 
 
 def summary(result: dict, rig_cfg=None) -> dict:
-    """The JSON summary of DESIGN.md: ``{"trusted", "joints": {joint: {offset, gain, backlash,
-    deadband, tau, dead_time, "sigma": {...}, ...}}}`` (rad, s). An untrusted joint carries its
-    values as null (no numbers to act on) and the reasons; the fitted values stay in the report."""
+    """The JSON summary of DESIGN.md: ``{"trusted", "warnings", "joints": {joint: {offset, gain,
+    backlash, deadband, tau, dead_time, "sigma": {...}, "static_map_trusted", ...}}}`` (rad, s). An
+    untrusted joint carries its values as null (no numbers to act on) and the reasons; the fitted
+    values stay in the report. A joint whose static map failed the cross-check carries its values,
+    ``static_map_trusted: false`` and ``static_map_reason``."""
     joints = {}
     for name in result.get("names", list(result["joints"])):
         fit = result["joints"].get(name)
