@@ -6,8 +6,8 @@
 ``record`` runs, through the command line as a user would: ``i2j bench loop --json`` (per-target
 final joints), ``i2j bench filter --json``, ``i2j calibrate --rig sim --model sim --json``,
 ``i2j demo`` then ``i2j replay demo.rrd --json`` (recorded readings and the network re-run), and
-the shipped models' readings (value and σ per joint) on a fixed set of frames: 24 simulated frames
-(seed 7) and every 40th real photograph. ``compare`` prints, per figure, whether it is
+the shipped models' readings (value and σ per joint, the plain network on one thread) on a fixed
+set of frames: 24 simulated frames (seed 7) and every 40th real photograph. ``compare`` prints, per figure, whether it is
 bit-identical, and the difference where it is not. Figures that move between two records of
 the same code (``--noise``: a second "before" record) are run-to-run variation — wall-clock
 timings, and what the wall clock feeds (the calibration's measured vision latency) — and are
@@ -57,10 +57,13 @@ def _readings(out: Path, ccr: Path | None) -> dict:
     if ccr is not None and (ccr / "labels.csv").exists():
         files = sorted((ccr / "imgs").iterdir(), key=lambda f: int(f.stem))
         frames["real"] = [cv2.imread(str(f)) for f in files[::40]]
+    import torch
+
+    torch.set_num_threads(1)
     JS = _sensor_class()
     res = {}
     for model in ("sim", "ccr-real"):
-        s = JS.load(model)
+        s = JS.load(model, fast=False)  # the traced form is kept or not by a timing race at load
         for name, imgs in frames.items():
             v, sg = s.predict(imgs)
             res[f"{model}/{name}"] = {"values": np.asarray(v).tolist(), "sigma": np.asarray(sg).tolist()}
