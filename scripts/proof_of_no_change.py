@@ -1,0 +1,130 @@
+"""Record the figures a restructuring must leave unchanged, and compare two records.
+
+    python scripts/proof_of_no_change.py record OUT_DIR [--ccr ../shared/data/ccr-real]
+    python scripts/proof_of_no_change.py compare BEFORE_DIR AFTER_DIR
+
+``record`` runs, through the command line as a user would: ``i2j bench loop --json`` (per-target
+final joints), ``i2j bench filter --json``, ``i2j calibrate --rig sim --model sim --json``,
+``i2j demo`` then ``i2j replay demo.rrd --json`` (recorded readings and the network re-run), and
+the shipped models' readings (value and σ per joint) on a fixed set of frames: 24 simulated frames
+(seed 7) and every 40th real photograph. ``compare`` prints, per figure, whether it is
+bit-identical, and the largest difference where it is not; wall-clock figures (``*_ms``,
+``us_per_step``, ``seconds``) are listed apart, as they move with the machine's load.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+WALL_CLOCK = ("_ms", "us_per_step", "seconds", "latency", "elapsed", "fps", "compute", "speed", "x_real")
+
+
+def _i2j(*args: str, cwd: str) -> dict:
+    r = subprocess.run([sys.executable, "-m", "i2j", *args], capture_output=True, text=True, cwd=cwd)
+    if r.returncode not in (0, 1):
+        raise SystemExit(f"i2j {' '.join(args)} failed ({r.returncode}):\n{r.stderr[-2000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1]) | {"_exit": r.returncode}
+
+
+def _sensor_class():
+    try:
+        from i2j import JointSensor  # the face the restructuring adds
+    except ImportError:
+        from i2j.sensor import JointSensor
+    return JointSensor
+
+
+def _readings(out: Path, ccr: Path | None) -> dict:
+    import cv2
+    import numpy as np
+
+    frames = {"sim": _render_sim(24, 7)}
+    if ccr is not None and (ccr / "labels.csv").exists():
+        files = sorted((ccr / "imgs").iterdir(), key=lambda f: int(f.stem))
+        frames["real"] = [cv2.imread(str(f)) for f in files[::40]]
+    JS = _sensor_class()
+    res = {}
+    for model in ("sim", "ccr-real"):
+        s = JS.load(model)
+        for name, imgs in frames.items():
+            v, sg = s.predict(imgs)
+            res[f"{model}/{name}"] = {"values": np.asarray(v).tolist(), "sigma": np.asarray(sg).tolist()}
+    return res
+
+
+def _render_sim(n: int, seed: int) -> list:
+    """``n`` frames of the simulated arm at random joints of the built-in rig's range, half of
+    them domain-randomised; the same ``seed`` gives the same frames."""
+    import numpy as np
+    from rig.sim.render import render
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(n):
+        q = {"a": float(rng.uniform(9.4, 11.2)), "b": float(rng.uniform(-5.24, 5.24))}
+        out.append(render(q, 480, 330, randomize=bool(k % 2), rng=rng, noise=2.0))
+    return out
+
+
+def record(out_dir: str, ccr: str | None) -> None:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="i2j-proof-") as tmp:
+        figures = {
+            "bench_loop": _i2j("bench", "loop", "--json", cwd=tmp),
+            "bench_filter": _i2j("bench", "filter", "--json", cwd=tmp),
+            "calibrate_sim": _i2j("calibrate", "--rig", "sim", "--model", "sim", "--out", "CALIB.toml", "--json", cwd=tmp),
+        }
+        figures["demo"] = _i2j("demo", "--json", cwd=tmp)
+        figures["replay"] = _i2j("replay", "demo.rrd", "--json", cwd=tmp)
+        figures["replay_model"] = _i2j("replay", "demo.rrd", "--model", "sim", "--json", cwd=tmp)
+        figures["calib_file"] = Path(tmp, "CALIB.toml").read_text()
+    figures["readings"] = _readings(out, Path(ccr) if ccr else None)
+    (out / "figures.json").write_text(json.dumps(figures, indent=1, sort_keys=True))
+    print(f"wrote {out / 'figures.json'}")
+
+
+def _walk(a, b, path=""):
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            if k not in a or k not in b:
+                yield path + "/" + k, "only in " + ("after" if k not in a else "before"), None
+            else:
+                yield from _walk(a[k], b[k], path + "/" + k)
+    elif isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b)):
+            yield from _walk(x, y, f"{path}[{i}]")
+    elif a != b and not (isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b)):
+        d = abs(a - b) if isinstance(a, (int, float)) and isinstance(b, (int, float)) else None
+        yield path, f"{a!r} -> {b!r}", d
+
+
+def compare(before: str, after: str) -> int:
+    a = json.loads(Path(before, "figures.json").read_text())
+    b = json.loads(Path(after, "figures.json").read_text())
+    changed, clock = [], []
+    n = sum(1 for _ in _walk(a, a))
+    for path, what, d in _walk(a, b):
+        (clock if any(w in path for w in WALL_CLOCK) else changed).append((path, what, d))
+    for path, what, d in clock:
+        print(f"wall clock  {path}: {what}")
+    for path, what, d in changed:
+        print(f"CHANGED     {path}: {what}")
+    print(f"{len(changed)} deterministic figures changed, {len(clock)} wall-clock figures moved")
+    return 1 if changed else 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) >= 3 and sys.argv[1] == "record":
+        ccr = sys.argv[sys.argv.index("--ccr") + 1] if "--ccr" in sys.argv else os.environ.get("I2J_CCR_REAL")
+        record(sys.argv[2], ccr)
+    elif len(sys.argv) == 4 and sys.argv[1] == "compare":
+        sys.exit(compare(sys.argv[2], sys.argv[3]))
+    else:
+        sys.exit(__doc__)
