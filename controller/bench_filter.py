@@ -356,13 +356,3 @@ def run(duration: float, seed: int = 0) -> dict:
                machine=f"{platform.machine()}, {os.cpu_count()} CPUs, python {platform.python_version()}",
                load_average_1min=os.getloadavg()[0])
     return out
-
-
-def cli(args) -> dict:
-    quick = bool(getattr(args, "quick", False))
-    seed = int(getattr(args, "seed", 0) or 0)
-    out = run(20.0 if quick else 300.0, seed)
-    out["quick"] = quick
-    if not quick and not all(out["targets"].values()):
-        out["exit_code"] = 1
-    return out

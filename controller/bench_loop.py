@@ -21,7 +21,6 @@ the calibrated loop; :func:`compare` runs both side by side.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import tempfile
@@ -235,14 +234,15 @@ def sensorless_calibration(out: str, model: str = "sim", seed: int = 0, sensor=N
     return out, summ
 
 
-def cli(args: argparse.Namespace) -> dict:
-    quick = bool(getattr(args, "quick", False))
-    kw = dict(model=getattr(args, "model", None) or "sim", targets=8 if quick else 50, perturbed=3 if quick else 12,
-              seed=int(getattr(args, "seed", 0) or 0), rig=getattr(args, "rig", None) or "sim")
-    calib = getattr(args, "calib", None)
+def bench(quick: bool = False, model: str = "sim", seed: int = 0, rig: str = "sim", calib=None,
+          calibrate: bool = False) -> dict:
+    """``i2j bench loop`` as a function: the bench (``quick``: fewer targets), with ``calib`` (or,
+    with ``calibrate``, a sensorless calibration made first) side by side with the uncalibrated loop."""
+    kw = dict(model=model or "sim", targets=8 if quick else 50, perturbed=3 if quick else 12,
+              seed=int(seed or 0), rig=rig or "sim")
     cal_summary = None
     with tempfile.TemporaryDirectory(prefix="i2j-bench-calib-") as tmp:
-        if getattr(args, "calibrate", False) and not calib:
+        if calibrate and not calib:
             # The product's flow: calibrate the servos through the camera and the same model,
             # then servo with that calibration (the file lives for the bench; its figures are in
             # the summary); a refused calibration leaves the bench uncalibrated.

@@ -16,7 +16,6 @@ good as the cores were free.
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import tempfile
@@ -92,12 +91,4 @@ def run_bench(model: str = "sim", targets: int = 20, repeats: int = 3, seed: int
     out["meets_target"] = bool(out["model"]["speedup"] >= TARGET and out["recorded_readings"]["speedup"] >= TARGET)
     out["load_average"] = {"min": min(load), "max": max(load)}
     out["cpus"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return out
-
-
-def cli(args: argparse.Namespace) -> dict:
-    quick = bool(getattr(args, "quick", False))
-    out = run_bench(model=getattr(args, "model", None) or "sim", targets=3 if quick else 20,
-                    repeats=1 if quick else 3, seed=int(getattr(args, "seed", 0) or 0))
-    out["quick"] = quick
     return out

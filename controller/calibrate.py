@@ -53,7 +53,7 @@ from controller.calibration import (CalibrationError, Compensator, JOINT_KEYS, l
                                     save_calibration)
 from controller.servo_response import PARAMS, ServoResponse, simulate
 
-__all__ = ["ExcitationPlan", "ExcitationRecord", "JointFit", "TOLERANCE", "calibrate", "cli", "cross_check",
+__all__ = ["ExcitationPlan", "ExcitationRecord", "JointFit", "TOLERANCE", "calibrate", "cross_check",
            "design_excitation", "fit_joint", "load_calibration", "loop_comparison", "Compensator", "record_excitation",
            "choose_window", "summary", "write_report"]
 
@@ -909,51 +909,3 @@ def write_report(result: dict, out: str | Path, summary_dict: dict | None = None
         (out / "summary.json").write_text(json.dumps(summary_dict, indent=1, default=float))
         written.append(out / "summary.json")
     return written
-
-
-# --------------------------------------------------------------------------------------------
-# Command line
-
-
-def cli(args) -> dict:
-    """``i2j calibrate --rig sim|RIG.toml --model MODEL --out CALIB.toml [--report DIR] [--json]``."""
-    from i2j.sensor import JointSensor
-    from rig.rigfile import load_rig
-
-    cfg = load_rig(args.rig)
-    sensor = JointSensor.load(args.model)
-    if not hasattr(sensor, "name"):
-        try:
-            sensor.name = str(args.model)
-        except AttributeError:
-            pass
-    plan = ExcitationPlan(seed=int(getattr(args, "seed", 0) or 0))
-    span = None
-    if getattr(args, "span", None):
-        try:
-            lo, hi = (float(x) for x in str(args.span).split(":"))
-        except ValueError:
-            raise CalibrationError(f"--span {args.span!r}: write the command window as LO:HI in rad "
-                                   "(--span=-1.2:-0.9 for a negative LO)") from None
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise CalibrationError(f"--span {args.span!r}: LO and HI must be finite with LO < HI (rad)")
-        span = (lo, hi)
-    joints = [j.strip() for j in args.joints.split(",")] if getattr(args, "joints", None) else None
-    quiet = getattr(args, "json", False)
-    t0 = time.perf_counter()
-    res = calibrate(cfg, sensor, joints=joints, plan=plan, span=span, seed=plan.seed,
-                    sigma_max=float(getattr(args, "sigma_max", 0.15) or 0.15),
-                    n_boot=int(getattr(args, "n_boot", 30) or 30),
-                    progress=None if quiet else (lambda s: print(s, flush=True)))
-    summ = summary(res, cfg)
-    summ["wall_s"] = time.perf_counter() - t0
-    if getattr(args, "report", None):
-        write_report(res, args.report, summ)
-        summ["report"] = str(args.report)
-    if res["trusted"]:
-        save_calibration(res["calibration"], args.out)
-        summ["calibration"] = str(args.out)
-    else:
-        summ["exit_code"] = 1
-        summ["calibration"] = None
-    return summ

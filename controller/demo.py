@@ -11,7 +11,6 @@ the loop runs as fast as the computer allows, the servos and the camera as they 
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 
@@ -36,26 +35,29 @@ def _recorder(path: str | None, joints: list[str]):
     return Recorder(path, joints=joints)
 
 
-def cli_servo(args: argparse.Namespace) -> dict:
-    cfg, opener = _open(args.rig)
+def run_servo(rig: str, model: str, target: str, record: str | None = None, calib: str | None = None,
+              timeout: float = 10.0) -> dict:
+    """``i2j servo`` as a function: drive the joints of ``rig`` (``sim`` | ``hil`` | a rig file) to
+    ``target`` (``NAME=Q[,NAME=Q]``, rad) with ``model``; the summary, ``exit_code`` 1 when not reached."""
+    cfg, opener = _open(rig)
     limits = limits_from_rig(cfg)
-    targets = check_targets(parse_targets(args.target), limits)  # exit 2 before anything moves
+    targets = check_targets(parse_targets(target), limits)  # exit 2 before anything moves
     from controller.servo_loop import build_loop, loop_threads
     from i2j.sensor import JointSensor
 
     loop_threads(1)
-    sensor = JointSensor.load(args.model)
+    sensor = JointSensor.load(model)
     t0 = time.perf_counter()
     with opener() as rig:
-        rec = _recorder(getattr(args, "record", None), rig.joints)
+        rec = _recorder(record, rig.joints)
         try:
-            loop = build_loop(rig, sensor, calib=getattr(args, "calib", None), recorder=rec)
-            result = loop.run(targets, timeout=float(getattr(args, "timeout", 10.0) or 10.0))
+            loop = build_loop(rig, sensor, calib=calib, recorder=rec)
+            result = loop.run(targets, timeout=float(timeout or 10.0))
         finally:
             if rec is not None:
                 rec.close()
     out = result.summary()
-    out.update({"record": getattr(args, "record", None), "wall_s": time.perf_counter() - t0,
+    out.update({"record": record, "wall_s": time.perf_counter() - t0,
                 "timing": loop.timing(), "design": loop.law.designs(),
                 "events": [e["text"] for e in loop.events if e["level"] in ("warn", "error")],
                 "exit_code": 0 if result.reached else 1})
@@ -79,7 +81,7 @@ def demo_targets(cfg, n: int = 6, seed: int = 0) -> list[dict[str, float]]:
 
 def run_demo(model: str = "sim", record: str | None = "demo.rrd", seed: int = 0, n_targets: int = 6,
              timeout: float = 6.0, sensor=None) -> dict:
-    """The demo as a function: returns the summary dict (see ``cli_demo``)."""
+    """The demo as a function: returns the summary dict (printed by ``i2j demo``)."""
     from controller.servo_loop import build_loop, loop_threads
 
     cfg, opener = _open("sim", seed=seed)
@@ -112,23 +114,3 @@ def run_demo(model: str = "sim", record: str | None = "demo.rrd", seed: int = 0,
             "compute_p99_ms": timing.get("compute", {}).get("p99_ms", math.nan),
             "telemetry_share": timing.get("telemetry_share", math.nan),
             "runs": runs, "design": loop.law.designs()}
-
-
-def cli_demo(args: argparse.Namespace) -> dict:
-    out = run_demo(model=getattr(args, "model", "sim") or "sim", record=getattr(args, "record", "demo.rrd"),
-                   seed=int(getattr(args, "seed", 0) or 0))
-    out["exit_code"] = 0 if out["reached"] else 1
-    if not getattr(args, "json", False):
-        print(f"i2j demo: simulated rig, model {getattr(args, 'model', 'sim')!r}, {out['targets']} targets, "
-              f"{out['frames']} frames ({out['simulated_s']:.1f} s simulated, {out['wall_s']:.1f} s wall)")
-        for k, r in enumerate(out["runs"]):
-            figs = ", ".join(f"{n} {j['start']:+.2f}→{j['target']:+.2f} rad: final {j['final']:+.3f}, "
-                             + (f"settled {j['settle_s']:.2f} s" if math.isfinite(j["settle_s"]) else "not within ±0.05")
-                             + f", overshoot {j['overshoot']:.3f}" for n, j in r["joints"].items())
-            print(f"  target {k + 1}: {'reached' if r['reached'] else 'NOT reached'} in {r['frames']} frames — {figs}"
-                  + (f" [stopped: {r.get('stop_reason')}]" if r.get("stopped") else ""))
-        print(f"  loop compute p99 {out['compute_p99_ms']:.1f} ms (telemetry {100 * out['telemetry_share']:.0f} %)")
-        if out["recording"]:
-            print(f"recording: {out['recording']} — open it with: {out['open_with']}")
-        out["_printed"] = True
-    return out

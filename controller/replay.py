@@ -37,7 +37,7 @@ import numpy as np
 
 from rig.servo import Servo
 
-__all__ = ["RecordingServo", "RecordedSensor", "BatchedReplayCamera", "free_core", "MemoryRecorder", "ReplayRig", "replay", "cli", "ReplayResult"]
+__all__ = ["RecordingServo", "RecordedSensor", "BatchedReplayCamera", "free_core", "MemoryRecorder", "ReplayRig", "replay", "ReplayResult"]
 
 
 class RecordingServo(Servo):
@@ -695,15 +695,3 @@ def write_report(res: ReplayResult, out) -> list[Path]:
     (out / "README.md").write_text("\n".join(lines) + "\n")
     written.append(out / "README.md")
     return written
-
-
-def cli(args) -> dict:
-    """``i2j replay RUN.rrd [--model MODEL] [--rig RIG] [--calib CALIB.toml] [--report DIR] [--json]``."""
-    quiet = getattr(args, "json", False)
-    res = replay(args.recording, model=getattr(args, "model", None), rig=getattr(args, "rig", None) or "sim",
-                 calib=getattr(args, "calib", None), progress=None if quiet else None)
-    summ = res.summary()
-    if getattr(args, "report", None):
-        write_report(res, args.report)
-        summ["report"] = str(args.report)
-    return summ

@@ -30,3 +30,9 @@ class TrainError(NetError, ValueError):
 
 class ArchitectureError(NetError, ValueError):
     """An unknown architecture name, or one that needs a package that is not installed."""
+
+
+class EvaluationError(I2JError, ValueError):
+    """An evaluation that cannot run as asked: joints missing from the data, empty ranges, bad flags."""
+
+    exit_code = 2

@@ -169,7 +169,7 @@ def acquire(rig, out: str | Path, n: int, *, seed: int = 0, targets: Targets | N
 
 
 # ------------------------------------------------------------------------------------------------
-# Command-line handlers.
+# The command line's data-set makers (i2j dataset simulate | acquire).
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -197,47 +197,51 @@ def _check_resume(out: Path, want: Mapping) -> None:
                                "use the same settings, or another --out folder")
 
 
-def cli_simulate(args) -> dict:
-    """``i2j dataset simulate --out DIR --n N [--seed S] [--randomize] [--size WxH] [--setpoints]``."""
+def simulate_dataset(out: str | Path, n: int, *, seed: int = 0, randomize: bool = False, size: str = "480x330",
+                     setpoints: bool = False, progress: bool = True) -> dict:
+    """``i2j dataset simulate``: ``n`` samples of the simulated rig into ``out`` (created or resumed),
+    frames ``size`` (``WxH``), domain-randomised with ``randomize``, joint a at the real photographs'
+    set-points with ``setpoints``. Returns the acquisition summary."""
     from rig.assembly import open_rig
     from rig.sim.arm import A_SETPOINTS, ArmParams
     from rig.sim.default import default_rig
 
-    w, h = _size(getattr(args, "size", "480x330") or "480x330")
+    w, h = _size(size or "480x330")
     cfg = default_rig()
     cfg.camera.width, cfg.camera.height = w, h
-    setpoints = {"a": A_SETPOINTS} if getattr(args, "setpoints", False) else None
-    out = Path(args.out)
-    settings = {"seed": int(args.seed), "randomize": bool(args.randomize), "image_size": [w, h],
+    setpoints = {"a": A_SETPOINTS} if setpoints else None
+    out = Path(out)
+    settings = {"seed": int(seed), "randomize": bool(randomize), "image_size": [w, h],
                 "targets": "setpoints" if setpoints else "uniform"}
     _check_resume(out, settings)
     meta = {**settings, "rig": "sim", "camera": {"source": "sim", "width": w, "height": h, "fps": cfg.camera.fps},
             "arm": ArmParams().as_dict(), "servos": {j.name: dict(j.sim) for j in cfg.joints},
             "limits": {j.name: [j.min, j.max] for j in cfg.joints}, "units": "rad"}
     t0 = time.perf_counter()
-    with open_rig(cfg, seed=args.seed, randomize=args.randomize) as rig:
-        summary = acquire(rig, out, args.n, seed=args.seed, targets=random_targets(cfg, args.seed, setpoints),
-                          meta=meta, progress=not getattr(args, "json", False))
+    with open_rig(cfg, seed=seed, randomize=randomize) as rig:
+        summary = acquire(rig, out, n, seed=seed, targets=random_targets(cfg, seed, setpoints),
+                          meta=meta, progress=progress)
         summary["sim_time_s"] = rig.clock.now()
-    summary.update({"image_size": [w, h], "seed": int(args.seed), "randomize": bool(args.randomize),
+    summary.update({"image_size": [w, h], "seed": int(seed), "randomize": bool(randomize),
                     "wall_s": time.perf_counter() - t0})
     return summary
 
 
-def cli_acquire(args) -> dict:
-    """``i2j dataset acquire --rig RIG --out DIR --n N [--seed S]``: the protocol on any rig."""
+def acquire_dataset(rig: str, out: str | Path, n: int, *, seed: int = 0, progress: bool = True) -> dict:
+    """``i2j dataset acquire``: the protocol on any rig (``rig``: a rig file or ``sim``), ``n``
+    samples into ``out`` (created or resumed). Returns the acquisition summary."""
     from rig.assembly import open_rig
     from rig.rigfile import load_rig
 
-    cfg = load_rig(args.rig)
-    out = Path(args.out)
-    settings = {"seed": int(args.seed), "rig": cfg.path}
+    cfg = load_rig(rig)
+    out = Path(out)
+    settings = {"seed": int(seed), "rig": cfg.path}
     _check_resume(out, settings)
     meta = {**settings, "camera": {"source": cfg.camera.source, "width": cfg.camera.width,
                                    "height": cfg.camera.height, "fps": cfg.camera.fps},
             "limits": {j.name: [j.min, j.max] for j in cfg.joints}, "units": "rad"}
     t0 = time.perf_counter()
-    with open_rig(cfg, seed=args.seed) as rig:
-        summary = acquire(rig, out, args.n, seed=args.seed, meta=meta, progress=not getattr(args, "json", False))
+    with open_rig(cfg, seed=seed) as opened:
+        summary = acquire(opened, out, n, seed=seed, meta=meta, progress=progress)
     summary["wall_s"] = time.perf_counter() - t0
     return summary

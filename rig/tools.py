@@ -1,14 +1,13 @@
 """``i2j rig check`` and ``i2j rig move``: find every part of a rig, and move one joint open loop.
 
-``cli_check`` reports every part — each joint (model number, present, position), the camera (ok,
+``i2j rig check`` (:func:`check_rig`) reports every part — each joint (model number, present, position), the camera (ok,
 width, height) and the gripper — and does not stop at the first failure; exit status 1 when any
-part is missing. ``cli_move`` refuses a target outside the joint's rig-file limits (exit status 2),
+part is missing. ``i2j rig move`` (:func:`move_joint`) refuses a target outside the joint's rig-file limits (exit status 2),
 sends it, and waits until the encoder reaches it (exit status 1 if it does not in time).
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import time
@@ -150,38 +149,6 @@ def check_rig(cfg: RigConfig) -> dict:
     return out
 
 
-def _print_check(cfg: RigConfig, r: dict) -> None:
-    print(f"rig {cfg.path}")
-    for name, j in r["joints"].items():
-        if j.get("servo") == "sim":
-            pos = "" if j["position"] is None else f", q = {j['position']:+.4f} rad"
-            print(f"  joint {name}: simulated{pos}")
-            continue
-        head = f"  joint {name}: {j['model']} id {j['id']} on {j['port']}"
-        if j["present"]:
-            print(f"{head}: present (model number {j['model_number']}), q = {j['position']:+.4f} rad "
-                  f"(tick {j['ticks']}), torque {'on' if j.get('torque') else 'off'}")
-        else:
-            print(f"{head}: MISSING — {j.get('error', 'no answer')}")
-    c = r["camera"]
-    print(f"  camera {c['source']}: " + (f"ok, {c['width']}x{c['height']}" if c["ok"] else f"MISSING — {c.get('error')}"))
-    if "gripper" in r:
-        g = r["gripper"]
-        print(f"  gripper {g['port']}: " + (f"ok, {'on' if g['on'] else 'off'}" if g["ok"] else f"MISSING — {g.get('error')}"))
-    print("all parts found" if not r["missing"] else f"missing: {', '.join(r['missing'])}")
-
-
-def cli_check(args: argparse.Namespace) -> dict:
-    """``i2j rig check --rig RIG.toml [--json]``."""
-    cfg = load_rig(args.rig)
-    r = check_rig(cfg)
-    if not getattr(args, "json", False):
-        _print_check(cfg, r)
-        r["_printed"] = True
-    r["exit_code"] = 1 if r["missing"] else 0
-    return r
-
-
 # ---------------------------------------------------------------------------------------------
 # move
 
@@ -242,15 +209,4 @@ def move_joint(cfg: RigConfig, name: str, q: float, *, timeout: float | None = N
     return out
 
 
-def cli_move(args: argparse.Namespace) -> dict:
-    """``i2j rig move --rig RIG.toml --joint NAME --q Q [--json]``."""
-    cfg = load_rig(args.rig)
-    try:
-        cfg.joint(args.joint)
-    except RigFileError as e:
-        raise TargetError(str(e)) from None
-    return move_joint(cfg, args.joint, float(args.q), timeout=getattr(args, "timeout", None),
-                      hold=bool(getattr(args, "hold", False)))
-
-
-__all__ = ["TargetError", "check_rig", "check_target", "cli_check", "cli_move", "move_joint", "HardwareError"]
+__all__ = ["TargetError", "check_rig", "check_target", "move_joint", "HardwareError"]

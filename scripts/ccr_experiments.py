@@ -26,15 +26,17 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from i2j.adapt import AdaptConfig, adapt_model  # noqa: E402
+from i2j.learn.adapt import AdaptConfig, adapt_model  # noqa: E402
 
 # The adaptation these rows were measured with (docs/sensor.md rows 1-9): a fine-tune of every
 # weight, then one line per joint folded into the model. adapt_model's default is now the sides
 # correction, which lives in the returned value map, not in the model that predict_arrays runs.
 LINE_ADAPT = {"correction": "line", "full_steps": 40}
-from i2j.models import build_model  # noqa: E402
-from i2j.preprocess import Preprocess  # noqa: E402
-from i2j.train import TrainConfig, calibrate, fit, load_inputs, predict_arrays  # noqa: E402
+from i2j.sensor.models import build_model  # noqa: E402
+from i2j.sensor.preprocess import Preprocess  # noqa: E402
+from i2j.learn.data import load_inputs  # noqa: E402
+from i2j.learn.sigma_fit import calibrate  # noqa: E402
+from i2j.learn.train import TrainConfig, fit, predict_arrays  # noqa: E402
 from rig.dataset import Dataset  # noqa: E402
 
 B = 1  # joint b's column
@@ -90,7 +92,7 @@ def train_or_load(name, ds, Y, cache, epochs, seed):
 def finetune_all(model, pre, X, Y, steps=40, lr=5e-4, anchor=1e-2, seed=0):
     """Adaptation variant: every weight learns on the few frames, pulled to its old value."""
     import copy
-    from i2j.train import _jitter
+    from i2j.learn.train import jitter as _jitter
     m = copy.deepcopy(model)
     old = [p.detach().clone() for p in m.parameters()]
     opt = torch.optim.Adam(m.parameters(), lr=lr)

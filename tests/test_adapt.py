@@ -5,14 +5,14 @@ import json
 import numpy as np
 import pytest
 
-from i2j.adapt import (AdaptConfig, adapt_checkpoint, apply_sides, compose_value_maps, fit_affine, fit_offset, fit_sides,
-                       loo_affine_residuals, loo_sides_residuals)
-from i2j.value_map import apply_value_map
-from i2j.checkpoint import load_checkpoint
+from i2j.learn.adapt import AdaptConfig, adapt_checkpoint, compose_value_maps
+from i2j.learn.drift import apply_sides, fit_affine, fit_offset, fit_sides, loo_affine_residuals, loo_sides_residuals
+from i2j.sensor.value_map import apply_value_map
+from i2j.sensor.checkpoint import load_checkpoint
 from i2j.cli import main
 from i2j.errors import TrainError
 from i2j.sensor import JointSensor
-from i2j.train import TrainConfig, train
+from i2j.learn.train import TrainConfig, train
 from net_helpers import make_bar_dataset
 from rig.dataset import Dataset
 from test_train import SMALL
@@ -119,7 +119,7 @@ def test_adapt_cli_and_bad_input(trained, tmp_path, capsys):
 def test_adaptation_fits_sigma_on_top_of_the_checkpoints_bands(trained, tmp_path):
     import torch
 
-    from i2j.checkpoint import save_checkpoint
+    from i2j.sensor.checkpoint import save_checkpoint
 
     root, res = trained
     new = Dataset(make_bar_dataset(tmp_path / "new", n=12, seed=5, gain=1.25, offset=0.2))
@@ -164,7 +164,7 @@ def test_sides_adaptation_corrects_each_tendons_drift_and_writes_a_value_map(tra
 
 def test_adaptation_drops_a_coupled_map_and_says_so(trained, tmp_path):
     root, res = trained
-    from i2j.checkpoint import read_checkpoint, save_checkpoint
+    from i2j.sensor.checkpoint import read_checkpoint, save_checkpoint
 
     d = read_checkpoint(res.checkpoint_path)
     cmap = {"other": "a", "other_knots": [-1.0, 1.0], "knots": [-2.0, 2.0], "correction": [[0.0, 0.05], [0.0, -0.05]]}

@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from i2j.checkpoint import read_checkpoint, save_checkpoint, strip_training_state
+from i2j.sensor.checkpoint import read_checkpoint, save_checkpoint, strip_training_state
 from i2j.cli import main
-from i2j.coupled_map import apply_coupled_map, check_coupled_map, fit_coupled_map
+from i2j.learn.coupled_map_fit import fit_coupled_map
+from i2j.sensor.coupled_map import apply_coupled_map, check_coupled_map
 from i2j.errors import CheckpointError, TrainError
 from i2j.sensor import WEIGHTS_DIR, JointSensor
 from rig.dataset import Dataset

@@ -10,9 +10,10 @@ pytest.importorskip("rig.sim.servo", reason="the simulated rig (rig.sim) is not 
 
 
 def test_bench_filter_quick_run_reports_its_figures():
-    from controller.bench_filter import cli, make_stream
+    from controller.bench_filter import make_stream
+    from i2j.cli.bench import bench_filter
 
-    out = cli(argparse.Namespace(quick=True, json=True))
+    out = bench_filter(argparse.Namespace(quick=True, json=True))
     for k in ("rmse_raw", "rmse_filtered", "ratio", "us_per_step", "burst_longest_beyond_3sigma_filtered"):
         assert k in out and out[k] == out[k], k
     assert out["ratio"] == pytest.approx(out["rmse_filtered"] / out["rmse_raw"])

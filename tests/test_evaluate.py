@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from i2j.metrics import joint_metrics
+from i2j.evaluate.metrics import joint_metrics
 from i2j.perturb import PERTURBATIONS
 from rig.dataset import Dataset, DatasetWriter
 
@@ -39,7 +39,7 @@ def data(tmp_path_factory):
 
 
 def tiny_config(**kw):
-    from i2j.train import TrainConfig
+    from i2j.learn.train import TrainConfig
 
     return TrainConfig.from_preset("default", epochs=kw.pop("epochs", 3), input=SIZE, threads=1,
                                    augment=kw.pop("augment", []), **kw)
@@ -47,7 +47,7 @@ def tiny_config(**kw):
 
 @pytest.fixture(scope="module")
 def model(data, tmp_path_factory):
-    from i2j.train import train
+    from i2j.learn.train import train
 
     out = tmp_path_factory.mktemp("evalmodel") / "tiny.pt"
     res = train(data, list(range(0, 25)), list(range(25, 30)), tiny_config(epochs=6), out=out, progress=False)
@@ -55,7 +55,7 @@ def model(data, tmp_path_factory):
 
 
 def test_evaluate_summary_matches_the_metrics_by_hand(data, model):
-    from i2j.evaluate import evaluate
+    from i2j.evaluate.evaluation import evaluate
 
     sensor = model.sensor
     idx = list(range(30, N))
@@ -77,7 +77,7 @@ def test_evaluate_summary_matches_the_metrics_by_hand(data, model):
 
 
 def test_perturbed_figures_do_not_depend_on_batch_size_and_are_seeded(data, model):
-    from i2j.evaluate import evaluate
+    from i2j.evaluate.evaluation import evaluate
 
     a = evaluate(model.sensor, data, range(30, 36), perturb="impulse,occlusion", batch=2, seed=3)
     b = evaluate(model.sensor, data, range(30, 36), perturb=["impulse", "occlusion"], batch=32, seed=3)
@@ -88,7 +88,9 @@ def test_perturbed_figures_do_not_depend_on_batch_size_and_are_seeded(data, mode
 
 
 def test_refusals(data, model, tmp_path):
-    from i2j.evaluate import EvaluationError, evaluate, truth_of
+    from i2j.errors import EvaluationError
+    from i2j.evaluate.evaluation import evaluate
+    from i2j.learn.data import truth_of
     from i2j.perturb import PerturbationError
 
     with pytest.raises(EvaluationError, match="outside"):
@@ -108,7 +110,7 @@ def test_refusals(data, model, tmp_path):
 
 
 def test_kfold_trains_one_model_per_contiguous_fold(data):
-    from i2j.evaluate import kfold
+    from i2j.evaluate.evaluation import kfold
 
     kf = kfold(data, list(range(N)), 4, tiny_config(epochs=1))
     assert kf["k"] == 4 and kf["shuffle"] is False
@@ -133,9 +135,9 @@ def test_kfold_trains_one_model_per_contiguous_fold(data):
 
 
 def test_first_block_feature_maps_of_vgg16():
-    from i2j.models import build_model
-    from i2j.preprocess import Preprocess
-    from i2j.report import first_block_maps
+    from i2j.sensor.models import build_model
+    from i2j.sensor.preprocess import Preprocess
+    from i2j.evaluate.report import first_block_maps
 
     pre = Preprocess(32, 32, "nearest", None, "rgb")
     m = build_model("vgg16", 1, pre).eval()
@@ -145,7 +147,7 @@ def test_first_block_feature_maps_of_vgg16():
 
 def test_cli_report_writes_every_file(data, model, tmp_path):
     from i2j.cli import main
-    from i2j.report import FILES
+    from i2j.evaluate.report import FILES
 
     rep = tmp_path / "report"
     out = tmp_path / "summary_stdout.json"
@@ -173,7 +175,7 @@ def test_cli_report_writes_every_file(data, model, tmp_path):
     assert on_disk["augmentation"]["with"]["augment"] == list(PERTURBATIONS)
     rows = on_disk["backbones"]["rows"]
     assert rows["fast"]["available"] and rows["fast"]["test_mse"] >= 0
-    from i2j.models.backbones import torchvision_available
+    from i2j.sensor.models.backbones import torchvision_available
 
     if not torchvision_available():
         assert rows["densenet121"]["available"] is False and "torchvision" in rows["densenet121"]["error"]

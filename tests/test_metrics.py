@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from i2j.metrics import (
+from i2j.evaluate.metrics import (
     METRIC_KEYS,
     MetricsError,
     coverage_curve,

@@ -4,9 +4,9 @@ import pytest
 import torch
 
 from i2j.errors import ArchitectureError, CheckpointError
-from i2j.models import ARCHITECTURES, build_model, canonical_arch, default_preprocess
-from i2j.models.backbones import torchvision_available
-from i2j.models.vgg16 import TORCHVISION_FEATURES, VGG16Joints, load_imagenet_features
+from i2j.sensor.models import ARCHITECTURES, build_model, canonical_arch, default_preprocess
+from i2j.sensor.models.backbones import torchvision_available
+from i2j.sensor.models.vgg16 import TORCHVISION_FEATURES, VGG16Joints, load_imagenet_features
 
 # torchvision.models.vgg16().features, blocks 1–4 (indices 0..23), copied from its definition
 # (cfg "D": 64,64,M,128,128,M,256,256,256,M,512,512,512,M,...): name → shape.
@@ -112,7 +112,7 @@ def test_backbones_say_torchvision_is_needed(arch):
 
 
 def test_ensemble_value_is_the_mean_and_sigma_the_spread():
-    from i2j.models import EnsembleJoints
+    from i2j.sensor.models import EnsembleJoints
 
     m = build_model("fast_ensemble", 2, default_preprocess("fast"), members=3).eval()
     assert isinstance(m, EnsembleJoints) and len(m.members) == 3

@@ -5,13 +5,13 @@ import pytest
 import torch
 
 from conftest import make_image
-from i2j.bench import bench_sensor
-from i2j.checkpoint import load_checkpoint, save_checkpoint
+from i2j.evaluate.bench import bench_sensor
+from i2j.sensor.checkpoint import load_checkpoint, save_checkpoint
 from i2j.errors import CheckpointError, SensorError
-from i2j.models import build_model
-from i2j.preprocess import Preprocess
+from i2j.sensor.models import build_model
+from i2j.sensor.preprocess import Preprocess
 from i2j.sensor import JointSensor, Measurement
-from i2j.train import calibrate
+from i2j.learn.sigma_fit import calibrate
 from rig.frame import Frame
 
 PRE = Preprocess(64, 48, "area", (0.1, 0.0, 1.0, 0.9), "bgr")

@@ -1,4 +1,4 @@
-"""Slack zones: the visible coordinate, its inversion, and a network trained on it (i2j.slack)."""
+"""Slack zones: the visible coordinate, its inversion, and a network trained on it (i2j.sensor.slack)."""
 
 import math
 
@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from i2j.errors import CheckpointError, TrainError
-from i2j.slack import invert, parse_slack, serve, visible
+from i2j.learn.slack_fit import parse_slack
+from i2j.sensor.slack import invert, serve, visible
 
 SIM = [(-math.inf, -3.6), (0.0, 1.75)]
 
@@ -55,10 +56,10 @@ def test_serve_applies_the_map_in_the_visible_coordinate_then_inverts():
 
 
 def test_training_with_slack_zones_serves_the_joint_and_refuses_what_cannot_work(tmp_path):
-    from i2j.adapt import adapt_checkpoint
-    from i2j.checkpoint import load_checkpoint, save_checkpoint
+    from i2j.learn.adapt import adapt_checkpoint
+    from i2j.sensor.checkpoint import load_checkpoint, save_checkpoint
     from i2j.sensor import JointSensor
-    from i2j.train import TrainConfig, train
+    from i2j.learn.train import TrainConfig, train
     from net_helpers import make_bar_dataset
     from rig.dataset import Dataset
     from test_train import SMALL
@@ -98,7 +99,7 @@ def test_training_with_slack_zones_serves_the_joint_and_refuses_what_cannot_work
 
 
 def test_a_smaller_zone_weight_keeps_readings_near_a_zone_outside_and_is_chosen_honestly():
-    from i2j.slack import ZONE_COVER, ZONE_WEIGHTS, choose_zone_weight
+    from i2j.learn.slack_fit import ZONE_COVER, ZONE_WEIGHTS, choose_zone_weight
 
     span = (-5.24, 5.24)
     # a reading 0.06 rad below the zone's point (σ 0.03): the flat prior pulls it into the zone
@@ -123,14 +124,14 @@ def test_a_smaller_zone_weight_keeps_readings_near_a_zone_outside_and_is_chosen_
     assert choose_zone_weight(v[~inside], s_v[~inside], truth[~inside], SIM, span) == (1.0, None)
     cal = {"zones": [list(z) for z in SIM], "span": list(span), "sigma_scale_v": 1.0,
            "value_map": {"x": [-4.0, 4.0], "y": [-4.0, 4.0]}, "zone_weight": 0.0}
-    from i2j.slack import check_slack_calibration
+    from i2j.sensor.slack import check_slack_calibration
 
     with pytest.raises(CheckpointError, match="zone_weight"):
         check_slack_calibration(cal, "test")
 
 
 def test_resume_refuses_other_slack_zones(tmp_path):
-    from i2j.train import TrainConfig, train
+    from i2j.learn.train import TrainConfig, train
     from net_helpers import make_bar_dataset
     from rig.dataset import Dataset
     from test_train import SMALL

@@ -11,11 +11,12 @@ import numpy as np
 import pytest
 import torch
 
-from i2j.checkpoint import load_checkpoint
+from i2j.sensor.checkpoint import load_checkpoint
 from i2j.cli import main
 from i2j.errors import CheckpointError, TrainError
 from i2j.sensor import JointSensor
-from i2j.train import PRESETS, TrainConfig, parse_range, recency_weights, train
+from i2j.learn.data import parse_range
+from i2j.learn.train import PRESETS, TrainConfig, recency_weights, train
 from net_helpers import make_bar_dataset
 from rig.dataset import Dataset
 
@@ -87,7 +88,7 @@ def test_forward_split_measures_the_drift_and_calibrates_on_it(tmp_path):
 
 
 def _forward_setup(tmp_path, method, n=60, epochs=8):
-    from i2j.train import load_inputs
+    from i2j.learn.data import load_inputs
 
     ds = Dataset(make_bar_dataset(tmp_path / "drift", n=n, seed=2, drift=0.8))
     cfg = TrainConfig.from_preset("default", epochs=epochs, seed=0, jitter=0.0, recency_halflife=None,
@@ -97,7 +98,7 @@ def _forward_setup(tmp_path, method, n=60, epochs=8):
 
 
 def test_forward_sigma_serves_what_was_calibrated_with_the_drift_gain_counted_once(tmp_path):
-    from i2j.train import _forward_predict, predict_arrays
+    from i2j.learn.train import _forward_predict, predict_arrays
 
     ds, cfg, X, Y = _forward_setup(tmp_path, "in-sample")
     res = train(ds, range(60), None, cfg, None, progress=False)
@@ -119,8 +120,8 @@ def test_forward_sigma_serves_what_was_calibrated_with_the_drift_gain_counted_on
 
 
 def test_forward_correction_sides_serves_an_offset_each_side_and_sigma_without_a_gain(tmp_path):
-    from i2j.adapt import apply_sides, fit_sides
-    from i2j.train import _forward_predict, predict_arrays
+    from i2j.learn.drift import apply_sides, fit_sides
+    from i2j.learn.train import _forward_predict, predict_arrays
 
     ds, cfg, X, Y = _forward_setup(tmp_path, "next")
     cfg = replace(cfg, forward_correction="sides")
@@ -149,7 +150,7 @@ def test_forward_correction_sides_serves_an_offset_each_side_and_sigma_without_a
 
 
 def test_forward_sigma_next_judges_the_line_of_the_block_before_on_the_newest_block(tmp_path):
-    from i2j.train import _drift_line, _forward_predict
+    from i2j.learn.train import _drift_line, _forward_predict
 
     ds, cfg, X, Y = _forward_setup(tmp_path, "next")
     res = train(ds, range(60), None, cfg, None, progress=False)
@@ -225,7 +226,7 @@ def test_a_flat_validation_set_does_not_calibrate_sigma(tmp_path):
 
 def test_sigma_bands_widen_sigma_where_the_reading_is_ambiguous_and_narrow_it_elsewhere(bars, tmp_path):
     from i2j.sensor import JointSensor
-    from i2j.train import calibrate
+    from i2j.learn.sigma_fit import calibrate
 
     rng = np.random.default_rng(0)
     # a joint read well (error σ 0.05) except where the prediction sits near 0.5 (a "slack zone":
@@ -370,7 +371,7 @@ def test_ensemble_trains_members_apart_and_refuses_resume(bars, tmp_path):
 
 
 def test_beta_nll_turns_down_samples_with_a_large_sigma_and_trains(bars, tmp_path):
-    from i2j.train import value_sigma_loss
+    from i2j.learn.train import value_sigma_loss
 
     err = torch.tensor([[0.5], [0.5]], requires_grad=True)
     ls = torch.log(torch.tensor([[0.1], [1.0]]))  # sample 0 sure (σ 0.1), sample 1 unsure (σ 1)
@@ -388,9 +389,10 @@ def test_beta_nll_turns_down_samples_with_a_large_sigma_and_trains(bars, tmp_pat
 
 
 def test_value_map_undoes_a_compressed_reading_and_the_sensor_serves_it(bars, tmp_path):
-    from i2j.checkpoint import save_checkpoint
+    from i2j.sensor.checkpoint import save_checkpoint
     from i2j.errors import CheckpointError
-    from i2j.value_map import apply_value_map, check_value_map, fit_value_map, isotonic
+    from i2j.learn.value_map_fit import fit_value_map, isotonic
+    from i2j.sensor.value_map import apply_value_map, check_value_map
 
     assert list(isotonic(np.array([1.0, 3.0, 2.0, 4.0]))) == [1.0, 2.5, 2.5, 4.0]
     rng = np.random.default_rng(0)
@@ -418,7 +420,7 @@ def test_value_map_undoes_a_compressed_reading_and_the_sensor_serves_it(bars, tm
     d2 = dict(d, calibration={j: {k: v for k, v in c.items() if k != "value_map"} for j, c in d["calibration"].items()})
     v_raw, _ = JointSensor.from_checkpoint(d2).predict(imgs)
     assert np.allclose(v_map[:, 1], apply_value_map(v_raw[:, 1], np.asarray(vm["x"]), np.asarray(vm["y"])), atol=1e-5)
-    from i2j.adapt import AdaptConfig, adapt_checkpoint
+    from i2j.learn.adapt import AdaptConfig, adapt_checkpoint
 
     with pytest.warns(UserWarning, match="value map of the model was dropped"):  # the line is refitted on the raw output
         adapt_checkpoint(str(tmp_path / "m.pt"), bars_val, range(40, 50), tmp_path / "ad.pt",
@@ -436,3 +438,30 @@ def test_value_map_undoes_a_compressed_reading_and_the_sensor_serves_it(bars, tm
     save_checkpoint(tmp_path / "bad.pt", d)
     with pytest.raises(CheckpointError, match="value_map"):
         JointSensor.load(tmp_path / "bad.pt")
+
+
+# The shipped recipes as presets: each resolves to exactly the configuration the flags of
+# scripts/train_shipped.sh resolved to before the presets existed (only the preset's name differs).
+SHIPPED_FLAGS = {
+    "ccr-real": "--input 64x48 --crop 0.25,0,1,0.8 --halflife 150 --augment none --jitter 0 --epochs 30 "
+                "--forward-block 100 --forward-correction sides --threads 1 --seed 0",
+    "sim": "--arch fast_ensemble --members 3 --labels true --input 144x96 --halflife 0 --augment all --jitter 0 "
+           "--value-map 40 --sigma-bins 8 --slack sim --epochs 40 --threads 2 --seed 0",
+}
+
+
+@pytest.mark.parametrize("preset", sorted(SHIPPED_FLAGS))
+def test_shipped_presets_resolve_to_the_shipped_flags(preset):
+    from i2j.cli import build_parser
+    from i2j.cli.train import train_config
+
+    ap = build_parser()
+    base = ["train", "--data", "D", "--out", "M.pt"]
+    by_flags = train_config(ap.parse_args(base + SHIPPED_FLAGS[preset].split()), ["a", "b"]).to_dict()
+    by_preset = train_config(ap.parse_args(base + ["--preset", preset]), ["a", "b"]).to_dict()
+    assert by_flags.pop("preset") == "default" and by_preset.pop("preset") == preset
+    assert by_preset == by_flags
+    # an option still overrides the preset
+    over = train_config(ap.parse_args(base + ["--preset", preset, "--epochs", "3", "--input", "32x24"]), ["a", "b"])
+    assert over.epochs == 3 and (over.input["width"], over.input["height"]) == (32, 24)
+    assert over.input["crop"] == by_preset["input"]["crop"]

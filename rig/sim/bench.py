@@ -57,7 +57,3 @@ def run(quick: bool = False) -> dict:
         if affinity:
             os.sched_setaffinity(0, affinity)
     return out
-
-
-def cli(args) -> dict:
-    return run(quick=bool(getattr(args, "quick", False)))

@@ -3,7 +3,7 @@
 ``JointSensor.load("sim" | "ccr-real" | path.pt)`` builds the checkpoint's model with the input
 settings it was trained with; any frame size is accepted (the checkpoint's crop is in fractions
 of the frame). σ is the network's own σ times the calibration scale fitted on held-out residuals
-(:func:`i2j.train.calibrate`), so it is large where the image cannot tell the joint (tendon
+(:func:`i2j.learn.sigma_fit.calibrate`), so it is large where the image cannot tell the joint (tendon
 slack) and honest on average; it never goes below the checkpoint's per-joint ``sigma_floor``.
 
 Fast path: inference mode, channels-last memory, and — only where it measurably helps on this
@@ -24,19 +24,18 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from i2j.checkpoint import load_checkpoint, model_from_checkpoint
+from i2j.sensor.checkpoint import load_checkpoint, model_from_checkpoint
 from i2j.errors import CheckpointError, SensorError
-from i2j.models import JointNet
-from i2j.preprocess import Preprocess
-from i2j.coupled_map import apply_coupled_map, check_coupled_map
-from i2j.slack import SlackReader, check_slack_calibration
-from i2j.value_map import apply_value_map, check_value_map
+from i2j.sensor.models import JointNet
+from i2j.sensor.preprocess import Preprocess
+from i2j.sensor.readout import ReadOut
 
-#: The least σ any joint reports, rad: about one Dynamixel encoder tick (2π/4096 ≈ 1.5e-3 rad).
-#: Checkpoints carry a larger per-joint ``sigma_floor`` (see i2j.train SIGMA_FLOOR_FRACTION).
-SIGMA_FLOOR_RAD = 1e-3
+#: σ (rad) above which a reading is blind (the camera cannot tell the joint there: tendon slack),
+#: for a checkpoint without its own ``blind_sigma``: the control law's trust limit (a reading
+#: with a larger σ does not steer the joint).
+BLIND_SIGMA = 0.1
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 SHIPPED = ("sim", "ccr-real")
 
 
@@ -92,39 +91,16 @@ class JointSensor:
             total = (checkpoint.get("config") or {}).get("epochs", "?")
             raise CheckpointError(f"{path or 'checkpoint'} is from an unfinished training (epoch {ts.get('epoch', '?')} "
                                   f"of {total}; σ not calibrated yet): finish it with 'i2j train ... --resume'")
-        self.sigma_scale = np.array([float((cal.get(j) or {}).get("sigma_scale", 1.0)) for j in self.joints])
-        # σ never collapses: a checkpoint's own floor (i2j.train SIGMA_FLOOR_*), else one encoder tick
-        self.sigma_floor = np.array([float((cal.get(j) or {}).get("sigma_floor", SIGMA_FLOOR_RAD)) for j in self.joints])
-        # per band of the predicted value (i2j.train.calibrate bins): large where the joint is unreadable
-        self.sigma_bins = [(cal.get(j) or {}).get("sigma_bins") for j in self.joints]
-        # as arrays once, checked here rather than on every frame: [(joint column, inner edges [B-1] rad, factors [B])]
-        self._bands = []
-        for k, (j, bins) in enumerate(zip(self.joints, self.sigma_bins)):
-            if not bins:
-                continue
-            edges, factor = np.asarray(bins["edges"], float), np.asarray(bins["factor"], float)
-            if (edges.ndim != 1 or factor.shape != (len(edges) + 1,) or np.any(np.diff(edges) < 0)
-                    or not np.all(np.isfinite(factor) & (factor > 0))):
-                raise CheckpointError(f"{path or 'checkpoint'}: joint {j}'s sigma_bins are malformed ({len(edges)} "
-                                      f"edges, {factor.size} factors; need sorted edges and one more positive "
-                                      "factor): the file is damaged or not from 'i2j train'")
-            self._bands.append((k, edges, factor))
-        # the reading's monotone correction fitted on held-out frames (i2j.value_map), before the bands
-        self._maps = [(k, *check_value_map(cal[j]["value_map"], f"{path or 'checkpoint'}: joint {j}'s value_map"))
-                      for k, j in enumerate(self.joints) if (cal.get(j) or {}).get("value_map")]
-        # a joint's reading corrected by two joints' readings (i2j.coupled_map), after the value maps:
-        # [(joint column, other joint column, other knots, knots, correction)]
-        self._coupled = [(k, *check_coupled_map(cal[j]["coupled_map"], self.joints,
-                                                f"{path or 'checkpoint'}: joint {j}'s coupled_map"))
-                         for k, j in enumerate(self.joints) if (cal.get(j) or {}).get("coupled_map")]
-        # joints read through their visible coordinate (i2j.slack): map, inversion, then scale and bands
-        self._slack = [(k, SlackReader(check_slack_calibration(cal[j]["slack"], f"{path or 'checkpoint'}: joint {j}'s slack")))
-                       for k, j in enumerate(self.joints) if (cal.get(j) or {}).get("slack")]
-        bad = [j for j, s, f in zip(self.joints, self.sigma_scale, self.sigma_floor)
-               if not (np.isfinite(s) and s > 0 and np.isfinite(f) and f > 0)]
-        if bad:
-            raise CheckpointError(f"{path or 'checkpoint'}: joint(s) {bad} have a sigma_scale or sigma_floor that "
-                                  "is not a positive number: the file is damaged or not from 'i2j train'")
+        # the serving chain (slack inversion, value map, coupled map, σ scale, bands, floor), checked once
+        self.readout = ReadOut(cal, self.joints, path or "checkpoint")
+        self.sigma_scale, self.sigma_floor, self.sigma_bins = (self.readout.sigma_scale, self.readout.sigma_floor,
+                                                                self.readout.sigma_bins)
+        #: σ (rad) above which a reading says the camera cannot tell the joint here (a blind reading)
+        self.blind_sigma = checkpoint.get("blind_sigma", BLIND_SIGMA)
+        if not (isinstance(self.blind_sigma, (int, float)) and 0 < self.blind_sigma < float("inf")):
+            raise CheckpointError(f"{path or 'checkpoint'}: blind_sigma {self.blind_sigma!r} is not a positive number "
+                                  "of rad: the file is damaged or not from 'i2j train'")
+        self.blind_sigma = float(self.blind_sigma)
         self.model = self.model.to(memory_format=torch.channels_last)
         self._run = self.model
         self.compiled = "plain"
@@ -213,22 +189,7 @@ class JointSensor:
         x = self.preprocess.tensor(b)
         with torch.inference_mode():
             v, ls = self._run(x)
-        values = v.double().numpy()
-        raw_sigma = torch.exp(ls).double().numpy()
-        sigma = raw_sigma * self.sigma_scale
-        for j, reader in self._slack:
-            values[:, j], sq = reader(values[:, j], raw_sigma[:, j])
-            sigma[:, j] = sq * self.sigma_scale[j]
-        for j, knots_x, knots_y in self._maps:
-            values[:, j] = apply_value_map(values[:, j], knots_x, knots_y)
-        if self._coupled:  # every joint's correction from the same readings
-            served = values.copy()
-            for j, o, ko, k, c in self._coupled:
-                values[:, j] = apply_coupled_map(served[:, j], served[:, o], ko, k, c)
-        for j, edges, factor in self._bands:
-            sigma[:, j] *= factor[np.searchsorted(edges, values[:, j])]
-        sigma = np.maximum(sigma, self.sigma_floor)
-        return values, sigma
+        return self.readout(v.double().numpy(), torch.exp(ls).double().numpy())
 
     @property
     def blind_zones(self) -> dict[str, list[tuple[float, float]]]:
@@ -236,7 +197,7 @@ class JointSensor:
         cannot tell the joint (tendon slack), as the checkpoint's slack calibration says
         (``i2j train --slack``); a reading there is a wide posterior, not a measurement. Empty
         for a model trained without slack zones."""
-        return {self.joints[k]: list(reader.zones) for k, reader in self._slack}
+        return self.readout.blind_zones
 
     def measure(self, frame) -> Measurement:
         """A :class:`rig.frame.Frame` (``image``, ``t``, ``index``) → :class:`Measurement`."""

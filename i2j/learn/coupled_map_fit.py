@@ -1,32 +1,19 @@
-"""The coupled map: one joint's reading corrected by a smooth function of two joints' readings.
-
-Why: the value map (:mod:`i2j.value_map`) corrects a joint's reading as a function of that reading
-alone. Where two joints share the picture, the network's error on one depends on the other too:
-on the simulated rig, joint b near the top of its range reads 0.05–0.17 rad *high* with joint a
-around 10.5 rad and 0.05–0.09 rad *low* with a below 9.8 rad (400 frames of seed 11, shipped sim
-model) — a systematic error, the same pose giving the same error, which a 1-D map averages to
-nothing and no number of frames averages away. In the closed loop it is the error the feedback
-drives to: the joint is placed off by it.
-
-The map is a tensor-product linear spline (bilinear between knots) of the correction ``truth −
-reading`` over (the other joint's reading, this joint's reading), fitted by least squares with a
-penalty on the differences between neighbouring knots (``smooth``), which fills and flattens the
-grid where frames are few. It is fitted on held-out labelled frames — never on the frames the
-network was trained on, whose errors it fits too well to show — as the sensor serves them (value
-map and slack inversion applied). Frames whose error exceeds ``max_error`` are left out: there the
-picture cannot tell the joint (tendon slack), the error is not a function of the reading, and the
-penalty keeps the correction near its neighbours. Beyond the outer knots the correction holds its
-edge value.
-
-Stored per joint in a checkpoint's ``calibration[joint]["coupled_map"]``: ``{"other": joint name,
-"other_knots": [Ko] rad, "knots": [K] rad, "correction": [Ko][K] rad, "fit": {...}}``.
-"""
+"""The coupled map's fit (:mod:`i2j.sensor.coupled_map` says what the map is and applies it):
+penalised least squares on held-out labelled frames as the sensor serves them, and the
+checkpoint-level step behind ``i2j coupled-map``."""
 
 from __future__ import annotations
 
+import time
+from pathlib import Path
+
 import numpy as np
 
-from i2j.errors import CheckpointError, TrainError
+from i2j.errors import EvaluationError, TrainError
+from i2j.learn.data import predict_conditions, truth_of
+from i2j.sensor import JointSensor, resolve_model_path
+from i2j.sensor.checkpoint import read_checkpoint, save_checkpoint
+from i2j.sensor.coupled_map import apply_coupled_map, basis, check_coupled_map
 
 #: knots across the other joint's range, and knot spacing (rad) across this joint's own
 DEFAULT_OTHER_KNOTS = 10
@@ -36,26 +23,6 @@ DEFAULT_MAX_ERROR = 0.3
 #: usable labelled frames a fit needs at least (a sanity bound; the penalty fills the grid's gaps)
 MIN_FRAMES = 200
 
-
-def _hat(x: np.ndarray, knots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Left knot index [N] and weight of the right knot [N] of each ``x`` (clamped to the knots)."""
-    x = np.clip(x, knots[0], knots[-1])
-    i = np.clip(np.searchsorted(knots, x) - 1, 0, len(knots) - 2)
-    return i, (x - knots[i]) / (knots[i + 1] - knots[i])
-
-
-def _basis(other: np.ndarray, own: np.ndarray, ko: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """The bilinear basis ``[N, Ko·K]`` (row-major in (other knot, own knot))."""
-    n = len(own)
-    io, wo = _hat(other, ko)
-    i, w = _hat(own, k)
-    B = np.zeros((n, len(ko), len(k)))
-    rows = np.arange(n)
-    B[rows, io, i] = (1 - wo) * (1 - w)
-    B[rows, io + 1, i] = wo * (1 - w)
-    B[rows, io, i + 1] = (1 - wo) * w
-    B[rows, io + 1, i + 1] = wo * w
-    return B.reshape(n, -1)
 
 
 def _penalty(no: int, n: int) -> np.ndarray:
@@ -109,7 +76,7 @@ def fit_coupled_map(own: np.ndarray, other: np.ndarray, truth: np.ndarray, *, ot
     lo, hi = float(own[keep].min()), float(own[keep].max())
     n = max(2, int(np.ceil((hi - lo) / spacing)) + 1)
     k = np.linspace(lo, hi, n)
-    B = _basis(other[keep], own[keep], ko, k)
+    B = basis(other[keep], own[keep], ko, k)
     r = truth[keep] - own[keep]
     A = B.T @ B + smooth * _penalty(len(ko), len(k)) + 1e-9 * np.eye(B.shape[1])
     c = np.linalg.solve(A, B.T @ r).reshape(len(ko), len(k))
@@ -117,36 +84,6 @@ def fit_coupled_map(own: np.ndarray, other: np.ndarray, truth: np.ndarray, *, ot
             "correction": [[float(x) for x in row] for row in c],
             "fit": {"frames": int(keep.sum()), "left_out": int((ok & ~keep).sum()), "max_error": float(max_error),
                     "smooth": float(smooth)}}
-
-
-def check_coupled_map(cmap: dict, joints: list[str], what: str = "coupled_map") -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-    """``(other joint column, other knots [Ko], knots [K], correction [Ko, K])`` of a stored map;
-    ``CheckpointError`` naming ``what`` when it is malformed or names a joint the model lacks."""
-    try:
-        other = cmap["other"]
-        ko = np.asarray(cmap["other_knots"], dtype=np.float64)
-        k = np.asarray(cmap["knots"], dtype=np.float64)
-        c = np.asarray(cmap["correction"], dtype=np.float64)
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{what} is malformed ({e}): the file is damaged or not from 'i2j coupled-map'") from e
-    if other not in joints:
-        raise CheckpointError(f"{what} corrects by joint {other!r}, which the model does not read ({joints})")
-    good = (ko.ndim == 1 and k.ndim == 1 and len(ko) >= 2 and len(k) >= 2 and c.shape == (len(ko), len(k))
-            and np.all(np.diff(ko) > 0) and np.all(np.diff(k) > 0) and np.all(np.isfinite(c)))
-    if not good:
-        raise CheckpointError(f"{what} is malformed (knots {ko.shape} and {k.shape}, increasing; correction "
-                              f"{c.shape}, finite): the file is damaged or not from 'i2j coupled-map'")
-    return joints.index(other), ko, k, c
-
-
-def apply_coupled_map(own: np.ndarray, other: np.ndarray, ko: np.ndarray, k: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Readings ``own [N]`` (rad) corrected by the map at (``other [N]``, ``own``)."""
-    own = np.asarray(own, dtype=np.float64)
-    return own + _basis(np.asarray(other, dtype=np.float64), own, ko, k) @ np.asarray(c).ravel()
-
-
-# ------------------------------------------------------------------------------------------
-# On a checkpoint: `i2j coupled-map`
 
 
 def _pairs(spec: list[str] | None, joints: list[str]) -> list[tuple[str, str]]:
@@ -179,12 +116,6 @@ def coupled_map_checkpoint(model: str, ds, indices, out: str, *, pairs: list[str
     frames and scored on the rest (RMS error of each joint before and after, rad); the maps stored
     are then fitted on all of them. A joint's existing coupled map is replaced, not stacked.
     """
-    import time
-    from pathlib import Path
-
-    from i2j.checkpoint import read_checkpoint, save_checkpoint
-    from i2j.evaluate import EvaluationError, predict_conditions, truth_of
-    from i2j.sensor import JointSensor, resolve_model_path
 
     t0 = time.time()
     path = resolve_model_path(model)
@@ -243,15 +174,3 @@ def coupled_map_checkpoint(model: str, ds, indices, out: str, *, pairs: list[str
     JointSensor.from_checkpoint(new, fast=False)  # it loads
     return {"checkpoint": str(out), "model": str(path), "frames": len(indices), "truth": truth,
             "seconds": round(time.time() - t0, 2), "joints": report}
-
-
-def cli(args) -> dict:
-    """``i2j coupled-map --model MODEL --data DIR --out MODEL.pt [--range START:STOP] [--joint NAME[:OTHER]]``."""
-    from rig.dataset import Dataset
-    from i2j.train import parse_range
-
-    ds = Dataset(args.data)
-    idx = parse_range(getattr(args, "map_range", None), len(ds), "--range") or list(range(len(ds)))
-    kw = {k: getattr(args, k) for k in ("other_knots", "spacing", "smooth", "max_error") if getattr(args, k, None) is not None}
-    return coupled_map_checkpoint(args.model, ds, idx, args.out, pairs=getattr(args, "joint", None),
-                                  truth=getattr(args, "truth", "auto") or "auto", progress=not getattr(args, "json", False), **kw)

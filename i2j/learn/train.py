@@ -9,7 +9,7 @@ and ``finetune`` (everything learns, at a lower learning rate). The paper's pres
 The value is trained with MSE on labels normalised per joint; σ with a Gaussian negative
 log-likelihood on the *detached* value (the value is what MSE made it, σ learns how wrong it
 tends to be). After training, σ is calibrated by one scale factor per joint on held-out
-residuals (see :func:`calibrate`), so that 2σ holds about 94 % of the errors.
+residuals (see :func:`i2j.learn.sigma_fit.calibrate`), so that 2σ holds about 94 % of the errors.
 
 Under ``torchrun`` (``WORLD_SIZE`` > 1) the same code joins a process group (gloo on CPU, NCCL
 on GPU), wraps the model in DistributedDataParallel, splits every epoch's samples between
@@ -18,7 +18,6 @@ ranks, and lets rank 0 alone write files.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 import os
@@ -33,26 +32,19 @@ import numpy as np
 import torch
 from torch import nn
 
-from i2j.checkpoint import read_checkpoint, model_from_checkpoint, save_checkpoint
 from i2j.errors import TrainError
-from i2j.models import JointNet, build_model, canonical_arch, default_preprocess
-from i2j.preprocess import Preprocess
-from i2j.sensor import SIGMA_FLOOR_RAD
-from i2j.slack import check_zones, choose_zone_weight, parse_slack, visible, visible_labels
-from i2j.slack import serve as serve_slack
-from i2j.value_map import apply_value_map, fit_value_map
-
-PRESETS: dict[str, dict[str, Any]] = {
-    # the paper: VGG-16, frozen convs then fine-tuning, MSE, Adam, batch 16, 150 epochs
-    "paper": dict(arch="vgg16", epochs=150, transfer_fraction=0.5, batch_size=16, lr=1e-4, lr_finetune=1e-5,
-                  weight_decay=0.0, optimizer="adam", augment=[], jitter=0.0, recency_halflife=None,
-                  cosine=False),
-    # ours: the fast model, AdamW + cosine, recent samples weighted, photometric jitter
-    "default": dict(arch="fast", epochs=60, transfer_fraction=0.8, batch_size=32, lr=3e-3, lr_finetune=3e-4,
-                    weight_decay=1e-4, optimizer="adamw", augment=None, jitter=1.0, recency_halflife=150.0,
-                    cosine=True),
-}
-
+from i2j.learn.data import index_ranges, load_inputs
+from i2j.learn.drift import apply_sides, fit_affine, fit_offset, fit_sides
+from i2j.learn.presets import PRESETS, RECIPE_KEYS
+from i2j.learn.sigma_fit import calibrate
+from i2j.learn.slack_fit import check_zones, fit_slack, parse_slack, visible_labels
+from i2j.learn.value_map_fit import fit_value_map
+from i2j.sensor.checkpoint import model_from_checkpoint, read_checkpoint, save_checkpoint
+from i2j.sensor.models import JointNet, build_model, canonical_arch, default_preprocess
+from i2j.sensor.preprocess import Preprocess
+from i2j.sensor.readout import SIGMA_FLOOR_RAD, ReadOut
+from i2j.sensor.slack import serve as serve_slack
+from i2j.sensor.value_map import apply_value_map
 
 @dataclass
 class TrainConfig:
@@ -94,7 +86,7 @@ class TrainConfig:
             *corrected* reading (its σ includes the line's gain k once, as served).
         forward_correction: the drift fitted on the forward block: ``line`` (``true ≈ a +
             k·predicted``, folded into the output map) or ``sides`` (an offset each side of a split
-            of the readings, :func:`i2j.adapt.fit_sides`: each tendon drifts on its own; stored as
+            of the readings, :func:`i2j.learn.drift.fit_sides`: each tendon drifts on its own; stored as
             the joint's value map).
         forward_sigma: which residuals of the corrected reading fit σ's scale with a forward block
             (see :data:`FORWARD_SIGMA`): ``next`` (default) — a second forward split, the line of
@@ -103,15 +95,15 @@ class TrainConfig:
             halves, each scored with the line fitted on the other; ``in-sample`` — the line fitted
             on the residuals it scores (optimistic about the next block).
         sigma_bins: σ calibrated per band of the predicted value as well (0: one scale per joint;
-            validation set only): see :func:`calibrate`.
+            validation set only): see :func:`i2j.learn.sigma_fit.calibrate`.
         value_map: knots of a monotone correction of each joint's reading fitted on the
-            validation set (:mod:`i2j.value_map`; 0: off). It removes the network's systematic
+            validation set (:mod:`i2j.sensor.value_map`; 0: off). It removes the network's systematic
             compression of the reading; σ is then calibrated on the corrected reading.
         slack: ``{joint: [[lo, hi], ...]}`` (rad): stretches over which the picture does not
-            change (:mod:`i2j.slack`). The network learns those joints' visible coordinate (the
+            change (:mod:`i2j.sensor.slack`). The network learns those joints' visible coordinate (the
             zones collapsed); on the validation set (required, with ``value_map``) a value map
             and σ are fitted in that coordinate, and readings are taken back to the joint by the
-            posterior of :func:`i2j.slack.invert` (the joint's σ scale and bands fitted after).
+            posterior of :func:`i2j.sensor.slack.invert` (the joint's σ scale and bands fitted after).
     """
 
     arch: str = "fast"
@@ -144,11 +136,23 @@ class TrainConfig:
     slack: dict = field(default_factory=dict)
 
     @classmethod
-    def from_preset(cls, preset: str = "default", **overrides) -> "TrainConfig":
+    def from_preset(cls, preset: str = "default", joints: Sequence[str] | None = None, **overrides) -> "TrainConfig":
+        """The recipe ``preset`` (:data:`i2j.learn.presets.PRESETS`) with ``overrides`` on top;
+        ``joints`` (the data set's) resolve a preset's ``slack = "sim"``."""
         if preset not in PRESETS:
             raise TrainError(f"unknown preset {preset!r}: choose one of {', '.join(PRESETS)}")
         kw = dict(PRESETS[preset])
+        recipe = {k: kw.pop(k) for k in RECIPE_KEYS if k in kw}
+        if isinstance(kw.get("slack"), str):
+            kw["slack"] = {n: [list(z) for z in zs] for n, zs in parse_slack([kw["slack"]], _slack_joints(joints)).items()}
         kw.update({k: v for k, v in overrides.items() if v is not None or k in ("recency_halflife", "augment")})
+        if recipe and "input" not in overrides:
+            base = default_preprocess(canonical_arch(kw.get("arch", "fast"))).to_dict()
+            if "input_size" in recipe:
+                base["width"], base["height"] = recipe["input_size"]
+            if "crop" in recipe:
+                base["crop"] = list(recipe["crop"])
+            kw["input"] = Preprocess.from_dict(base).to_dict()
         names = {f.name for f in fields(cls)}
         bad = [k for k in kw if k not in names]
         if bad:
@@ -167,6 +171,15 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def _slack_joints(joints: Sequence[str] | None) -> list[str]:
+    """The joints a preset's slack spec is resolved against: the data set's, else the simulated rig's."""
+    if joints is not None:
+        return list(joints)
+    from rig.sim.arm import slack_zones
+
+    return list(slack_zones())
 
 
 @dataclass
@@ -197,34 +210,6 @@ def _dist_init() -> tuple[int, int]:
 # Data: decoded and resized once, kept as uint8.
 
 
-def parse_range(text: str | None, n: int, what: str = "range") -> list[int] | None:
-    """``"START:STOP"`` (0-based, STOP exclusive; either may be empty) → indices, or None."""
-    if text is None:
-        return None
-    try:
-        a, b = (text.split(":") + [""])[:2] if ":" in text else (None, None)
-        if a is None:
-            raise ValueError
-        lo = int(a) if a.strip() else 0
-        hi = int(b) if b.strip() else n
-    except ValueError:
-        raise TrainError(f"{what} {text!r} is not START:STOP (0-based sample indices, STOP exclusive)") from None
-    lo, hi = (lo + n if lo < 0 else lo), (hi + n if hi < 0 else hi)
-    if not (0 <= lo < hi <= n):
-        raise TrainError(f"{what} {text!r} is outside the data set's 0:{n}")
-    return list(range(lo, hi))
-
-
-def load_inputs(ds, indices: Sequence[int], pre: Preprocess, progress: bool = False) -> np.ndarray:
-    """Samples ``indices`` of a :class:`rig.dataset.Dataset` → uint8 [N, H, W, 3] network inputs."""
-    it = indices
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(indices, desc="load", unit="img", file=sys.stderr, leave=False)
-    return pre.batch_uint8([ds.image(i) for i in it]) if len(indices) else pre.batch_uint8([])
-
-
 def _perturb_fn(names: list[str] | None) -> tuple[Callable | None, list[str]]:
     try:
         from i2j import perturb as P
@@ -237,7 +222,7 @@ def _perturb_fn(names: list[str] | None) -> tuple[Callable | None, list[str]]:
     return P.perturb, chosen
 
 
-def _jitter(x: torch.Tensor, g: torch.Generator, strength: float) -> torch.Tensor:
+def jitter(x: torch.Tensor, g: torch.Generator, strength: float) -> torch.Tensor:
     """Photometric jitter and small shifts, on a float batch [N,3,H,W] in [0,1]."""
     n = x.shape[0]
     s = strength
@@ -285,10 +270,6 @@ def predict_arrays(model: JointNet, pre: Preprocess, X: np.ndarray, batch: int =
     return np.concatenate(vs).astype(np.float64), np.concatenate(ss).astype(np.float64)
 
 
-#: Validation samples per band of the predicted value that a band's σ factor needs (see calibrate).
-SIGMA_BIN_MIN = 30
-
-
 def value_sigma_loss(err: torch.Tensor, log_sigma: torch.Tensor, config: "TrainConfig") -> torch.Tensor:
     """The training loss of one batch from the normalised errors ``err`` [N, J] (value − label,
     over the joint's label spread) and the normalised ``log_sigma`` [N, J] (the same units).
@@ -303,41 +284,6 @@ def value_sigma_loss(err: torch.Tensor, log_sigma: torch.Tensor, config: "TrainC
         return (torch.exp(log_sigma).detach() * full).mean()
     nll = (log_sigma + 0.5 * err.detach() ** 2 * torch.exp(-2 * log_sigma)).mean()
     return (err ** 2).mean() + config.sigma_weight * nll
-
-
-def calibrate(values: np.ndarray, sigmas: np.ndarray, truth: np.ndarray, joints: Sequence[str],
-              cover: float = 0.94, on: str = "validation", bins: int = 0) -> dict:
-    """One σ scale per joint so that ``cover`` of held-out errors lie inside 2σ.
-
-    ``bins`` > 0 (and at least ``SIGMA_BIN_MIN`` samples a band): also ``sigma_bins`` — inner edges
-    of ``bins`` equal-count bands of the predicted value (rad) and a factor per band on top of the
-    scale, fitted the same way inside each band (:class:`i2j.sensor.JointSensor` applies them).
-
-    Returns ``{joint: {"sigma_scale", "mae", "cover_1s", "cover_2s", "n", "on"}}`` (coverages
-    after scaling, on the same residuals: an in-sample figure; report coverage on other data).
-    """
-    out = {}
-    for j, name in enumerate(joints):
-        err = np.abs(truth[:, j] - values[:, j])
-        z = err / np.maximum(sigmas[:, j], 1e-9)
-        s = float(np.quantile(z, cover) / 2.0) if len(z) else 1.0
-        s = max(s, 1e-3)
-        out[name] = {"sigma_scale": s, "mae": float(err.mean()) if len(err) else float("nan"),
-                     "n": int(len(z)), "on": on}
-        zs = z / s
-        if bins and len(z) >= bins * SIGMA_BIN_MIN:
-            # one more factor per band of the *predicted* value (equal counts): where the picture
-            # cannot tell the joint (tendon slack) the reading sits in a few bands with large
-            # errors; a single scale would be too small there and too large everywhere else
-            edges = np.quantile(values[:, j], np.linspace(0, 1, bins + 1))[1:-1]
-            k = np.searchsorted(edges, values[:, j])
-            f = np.array([max(float(np.quantile(zs[k == b], cover) / 2.0), 1e-3) if np.any(k == b) else 1.0
-                          for b in range(bins)])
-            out[name]["sigma_bins"] = {"edges": [float(e) for e in edges], "factor": [float(x) for x in f]}
-            zs = zs / f[k]
-        out[name].update(cover_1s=float(np.mean(zs <= 1)) if len(z) else float("nan"),
-                         cover_2s=float(np.mean(zs <= 2)) if len(z) else float("nan"))
-    return out
 
 
 def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: TrainConfig,
@@ -431,7 +377,7 @@ def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: 
                             xb[k] = pfn(xb[k], pnames[int(rng.integers(len(pnames)))], rng)
                 x = pre.tensor(xb)
                 if config.jitter > 0 and pre.mean is None and pre.std is None:  # jitter works on [0, 1] images
-                    x = _jitter(x, g, config.jitter).contiguous(memory_format=torch.channels_last)
+                    x = jitter(x, g, config.jitter).contiguous(memory_format=torch.channels_last)
                 yb = Yt[idx]
                 value, log_sigma = net(x)
                 err = (value - yb) / scale_t
@@ -514,15 +460,6 @@ def _write_curves(history: list[dict], out: Path) -> tuple[Path, Path | None]:
     return csv_path, png
 
 
-def _ranges(idx: Sequence[int]) -> str:
-    idx = list(idx)
-    if not idx:
-        return ""
-    if idx == list(range(idx[0], idx[-1] + 1)):
-        return f"{idx[0]}:{idx[-1] + 1}"
-    return ",".join(str(i) for i in idx)
-
-
 def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: TrainConfig,
           out: str | os.PathLike | None = None, progress: bool = True, resume: bool = False,
           stop_after: int | None = None) -> TrainResult:
@@ -534,7 +471,7 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     the learning curves beside it. Samples are taken in the order given (time order matters
     for recency weighting).
     """
-    from i2j.models.vgg16 import VGG16Joints, load_imagenet_features
+    from i2j.sensor.models.vgg16 import VGG16Joints, load_imagenet_features
     from i2j.sensor import JointSensor
 
     t_start = time.time()
@@ -606,7 +543,7 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     provenance = {"dataset": str(getattr(ds, "root", "")), "dataset_name": Path(str(getattr(ds, "root", ""))).name,
                   "dataset_meta": {k: v for k, v in (getattr(ds, "meta", {}) or {}).items()
                                    if isinstance(v, (str, int, float, list))},
-                  "train_range": _ranges(train_idx), "val_range": _ranges(val_idx),
+                  "train_range": index_ranges(train_idx), "val_range": index_ranges(val_idx),
                   "label_ranges": {j: [float(Y[:, k].min()), float(Y[:, k].max())] for k, j in enumerate(joints)},
                   "software_version": _version(), "adapted_on": []}
 
@@ -643,17 +580,17 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
             for j in range(len(joints)):
                 if j in flat and joints[j] in zones:
                     raise TrainError(f"--slack {joints[j]}: its labels barely vary in the validation set "
-                                     f"{_ranges(val_idx)}, so the way back from the visible coordinate cannot be "
+                                     f"{index_ranges(val_idx)}, so the way back from the visible coordinate cannot be "
                                      "fitted there: give a --val-range that spans the joint's range")
                 if j in flat:
                     continue
                 if joints[j] in zones:
-                    slack_cal[j] = _fit_slack(v[:, j], s[:, j], Yv[:, j], zones[joints[j]], Y[:, j], config.value_map)
+                    slack_cal[j] = fit_slack(v[:, j], s[:, j], Yv[:, j], zones[joints[j]], Y[:, j], config.value_map)
                     v[:, j], s[:, j] = serve_slack(v[:, j], s[:, j], slack_cal[j])
                     continue
                 maps[j] = fit_value_map(v[:, j], Yv[:, j], config.value_map)
                 v[:, j] = apply_value_map(v[:, j], np.asarray(maps[j]["x"]), np.asarray(maps[j]["y"]))
-        calibration = calibrate(v, s, Yv, joints, on=f"validation {_ranges(val_idx)}", bins=config.sigma_bins)
+        calibration = calibrate(v, s, Yv, joints, on=f"validation {index_ranges(val_idx)}", bins=config.sigma_bins)
         for j, m in maps.items():
             calibration[joints[j]]["value_map"] = m
         for j, c in slack_cal.items():
@@ -662,7 +599,7 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
             vt, st = predict_arrays(model, pre, X)
             for j in flat:
                 on = "training residuals (in-sample: optimistic)"
-                msg = (f"joint {joints[j]}: its labels barely vary in the validation set {_ranges(val_idx)}: "
+                msg = (f"joint {joints[j]}: its labels barely vary in the validation set {index_ranges(val_idx)}: "
                        f"σ scale from {on}")
                 warnings.warn(msg, stacklevel=2)
                 provenance.setdefault("warnings", []).append(msg)
@@ -682,7 +619,7 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
 
 def _fit_model(model, pre, X, Y, config, val=None, progress=True, state=None, on_epoch=None, stop_after=None):
     """:func:`fit` for one model; for an ensemble, each member on its own, seeded apart."""
-    from i2j.models.ensemble import EnsembleJoints
+    from i2j.sensor.models.ensemble import EnsembleJoints
 
     if not isinstance(model, EnsembleJoints):
         return fit(model, pre, X, Y, config, val=val, progress=progress, state=state, on_epoch=on_epoch,
@@ -706,21 +643,6 @@ FLAT_BLOCK_FRACTION = 0.1
 SIGMA_FLOOR_FRACTION = 0.5
 
 
-def _fit_slack(v: np.ndarray, s: np.ndarray, truth: np.ndarray, zones, train_labels: np.ndarray, knots: int) -> dict:
-    """A slack joint's calibration (:mod:`i2j.slack`) from validation readings of the visible
-    coordinate ``v``, ``s`` [n] and the joint's true values [n] (rad): a value map and σ's scale in
-    the visible coordinate, the zones, the span of the training labels and the zone weight (the
-    inversion's prior, :func:`i2j.slack.choose_zone_weight`)."""
-    vt = visible(truth, zones)
-    vmap = fit_value_map(v, vt, knots)
-    vv = apply_value_map(v, np.asarray(vmap["x"]), np.asarray(vmap["y"]))
-    scale_v = calibrate(vv[:, None], s[:, None], vt[:, None], ["v"], on="validation")["v"]["sigma_scale"]
-    span = [float(min(train_labels.min(), truth.min())), float(max(train_labels.max(), truth.max()))]
-    weight, cover = choose_zone_weight(vv, s * scale_v, truth, zones, span)
-    return {"zones": [[float(a), float(b)] for a, b in zones], "span": span, "value_map": vmap,
-            "sigma_scale_v": float(scale_v), "zone_weight": float(weight), "zone_cover_2s": cover}
-
-
 def flat_block(block: np.ndarray, train: np.ndarray) -> bool:
     """True where the labels ``block [n]`` (rad) barely vary against ``train [N]`` (see FLAT_BLOCK_FRACTION)."""
     spread = float(np.std(block)) if len(block) else 0.0
@@ -728,14 +650,15 @@ def flat_block(block: np.ndarray, train: np.ndarray) -> bool:
 
 
 def _apply_sigma_floor(model, pre, X, Y, joints, calibration: dict) -> None:
-    """Store each joint's σ floor (rad) in ``calibration``: see SIGMA_FLOOR_RAD, SIGMA_FLOOR_FRACTION."""
+    """Store each joint's σ floor (rad) in ``calibration``: see SIGMA_FLOOR_RAD, SIGMA_FLOOR_FRACTION.
+    The errors are those of the readings as the sensor serves them (:class:`ReadOut`)."""
     v, s = predict_arrays(model, pre, X)
+    for name in joints:
+        calibration.setdefault(name, {"sigma_scale": 1.0})
+    if len(v):
+        v, _ = ReadOut(calibration, joints)(v, s)
     for j, name in enumerate(joints):
-        c = calibration.setdefault(name, {"sigma_scale": 1.0})
-        if c.get("value_map") and len(v):  # the reading as served
-            v[:, j] = apply_value_map(v[:, j], np.asarray(c["value_map"]["x"]), np.asarray(c["value_map"]["y"]))
-        if c.get("slack") and len(v):
-            v[:, j], _ = serve_slack(v[:, j], s[:, j], c["slack"])
+        c = calibration[name]
         med = float(np.median(np.abs(v[:, j] - Y[:, j]))) if len(v) else 0.0
         c["sigma_floor"] = max(SIGMA_FLOOR_RAD, SIGMA_FLOOR_FRACTION * med)
         c["train_median_abs_err"] = med
@@ -762,8 +685,6 @@ class _Drift:
     1 for sides: offsets do not stretch the reading). Without ``pred``/``truth``: the identity."""
 
     def __init__(self, kind: str, pred: np.ndarray | None = None, truth: np.ndarray | None = None) -> None:
-        from i2j.adapt import fit_offset, fit_sides
-
         self.a, self.k, self.fit = 0.0, 1.0, None
         if kind == "line" and pred is not None:
             self.a, self.k = _drift_line(pred, truth)
@@ -773,8 +694,6 @@ class _Drift:
                         fit_sides(pred, truth, prior=1.0, min_side=max(3, len(pred) // 10)) or fit_offset(pred, truth, 1.0))
 
     def apply(self, v: np.ndarray) -> np.ndarray:
-        from i2j.adapt import apply_sides
-
         return self.a + self.k * np.asarray(v, float) if self.fit is None else apply_sides(v, self.fit)
 
     def record(self, prefix: str = "") -> dict:
@@ -787,8 +706,6 @@ class _Drift:
 
 def _drift_line(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     """``(a, k)`` of ``truth ≈ a + k·pred`` (rad) over one block, for one joint."""
-    from i2j.adapt import fit_affine
-
     # the drift of one block is a modest change of gain: a weak prior towards the identity
     # and bounds keep a degenerate forward split (few samples, flat predictions) harmless
     a, k = fit_affine(pred, truth, prior=1.0)
@@ -822,13 +739,13 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
         warnings.warn(msg, stacklevel=2)
         provenance.setdefault("warnings", []).append(msg)
         method = "cross"
-    block = _ranges(train_idx[-fb:])
+    block = index_ranges(train_idx[-fb:])
     if progress:
         print(f"forward split: training without the newest {fb} samples, scoring on them", file=sys.stderr)
     vf, sf = _forward_predict(pre, X, Y, config, joints, n - fb, slice(n - fb, n), progress)
     yf = Y[-fb:]
     if method == "next":
-        prev = _ranges(train_idx[-2 * fb:-fb])
+        prev = index_ranges(train_idx[-2 * fb:-fb])
         if progress:
             print(f"forward split 2: training without the newest {2 * fb} samples, its drift line on {prev} "
                   f"judged on {block}", file=sys.stderr)
@@ -843,7 +760,7 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
     def fallback(j):
         key = "val" if len(Xv) and not flat_block(Yv[:, j], Y[:, j]) else "train"
         if key not in residuals:
-            residuals[key] = (predict_arrays(model, pre, Xv) + (Yv, f"validation {_ranges(val_idx)}") if key == "val"
+            residuals[key] = (predict_arrays(model, pre, Xv) + (Yv, f"validation {index_ranges(val_idx)}") if key == "val"
                               else predict_arrays(model, pre, X) + (Y, "training residuals (in-sample: optimistic)"))
         return residuals[key]
 
@@ -909,68 +826,3 @@ def _version() -> str:
     from i2j import __version__
 
     return __version__
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = text.lower().split("x")
-        return int(w), int(h)
-    except ValueError:
-        raise TrainError(f"--input {text!r} is not WIDTHxHEIGHT (e.g. 128x96)") from None
-
-
-def cli(args: argparse.Namespace) -> dict:
-    """``i2j train``: see ``i2j train --help``."""
-    from rig.dataset import Dataset
-
-    ds = Dataset(args.data)
-    n = len(ds)
-    tr = parse_range(args.train_range, n, "--train-range")
-    va = parse_range(args.val_range, n, "--val-range")
-    if tr is None:
-        held = set(va or [])
-        tr = [i for i in range(n) if i not in held]
-    over: dict[str, Any] = {}
-    if args.arch:
-        over["arch"] = canonical_arch(args.arch)
-    for k in ("epochs", "seed", "weights"):
-        if getattr(args, k, None) is not None:
-            over[k] = getattr(args, k)
-    for k in ("batch_size", "lr", "threads", "labels", "forward_block", "forward_sigma", "forward_correction", "jitter", "sigma_bins", "value_loss", "value_map"):
-        if getattr(args, k, None) is not None:
-            over[k] = getattr(args, k)
-    if getattr(args, "slack", None):
-        over["slack"] = {n: [list(z) for z in zs] for n, zs in parse_slack(args.slack, ds.joints).items()}
-    if getattr(args, "augment", None) is not None:
-        over["augment"] = [] if args.augment in ("", "none") else (None if args.augment == "all" else args.augment.split(","))
-    if getattr(args, "halflife", None) is not None:
-        over["recency_halflife"] = None if args.halflife <= 0 else args.halflife
-    if getattr(args, "members", None) is not None:
-        over["model_options"] = {"members": int(args.members)}
-    if getattr(args, "dropout", None) is not None:
-        if not 0.0 <= args.dropout < 1.0:
-            raise TrainError(f"--dropout {args.dropout}: give a probability in [0, 1)")
-        over["model_options"] = {**over.get("model_options", {}), "dropout": float(args.dropout)}
-    preset = args.preset or "default"
-    if preset == "paper" and "arch" in over and args.arch == "fast":
-        over.pop("arch")  # --arch's default; the paper's preset means VGG-16
-    cfg = TrainConfig.from_preset(preset, **over)
-    if getattr(args, "dropout", None) is not None and cfg.arch not in ("fast", "fast_ensemble"):
-        raise TrainError(f"--dropout is an option of the fast models, not of --arch {cfg.arch}")
-    if getattr(args, "input", None) or getattr(args, "crop", None):
-        base = default_preprocess(cfg.arch).to_dict()
-        if args.input:
-            base["width"], base["height"] = _size(args.input)
-        if args.crop:
-            try:
-                base["crop"] = [float(v) for v in args.crop.split(",")]
-                assert len(base["crop"]) == 4
-            except (ValueError, AssertionError):
-                raise TrainError(f"--crop {args.crop!r} is not X0,Y0,X1,Y1 (fractions of the frame)") from None
-        cfg.input = Preprocess.from_dict(base).to_dict()
-    res = train(ds, tr, va, cfg, args.out, progress=not getattr(args, "no_progress", False), resume=args.resume)
-    summary = {"checkpoint": str(res.checkpoint_path), "arch": cfg.arch, "preset": preset, "epochs": len(res.history),
-               "train_range": _ranges(tr), "val_range": _ranges(va or []), "seconds": round(res.seconds, 1),
-               "joints": {j: {"val_mae": c["mae"], "sigma_scale": c["sigma_scale"], "cover_2s": c["cover_2s"]}
-                          for j, c in res.calibration.items()}}
-    return summary

@@ -6,7 +6,7 @@ offset (and a slack zone between them that grew or shrank). So by default (``cor
 "sides"``) adaptation fits, per joint, **two offsets**, one for the readings below a split and
 one above it, the split being the gap between two neighbouring adaptation readings that fits
 the frames best (medians, shrunk towards 0 by a weak prior; at least ``min_side`` frames a
-side). It is stored as a two-knot value map (``i2j.value_map``: linear across the gap, the
+side). It is stored as a two-knot value map (``i2j.sensor.value_map``: linear across the gap, the
 offsets beyond), so it is global on each side and cannot forget the parts of the range the new
 frames miss. On the real photographs, after each of seven session starts from 20 frames, this
 read the next 40–80 photographs better than one line per joint every time (MAE 0.265 rad on
@@ -25,7 +25,6 @@ Seconds on a CPU: the network runs once per frame; the fits are closed-form.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import time
 import warnings
@@ -37,8 +36,14 @@ import numpy as np
 import torch
 
 from i2j.errors import TrainError
-from i2j.models import JointNet
-from i2j.preprocess import Preprocess
+from i2j.learn.data import index_ranges, load_inputs
+from i2j.learn.drift import apply_sides, fit_affine, fit_offset, fit_sides, loo_affine_residuals, loo_sides_residuals
+from i2j.learn.train import jitter, predict_arrays
+from i2j.sensor import resolve_model_path
+from i2j.sensor.checkpoint import load_checkpoint, save_checkpoint
+from i2j.sensor.models import JointNet
+from i2j.sensor.preprocess import Preprocess
+from i2j.sensor.value_map import apply_value_map, check_value_map
 
 
 @dataclass
@@ -75,98 +80,8 @@ class AdaptConfig:
 CORRECTIONS = ("sides", "line")
 
 
-def fit_affine(pred: np.ndarray, truth: np.ndarray, prior: float = 2.0) -> tuple[float, float]:
-    """``(a, k)`` minimising Σ(truth − a − k·pred)² + prior·(n_scale²·(k−1)² + a²) for one joint.
-
-    The prior is scaled by the spread of ``pred`` so it counts like ``prior`` frames.
-    """
-    pred = np.asarray(pred, float)
-    truth = np.asarray(truth, float)
-    var = max(float(np.mean(pred ** 2)), 1e-6)
-    A = np.stack([np.ones_like(pred), pred], 1)
-    lam = np.diag([prior, prior * var])
-    rhs = A.T @ truth + lam @ np.array([0.0, 1.0])
-    a, k = np.linalg.solve(A.T @ A + lam, rhs)
-    return float(a), float(k)
-
-
-def loo_affine_residuals(pred: np.ndarray, truth: np.ndarray, prior: float) -> np.ndarray:
-    """Leave-one-out residuals of :func:`fit_affine` (what a new frame's error looks like)."""
-    n = len(pred)
-    out = np.empty(n)
-    for i in range(n):
-        m = np.arange(n) != i
-        a, k = fit_affine(pred[m], truth[m], prior)
-        out[i] = truth[i] - (a + k * pred[i])
-    return out
-
-
-def fit_sides(pred: np.ndarray, truth: np.ndarray, prior: float = 1.0, min_side: int = 3) -> dict | None:
-    """Two offsets, below and above a split of the readings, for one joint (rad).
-
-    The split is taken between two neighbouring readings ``x0 < x1`` of ``pred`` [N], with at
-    least ``min_side`` readings each side; each side's offset is the median of ``truth − pred``
-    there, shrunk by ``n / (n + prior)``; of the splits the one with the least absolute error
-    wins. Returns ``{"x": [x0, x1], "y": [x0 + below, x1 + above], "below", "above"}`` (a
-    two-knot value map: readings below ``x0`` move by ``below``, above ``x1`` by ``above``,
-    linearly between), or None where no split exists (fewer than ``2·min_side`` distinct
-    readings, or every split would fold the map).
-    """
-    pred = np.asarray(pred, float)
-    truth = np.asarray(truth, float)
-    order = np.argsort(pred, kind="stable")
-    x, r = pred[order], (truth - pred)[order]
-    n = len(x)
-    best = None
-    for i in range(max(min_side, 1) - 1, n - max(min_side, 1)):
-        x0, x1 = float(x[i]), float(x[i + 1])
-        if x1 - x0 <= 1e-9:
-            continue
-        lo, hi = r[: i + 1], r[i + 1 :]
-        below = float(np.median(lo)) * lo.size / (lo.size + prior)
-        above = float(np.median(hi)) * hi.size / (hi.size + prior)
-        if x1 + above < x0 + below:  # the map would fold: readings would swap order
-            continue
-        err = float(np.abs(np.where(pred < x1, pred + below, pred + above) - truth).sum())
-        if best is None or err < best[0]:
-            best = (err, {"x": [x0, x1], "y": [x0 + below, x1 + above], "below": below, "above": above})
-    return None if best is None else best[1]
-
-
-def fit_offset(pred: np.ndarray, truth: np.ndarray, prior: float = 1.0) -> dict:
-    """One offset for the whole joint (rad), as a :func:`fit_sides` result: the median of
-    ``truth − pred`` shrunk by ``n / (n + prior)`` (where no split has enough frames a side)."""
-    pred = np.asarray(pred, float)
-    r = np.asarray(truth, float) - pred
-    off = float(np.median(r)) * r.size / (r.size + prior)
-    x0 = float(pred.min())
-    x1 = max(float(pred.max()), x0 + 1.0)
-    return {"x": [x0, x1], "y": [x0 + off, x1 + off], "below": off, "above": off}
-
-
-def apply_sides(pred: np.ndarray, fit: dict) -> np.ndarray:
-    """Readings [N] (rad) through a :func:`fit_sides` result."""
-    from i2j.value_map import apply_value_map
-
-    return apply_value_map(np.asarray(pred, float), np.asarray(fit["x"], float), np.asarray(fit["y"], float))
-
-
-def loo_sides_residuals(pred: np.ndarray, truth: np.ndarray, prior: float = 1.0, min_side: int = 3) -> np.ndarray:
-    """Leave-one-out residuals of :func:`fit_sides` (:func:`fit_offset` where no split exists)."""
-    pred = np.asarray(pred, float)
-    truth = np.asarray(truth, float)
-    out = np.empty(len(pred))
-    for i in range(len(pred)):
-        m = np.arange(len(pred)) != i
-        fit = fit_sides(pred[m], truth[m], prior, min_side) or fit_offset(pred[m], truth[m], prior)
-        out[i] = truth[i] - apply_sides(pred[i : i + 1], fit)[0]
-    return out
-
-
 def _finetune_all(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, cfg: AdaptConfig) -> None:
     """Every weight learns on the few frames, pulled towards its old value (in place)."""
-    from i2j.train import _jitter
-
     torch.manual_seed(cfg.seed)
     g = torch.Generator().manual_seed(cfg.seed)
     old = [p.detach().clone() for p in model.parameters()]
@@ -180,7 +95,7 @@ def _finetune_all(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray
     for _ in range(cfg.full_steps):
         x = pre.tensor(X)
         if pre.mean is None and pre.std is None:
-            x = _jitter(x, g, 0.5)
+            x = jitter(x, g, 0.5)
         v, _ = model(x)
         loss = (((v - Yt) / sc) ** 2).mean() + cfg.full_anchor * sum(((p - q) ** 2).sum() for p, q in zip(model.parameters(), old))
         opt.zero_grad()
@@ -191,8 +106,6 @@ def _finetune_all(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray
 
 def compose_value_maps(inner: dict | None, outer: dict) -> dict:
     """The value map ``outer(inner(v))`` as knots (both non-decreasing, slope 1 beyond their knots)."""
-    from i2j.value_map import apply_value_map
-
     ox, oy = np.asarray(outer["x"], float), np.asarray(outer["y"], float)
     if not inner:
         return {"x": [float(v) for v in ox], "y": [float(v) for v in oy]}
@@ -219,8 +132,6 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
     (``gain``/``offset`` of the line, or the ``sides`` offsets and ``value_map``), the adaptation
     frames' MAE before and after, and the new ``sigma_scale``.
     """
-    from i2j.train import predict_arrays
-
     cfg = config or AdaptConfig()
     if cfg.correction not in CORRECTIONS:
         raise TrainError(f"unknown adaptation correction {cfg.correction!r}: use one of {', '.join(CORRECTIONS)}")
@@ -313,10 +224,6 @@ def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: A
     The new checkpoint keeps the old one's everything, with new weights/affine, a new
     calibration, and one more entry in ``provenance["adapted_on"]``.
     """
-    from i2j.checkpoint import load_checkpoint, save_checkpoint
-    from i2j.sensor import resolve_model_path
-    from i2j.train import _ranges, load_inputs
-
     t0 = time.time()
     path = resolve_model_path(model_name)
     model, d = load_checkpoint(path)
@@ -340,8 +247,6 @@ def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: A
     old_scale = [float((d.get("calibration") or {}).get(j, {}).get("sigma_scale", 1.0)) for j in joints]
     old_bins = [((d.get("calibration") or {}).get(j) or {}).get("sigma_bins") for j in joints]
     old_maps = [((d.get("calibration") or {}).get(j) or {}).get("value_map") for j in joints]
-    from i2j.value_map import check_value_map
-
     for j, vm in zip(joints, old_maps):
         if vm:
             check_value_map(vm, f"{path}: joint {j}'s value_map")
@@ -372,29 +277,12 @@ def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: A
         warnings.warn(msg, stacklevel=2)
         prov["warnings"] = list(prov.get("warnings") or []) + [msg]
     prov["adapted_on"] = list(prov.get("adapted_on") or []) + [{
-        "dataset": str(ds.root), "dataset_name": Path(str(ds.root)).name, "range": _ranges(indices),
+        "dataset": str(ds.root), "dataset_name": Path(str(ds.root)).name, "range": index_ranges(indices),
         "n": len(indices), "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "config": dict(vars(cfg)), "joints": jinfo}]
     new = {k: v for k, v in d.items() if k not in ("format", "format_version", "saved", "train_state")}
     new.update(state_dict={k: v.detach().clone() for k, v in new_model.state_dict().items()},
                calibration=cal, provenance=prov)
     save_checkpoint(out, new)
-    return {"checkpoint": str(out), "model": str(path), "n": len(indices), "range": _ranges(indices),
+    return {"checkpoint": str(out), "model": str(path), "n": len(indices), "range": index_ranges(indices),
             "seconds": round(time.time() - t0, 2), "joints": jinfo}
-
-
-def cli(args: argparse.Namespace) -> dict:
-    """``i2j adapt --model MODEL --data DIR --out MODEL.pt [--range START:STOP]``."""
-    from rig.dataset import Dataset
-    from i2j.train import parse_range
-
-    ds = Dataset(args.data)
-    idx = parse_range(getattr(args, "adapt_range", None), len(ds), "--range") or list(range(len(ds)))
-    cfg = AdaptConfig()
-    if getattr(args, "head_steps", None) is not None:
-        cfg.head_steps = args.head_steps
-    if getattr(args, "full_steps", None) is not None:
-        cfg.full_steps = args.full_steps
-    if getattr(args, "correction", None) is not None:
-        cfg.correction = args.correction
-    return adapt_checkpoint(args.model, ds, idx, args.out, cfg)

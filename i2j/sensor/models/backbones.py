@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from i2j.errors import ArchitectureError
-from i2j.models.base import JointNet
+from i2j.sensor.models.base import JointNet
 
 # arch name → (torchvision builder, attribute holding the classifier, the paper's input size)
 BACKBONES = {

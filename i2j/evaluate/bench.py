@@ -8,13 +8,12 @@ the same architecture and input size stands in (the summary says which was used)
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 import torch
 
-from i2j.models import build_model, default_preprocess
+from i2j.sensor.models import build_model, default_preprocess
 from i2j.sensor import WEIGHTS_DIR, JointSensor
 
 
@@ -66,7 +65,3 @@ def bench_sensor(quick: bool = False, threads: int = 2, model: str | None = None
             "frame": [480, 330], "threads": threads, "quick": quick,
             "targets": {"fast_p50_ms": 5.0, "fast_p99_ms": 10.0},
             "met": bool(r_fast["p50_ms"] <= 5.0 and r_fast["p99_ms"] <= 10.0)}
-
-
-def cli(args: argparse.Namespace) -> dict:
-    return bench_sensor(quick=bool(getattr(args, "quick", False)), model=getattr(args, "model", None))

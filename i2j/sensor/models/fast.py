@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from i2j.models.base import JointNet
+from i2j.sensor.models.base import JointNet
 
 
 def _stage(cin: int, cout: int) -> nn.Sequential:

@@ -1,24 +1,24 @@
 """The image-to-joint networks, built by architecture name.
 
-Every model maps ``x [N, 3, H, W]`` (float, after :mod:`i2j.preprocess`) to
+Every model maps ``x [N, 3, H, W]`` (float, after :mod:`i2j.sensor.preprocess`) to
 ``(value [N, J] rad, log_sigma [N, J])``.
 
-- ``fast``: the real-time default (:mod:`i2j.models.fast`).
-- ``fast_ensemble``: K seeded ``fast`` members, σ from their spread (:mod:`i2j.models.ensemble`).
-- ``vgg16``: the paper's modified VGG-16 (:mod:`i2j.models.vgg16`).
+- ``fast``: the real-time default (:mod:`i2j.sensor.models.fast`).
+- ``fast_ensemble``: K seeded ``fast`` members, σ from their spread (:mod:`i2j.sensor.models.ensemble`).
+- ``vgg16``: the paper's modified VGG-16 (:mod:`i2j.sensor.models.vgg16`).
 - ``densenet121``, ``densenet201``, ``inception_v3``, ``efficientnet_b0``, ``mobilenet_v2``: the
-  paper's comparison backbones, through torchvision when it is installed (:mod:`i2j.models.backbones`).
+  paper's comparison backbones, through torchvision when it is installed (:mod:`i2j.sensor.models.backbones`).
 """
 
 from __future__ import annotations
 
 from i2j.errors import ArchitectureError
-from i2j.models.backbones import BACKBONES, BackboneJoints
-from i2j.models.base import JointNet
-from i2j.models.ensemble import EnsembleJoints
-from i2j.models.fast import FastJoints
-from i2j.models.vgg16 import VGG16Joints
-from i2j.preprocess import Preprocess
+from i2j.sensor.models.backbones import BACKBONES, BackboneJoints
+from i2j.sensor.models.base import JointNet
+from i2j.sensor.models.ensemble import EnsembleJoints
+from i2j.sensor.models.fast import FastJoints
+from i2j.sensor.models.vgg16 import VGG16Joints
+from i2j.sensor.preprocess import Preprocess
 
 ARCHITECTURES = ("fast", "fast_ensemble", "vgg16") + tuple(BACKBONES)
 # The paper calls MobileNet what torchvision ships as mobilenet_v2 (v1 is not in torchvision).

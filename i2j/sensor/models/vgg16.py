@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from i2j.errors import CheckpointError
-from i2j.models.base import JointNet
+from i2j.sensor.models.base import JointNet
 
 # torchvision's vgg16 configuration "D"; "M" is a 2×2 max-pool.
 CFG_D = [64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512, "M"]

@@ -28,7 +28,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from i2j.metrics import LT, GT, coverage_curve, error_histogram
+from i2j.evaluate.evaluation import history_of
+from i2j.evaluate.metrics import GT, LT, coverage_curve, error_histogram
+from i2j.evaluate.paper import PAPER
+from i2j.learn.data import CLEAN
 
 FILES = ("summary.json", "report.md", "error_histogram.png", "thresholds.png", "predictions.png", "errors.png",
          "calibration.png", "robustness.png", "feature_maps.png", "learning_curves.png")
@@ -400,8 +403,6 @@ PAPER_REF: dict = {}
 
 
 def write_markdown(path: Path, summary: dict, files: dict, history_len: int) -> None:
-    from i2j.evaluate import PAPER
-
     PAPER_REF.update(PAPER)
     joints = list(summary["joints"])
     L: list[str] = []
@@ -524,8 +525,6 @@ def write_markdown(path: Path, summary: dict, files: dict, history_len: int) -> 
 def write_report(out: str | Path, summary: dict, sensor, ds, indices: Sequence[int],
                  predictions: dict | None) -> dict[str, str]:
     """Write every file of the report into ``out`` (created); return ``{file: what it shows}``."""
-    from i2j.evaluate import CLEAN, history_of
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     joints = list(summary["joints"])

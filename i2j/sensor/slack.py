@@ -16,11 +16,14 @@ does show::
 
 — q with each zone shrunk to a point (v is continuous, non-decreasing and, outside the zones,
 q shifted by the widths of the zones between 0 and q). On held-out frames (a validation set is
-required) a value map (:mod:`i2j.value_map`) is fitted *in the visible coordinate* (it removes
+required) a value map (:mod:`i2j.sensor.value_map`) is fitted *in the visible coordinate* (it removes
 the network's compression there) and σ of v is calibrated; a reading is then taken back to the
 joint by :func:`invert`: the posterior mean and σ of q given v̂ and σ_v — the reading shifted
 outside the zones, the zone's mean with a σ of about its width / √12 at its point, and a smooth
 passage between. Measured in docs/sensor.md ("Slack zones").
+
+Here: the read-out (the visible coordinate, the inversion, a stored calibration checked and
+applied); the zones' parsing and the calibration's fit are in :mod:`i2j.learn.slack_fit`.
 """
 
 from __future__ import annotations
@@ -30,61 +33,10 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from i2j.errors import CheckpointError, TrainError
-from i2j.value_map import apply_value_map, check_value_map
+from i2j.errors import CheckpointError
+from i2j.sensor.value_map import apply_value_map, check_value_map
 
 Zones = dict[str, list[tuple[float, float]]]
-
-
-def check_zones(zones: Mapping[str, Sequence[Sequence[float]]], joints: Sequence[str]) -> Zones:
-    """``{joint: [(lo, hi), ...]}`` checked: known joints, lo < hi (rad; ±inf allowed), no overlaps."""
-    out: Zones = {}
-    for name, zs in (zones or {}).items():
-        if name not in joints:
-            raise TrainError(f"--slack names joint {name!r}; the data set's joints are {list(joints)}")
-        cleaned = []
-        for z in zs:
-            try:
-                lo, hi = (float(v) for v in z)
-            except (TypeError, ValueError):
-                raise TrainError(f"--slack {name}: zone {z!r} is not a pair LO:HI of numbers (rad)") from None
-            if math.isnan(lo) or math.isnan(hi) or not lo < hi:
-                raise TrainError(f"--slack {name}: zone {lo:g}:{hi:g} needs LO < HI (rad)")
-            cleaned.append((lo, hi))
-        cleaned.sort()
-        for (_, h0), (l1, _) in zip(cleaned, cleaned[1:]):
-            if l1 < h0:
-                raise TrainError(f"--slack {name}: zones overlap around {l1:g} rad; give each stretch once")
-        if cleaned:
-            out[name] = cleaned
-    return out
-
-
-def parse_slack(specs: Sequence[str] | None, joints: Sequence[str]) -> Zones:
-    """``--slack`` options → zones. Each spec is ``JOINT=LO:HI[,LO:HI...]`` (rad; ``-inf``/``inf``
-    allowed) or ``sim`` (the simulated arm's zones, ``rig.sim.slack_zones()``)."""
-    zones: dict[str, list] = {}
-    for spec in specs or []:
-        spec = spec.strip()
-        if spec == "sim":
-            from rig.sim.arm import slack_zones
-
-            for n, zs in slack_zones().items():
-                if zs and n in joints:
-                    zones.setdefault(n, []).extend(zs)
-            continue
-        name, sep, rest = spec.partition("=")
-        if not sep or not rest:
-            raise TrainError(f"--slack {spec!r}: write JOINT=LO:HI[,LO:HI...] (rad), e.g. b=0:1.75,-inf:-3.6, or 'sim'")
-        for part in rest.split(","):
-            lo, sep, hi = part.partition(":")
-            if not sep:
-                raise TrainError(f"--slack {spec!r}: zone {part!r} is not LO:HI (rad)")
-            try:
-                zones.setdefault(name.strip(), []).append((float(lo), float(hi)))
-            except ValueError:
-                raise TrainError(f"--slack {spec!r}: zone {part!r} is not two numbers LO:HI (rad)") from None
-    return check_zones(zones, joints)
 
 
 def visible(q: np.ndarray, zones: Sequence[tuple[float, float]]) -> np.ndarray:
@@ -96,24 +48,11 @@ def visible(q: np.ndarray, zones: Sequence[tuple[float, float]]) -> np.ndarray:
     return v
 
 
-def visible_labels(Y: np.ndarray, joints: Sequence[str], zones: Zones) -> np.ndarray:
-    """Labels ``Y`` [N, J] (rad) with each joint that has zones replaced by its visible coordinate."""
-    out = np.array(Y, float, copy=True)
-    for j, name in enumerate(joints):
-        if zones.get(name) and len(out):
-            out[:, j] = visible(out[:, j], zones[name])
-    return out
-
-
 #: points of the joint's range on which a reading of the visible coordinate is inverted
 GRID_POINTS = 2048
-#: zone weights :func:`choose_zone_weight` tries, largest first
-ZONE_WEIGHTS = (1.0, 0.3, 0.1, 0.03, 0.01)
-#: share of a zone's held-out errors its readings' 2σ must hold for a zone weight to be taken
-ZONE_COVER = 0.94
 
 
-def _inside(x: np.ndarray, zones) -> np.ndarray:
+def inside(x: np.ndarray, zones) -> np.ndarray:
     """Where the values ``x`` (rad) lie strictly inside one of ``zones``."""
     out = np.zeros(np.shape(x), bool)
     for zlo, zhi in zones:
@@ -124,7 +63,7 @@ def _inside(x: np.ndarray, zones) -> np.ndarray:
 def _grid(zones, span, points: int, zone_weight: float):
     """The inversion's grid of q [points], its visible coordinate, and the log prior (None: flat)."""
     q = np.linspace(float(span[0]), float(span[1]), int(points))
-    logprior = None if zone_weight == 1.0 else np.where(_inside(q, zones), math.log(zone_weight), 0.0)
+    logprior = None if zone_weight == 1.0 else np.where(inside(q, zones), math.log(zone_weight), 0.0)
     return q, visible(q, zones), logprior
 
 
@@ -183,27 +122,6 @@ class SlackReader:
 def serve(v_raw: np.ndarray, sigma_raw: np.ndarray, cal: Mapping) -> tuple[np.ndarray, np.ndarray]:
     """:class:`SlackReader` ``(cal)`` applied once (training; the sensor keeps its reader)."""
     return SlackReader(cal)(v_raw, sigma_raw)
-
-
-def choose_zone_weight(vv: np.ndarray, sigma_v: np.ndarray, truth: np.ndarray, zones, span,
-                       min_inside: int = 20) -> tuple[float, float | None]:
-    """The zone weight for :func:`invert`, from held-out readings ``vv`` (through the value map),
-    their σ_v and the joint's true values [n] (rad): the smallest of :data:`ZONE_WEIGHTS` whose
-    readings of samples inside a zone keep 2σ_q around at least :data:`ZONE_COVER` of their
-    errors — readings outside the zones as sharp as the data allow, readings inside still honest.
-    ``(1.0, None)`` with fewer than ``min_inside`` such samples. Returns (weight, its coverage)."""
-    truth = np.asarray(truth, float)
-    inside = _inside(truth, zones)
-    if inside.sum() < min_inside:
-        return 1.0, None
-    best = (1.0, None)
-    for w in ZONE_WEIGHTS:
-        q, sq = invert(vv[inside], sigma_v[inside], zones, span, zone_weight=w)
-        cover = float(np.mean(np.abs(q - truth[inside]) <= 2 * sq))
-        if cover < ZONE_COVER:
-            break
-        best = (w, cover)
-    return best
 
 
 def check_slack_calibration(cal, what: str) -> dict:

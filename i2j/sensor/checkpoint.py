@@ -6,9 +6,9 @@ Contents (a plain dict of tensors, numbers, strings, lists and dicts, so it load
     format, format_version      "i2j-checkpoint", 1
     arch, model_options         architecture name and constructor options
     state_dict                  weights and buffers (out_offset / out_scale: rad per raw unit)
-    preprocess                  :class:`i2j.preprocess.Preprocess` as a dict (input size, crop, ...)
+    preprocess                  :class:`i2j.sensor.preprocess.Preprocess` as a dict (input size, crop, ...)
     joints                      joint names, in output order
-    config                      the training configuration (:class:`i2j.train.TrainConfig` as a dict)
+    config                      the training configuration (:class:`i2j.learn.train.TrainConfig` as a dict)
     calibration                 per joint: sigma_scale (multiplies the network's σ), and the
                                 residual statistics it was fitted on (mae, cover_1s, cover_2s, n, on)
     history                     per-epoch dicts (epoch, stage, train_loss, val_mae, ...)
@@ -26,8 +26,8 @@ from typing import Any
 import torch
 
 from i2j.errors import CheckpointError
-from i2j.models import JointNet, build_model, canonical_arch
-from i2j.preprocess import Preprocess
+from i2j.sensor.models import JointNet, build_model, canonical_arch
+from i2j.sensor.preprocess import Preprocess
 
 FORMAT = "i2j-checkpoint"
 FORMAT_VERSION = 1

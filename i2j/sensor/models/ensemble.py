@@ -12,8 +12,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from i2j.models.base import JointNet
-from i2j.models.fast import FastJoints
+from i2j.sensor.models.base import JointNet
+from i2j.sensor.models.fast import FastJoints
 
 
 class EnsembleJoints(JointNet):

@@ -1,0 +1,136 @@
+"""Data for learning and scoring: sample ranges, network inputs decoded once, the sensor's
+readings of a data set's frames (clean or perturbed) and the reference values they are scored on.
+
+Perturbed images are drawn from ``np.random.default_rng([seed, perturbation number, sample
+index])``, so a reading does not depend on the batch size or on which other perturbations ran.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any, Sequence
+
+import numpy as np
+
+from i2j.errors import EvaluationError, TrainError
+from i2j.perturb import PERTURBATIONS, parse_names, perturb as apply_perturbation
+from i2j.sensor.preprocess import Preprocess
+
+#: the condition name of the unperturbed images
+CLEAN = "clean"
+
+
+
+def parse_range(text: str | None, n: int, what: str = "range") -> list[int] | None:
+    """``"START:STOP"`` (0-based, STOP exclusive; either may be empty) → indices, or None."""
+    if text is None:
+        return None
+    try:
+        a, b = (text.split(":") + [""])[:2] if ":" in text else (None, None)
+        if a is None:
+            raise ValueError
+        lo = int(a) if a.strip() else 0
+        hi = int(b) if b.strip() else n
+    except ValueError:
+        raise TrainError(f"{what} {text!r} is not START:STOP (0-based sample indices, STOP exclusive)") from None
+    lo, hi = (lo + n if lo < 0 else lo), (hi + n if hi < 0 else hi)
+    if not (0 <= lo < hi <= n):
+        raise TrainError(f"{what} {text!r} is outside the data set's 0:{n}")
+    return list(range(lo, hi))
+
+
+def load_inputs(ds, indices: Sequence[int], pre: Preprocess, progress: bool = False) -> np.ndarray:
+    """Samples ``indices`` of a :class:`rig.dataset.Dataset` → uint8 [N, H, W, 3] network inputs."""
+    it = indices
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(indices, desc="load", unit="img", file=sys.stderr, leave=False)
+    return pre.batch_uint8([ds.image(i) for i in it]) if len(indices) else pre.batch_uint8([])
+
+
+def index_ranges(idx: Sequence[int]) -> str:
+    """Sample indices → ``"START:STOP"`` where they run without a gap, else a comma list."""
+    idx = list(idx)
+    if not idx:
+        return ""
+    if idx == list(range(idx[0], idx[-1] + 1)):
+        return f"{idx[0]}:{idx[-1] + 1}"
+    return ",".join(str(i) for i in idx)
+
+
+def joint_columns(sensor_joints: Sequence[str], ds_joints: Sequence[str], where: str) -> list[int]:
+    missing = [j for j in sensor_joints if j not in ds_joints]
+    if missing:
+        raise EvaluationError(
+            f"the model reads joints {list(sensor_joints)} but {where} has {list(ds_joints)} "
+            f"(missing: {', '.join(missing)}); evaluate on a data set of the same rig"
+        )
+    return [list(ds_joints).index(j) for j in sensor_joints]
+
+
+def truth_of(ds, indices: Sequence[int], joints: Sequence[str], truth: str = "label") -> np.ndarray:
+    """Reference values ``[N, J]`` rad of ``indices`` for ``joints``: the labels (commanded values,
+    as the paper scores), or with ``truth="true"`` the true values (simulation; NaN where unknown)."""
+    if truth not in ("label", "true"):
+        raise EvaluationError(f"truth {truth!r}: use 'label' (the commanded value, the paper's) or 'true'")
+    cols = joint_columns(joints, ds.joints, str(getattr(ds, "root", "the data set")))
+    y = ds.labels(true=(truth == "true"))
+    idx = np.asarray(list(indices), dtype=np.int64)
+    if truth == "true" and not np.isfinite(y[idx][:, cols]).any():
+        raise EvaluationError(f"{getattr(ds, 'root', 'the data set')} has no true values (a real rig's): "
+                              "evaluate against the labels (--truth label)")
+    return y[idx][:, cols]
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="img", file=sys.stderr, leave=False)
+
+
+def predict_conditions(sensor, ds, indices: Sequence[int], conditions: Sequence[str | None] = (None,),
+                       batch: int = 32, seed: int = 0, progress: bool = False) -> dict[str, dict[str, Any]]:
+    """Predict every sample of ``indices`` under each condition (None: the clean image).
+
+    Each image is read once and perturbed for every condition. Returns per condition name
+    (``"clean"`` for None) ``{"pred": [N,J], "sigma": [N,J], "seconds": total predict time}``.
+    """
+    names = [CLEAN if c is None else c for c in conditions]
+    for c in names:
+        if c != CLEAN and c not in PERTURBATIONS:
+            parse_names([c])  # raises the clear message
+    idx = [int(i) for i in indices]
+    out = {c: {"pred": [], "sigma": [], "seconds": 0.0} for c in names}
+    bar = _progress(len(idx) * len(names), "evaluate", progress)
+    try:
+        for b0 in range(0, len(idx), batch):
+            chunk = idx[b0 : b0 + batch]
+            images = [ds.image(i) for i in chunk]
+            for c in names:
+                if c == CLEAN:
+                    batch_imgs = images
+                else:
+                    k = PERTURBATIONS.index(c)
+                    batch_imgs = [apply_perturbation(im, c, np.random.default_rng([seed, k, i]))
+                                  for im, i in zip(images, chunk)]
+                t0 = time.perf_counter()
+                v, s = sensor.predict(batch_imgs)
+                out[c]["seconds"] += time.perf_counter() - t0
+                out[c]["pred"].append(np.asarray(v, dtype=np.float64))
+                out[c]["sigma"].append(None if s is None else np.asarray(s, dtype=np.float64))
+                if bar is not None:
+                    bar.update(len(chunk))
+    finally:
+        if bar is not None:
+            bar.close()
+    j = len(sensor.joints)
+    for c in names:
+        preds = out[c]["pred"]
+        sig = out[c]["sigma"]
+        out[c]["pred"] = np.concatenate(preds) if preds else np.zeros((0, j))
+        out[c]["sigma"] = None if (not sig or any(s is None for s in sig)) else np.concatenate(sig)
+    return out
