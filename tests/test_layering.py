@@ -174,3 +174,10 @@ def test_the_library_packages_hold_no_command_line():
                 elif isinstance(node, ast.FunctionDef) and (node.name == "cli" or node.name.startswith("cli_")):
                     bad.append(f"{path.relative_to(ROOT)}:{node.lineno} defines {node.name}()")
     assert not bad, "the command line lives in i2j/cli/:\n" + "\n".join(bad)
+
+
+def test_nothing_imports_the_command_line():
+    graph = _graph()
+    bad = [f"{m} imports {n}" for m, ns in graph.items() if not (m == "i2j.cli" or m.startswith("i2j.cli.") or m == "i2j.__main__")
+           for n in ns if n == "i2j.cli" or n.startswith("i2j.cli.")]
+    assert not bad, "\n".join(bad)
