@@ -7,14 +7,15 @@ from typing import Any
 
 from i2j.cli.common import add_command
 
-PRESET_NAMES = ("default", "paper", "ccr-real", "sim")  # i2j.learn.presets.PRESETS (not imported: torch-free --help)
 
 
 def register(sub) -> None:
+    from i2j.learn.presets import PRESETS  # the table alone: no torch
+
     p = add_command(sub, "train", train, "train an image-to-joint model")
     p.add_argument("--data", required=True, help="data-set folder")
     p.add_argument("--out", required=True, help="checkpoint to write (.pt)")
-    p.add_argument("--preset", default="default", choices=PRESET_NAMES,
+    p.add_argument("--preset", default="default", choices=list(PRESETS),
                    help="the recipe: default (ours) | paper (VGG-16, the paper's) | ccr-real | sim (the shipped "
                         "models'); the options below override it")
     p.add_argument("--arch", help="fast | vgg16 | fast_ensemble | a comparison backbone (default: the preset's)")
