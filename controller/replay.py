@@ -381,7 +381,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     from estimation import JointFilter
     from estimation.smoother import smooth
     from rig.errors import CameraError, RecordingError
-    from rig.rigfile import load_rig
+    from rig.load import load_rig
     from rig.sim.clock import SimClock
     from rig.telemetry import IMAGE_PATH, read_recording
 

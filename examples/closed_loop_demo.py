@@ -6,7 +6,7 @@
 from controller.servo_loop import build_loop, loop_threads
 from i2j.sensor import JointSensor
 from rig.assembly import open_rig
-from rig.rigfile import load_rig
+from rig.load import load_rig
 from rig.telemetry import Recorder
 
 loop_threads(1)                                       # one torch thread: no stalls on a small CPU

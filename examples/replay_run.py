@@ -16,7 +16,7 @@ from controller.replay import replay, write_report
 from controller.servo_loop import build_loop
 from i2j.sensor import JointSensor
 from rig.assembly import open_rig
-from rig.rigfile import load_rig
+from rig.load import load_rig
 from rig.telemetry import Recorder
 
 

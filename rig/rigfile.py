@@ -25,7 +25,8 @@ Example (see DESIGN.md)::
 
 A simulated joint (``servo = "sim"``) takes its hidden imperfections in the same table
 (``SIM_KEYS``). Unknown keys are errors, not ignored. ``load_rig("sim")`` gives the built-in
-simulated rig with its documented defaults (``rig.sim.default_rig``).
+simulated rig with its documented defaults (``rig.sim.default_rig``); it lives in ``rig.load``,
+so that this module, which ``rig.sim`` builds its rig from, imports nothing of ``rig.sim``.
 """
 
 from __future__ import annotations
@@ -236,18 +237,6 @@ def parse_rig(data: dict, path: str = "<rig>") -> RigConfig:
     return RigConfig(camera=cam, joints=joints, gripper=grip, path=path)
 
 
-def load_rig(source: str | os.PathLike) -> RigConfig:
-    """Load a rig file, or the built-in simulated rig for ``"sim"``."""
-    if str(source) == "sim":
-        from rig.sim import default_rig
-
-        return default_rig()
-    p = Path(source)
-    data = read_toml(p, "rig file", "pass --rig sim for the simulated rig, or write one "
-                     "(see the rig-file section of the README)", RigFileError)
-    return parse_rig(data, str(p))
-
-
 def read_toml(path: str | os.PathLike, what: str, missing_hint: str, error: type[Exception]) -> dict:
     """Parse a TOML file; a missing or malformed one raises ``error`` naming ``what`` and the path."""
     p = Path(path)
@@ -259,3 +248,13 @@ def read_toml(path: str | os.PathLike, what: str, missing_hint: str, error: type
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise error(f"{what} {p} is not valid TOML: {e}") from None
+
+
+def __getattr__(name: str):
+    # ``from rig.rigfile import load_rig`` (the name's old home) keeps working until every caller
+    # imports it from ``rig`` (or ``rig.load``); the import is deferred, so no circle at load time
+    if name == "load_rig":
+        from rig.load import load_rig
+
+        return load_rig
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

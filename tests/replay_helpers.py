@@ -55,7 +55,7 @@ def record_run(path, targets: int = 3, seed: int = 0, forever: bool = False, siz
     with a Rerun recording at ``path``. Returns ``{"frames", "sensor"}``."""
     from controller.servo_loop import build_loop
     from rig.assembly import open_rig
-    from rig.rigfile import load_rig
+    from rig.load import load_rig
     from rig.telemetry import Recorder
 
     cfg = load_rig("sim")

@@ -137,7 +137,7 @@ def test_check_and_move_on_the_simulated_rig(capsys):
 
 def test_open_rig_on_emulated_hardware(parts):
     from rig.assembly import open_rig
-    from rig.rigfile import load_rig
+    from rig.load import load_rig
 
     with open_rig(load_rig(parts["rig"])) as rig:
         assert set(rig.servos) == {"b", "a", "c"} and rig.truth() is None

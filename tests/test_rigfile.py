@@ -1,7 +1,8 @@
 import pytest
 
 from rig.errors import RigFileError
-from rig.rigfile import load_rig, parse_rig
+from rig.load import load_rig
+from rig.rigfile import parse_rig
 
 GOOD = """
 [camera]
@@ -88,3 +89,24 @@ def test_tick_defaults_follow_the_servo_model():
     given = parse_rig({"joint": [{"name": "b", "servo": "sim", "model": "xl430", "rad_per_tick": 0.003,
                                   "zero_tick": 100}]}).joint("b")
     assert given.rad_per_tick == 0.003 and given.zero_tick == 100
+
+
+def test_rigfile_imports_nothing_of_the_simulator():
+    """rig.sim builds its default rig from rig.rigfile: rig.rigfile (the format) must not import
+    rig.sim back, at module level or inside a function; load_rig("sim") lives in rig.load."""
+    import ast
+
+    from conftest import ROOT
+
+    tree = ast.parse((ROOT / "rig" / "rigfile.py").read_text())
+    mods = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    mods += [n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module]
+    assert not [m for m in mods if m == "rig.sim" or m.startswith("rig.sim.")], mods
+    assert load_rig("sim").joint_names == ["a", "b"]
+
+
+def test_rig_faces():
+    import rig
+
+    assert rig.load_rig is load_rig and rig.open_rig.__module__ == "rig.assembly"
+    assert callable(rig.Dataset)

@@ -11,7 +11,7 @@ import pytest
 from controller.limits import TargetError
 from controller.servo_loop import build_loop
 from rig.assembly import open_rig
-from rig.rigfile import load_rig
+from rig.load import load_rig
 
 
 @pytest.fixture(scope="module")
