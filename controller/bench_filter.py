@@ -170,11 +170,18 @@ def make_stream(duration: float, seed: int = 0) -> Stream:
     return Stream(t=t, truth=truth, u=u, readings=readings, arrival=arrival, joints=names)
 
 
+#: The filter's settings this bench measures: the filter alone on a synthetic stream, with the
+#: settings it had before the loop's tuning became ``JointFilter``'s defaults (a random-walk rate,
+#: accel 0.3, a 1.5 s reset, no wide-σ inflation); its figures (docs/estimation.md) are of these.
+BENCH_FILTER_TUNING = {"accel": 0.3, "tau_d": math.inf, "reset_after": 1.5, "wide_sigma": math.inf,
+                       "wide_inflation": 1.0}
+
+
 def run_filter(st: Stream, params: dict | None, engine: str = "fast", frames: int | None = None, **kw) -> dict:
     """Run the filter as the loop would; return estimates [N, J], σ [N, J], NIS per reading, time.
-    ``kw`` goes to :class:`JointFilter` (tuning)."""
+    ``kw`` goes to :class:`JointFilter` (tuning, over :data:`BENCH_FILTER_TUNING`)."""
     names = st.joints
-    f = JointFilter(names, params, engine=engine, **kw)
+    f = JointFilter(names, params, engine=engine, **{**BENCH_FILTER_TUNING, **kw})
     n = len(st.t) if frames is None else min(frames, len(st.t))
     est = np.full((n, len(names)), np.nan)
     sig = np.full((n, len(names)), np.nan)
@@ -303,7 +310,7 @@ def evaluate(st: Stream, res: dict) -> dict:
 def in_order_us(st: Stream, params: dict, engine: str, frames: int) -> float:
     """CPU µs per predict + update per joint with every reading in order (no replays)."""
     names = st.joints
-    f = JointFilter(names, params, engine=engine)
+    f = JointFilter(names, params, engine=engine, **BENCH_FILTER_TUNING)
     reps = [r if r is not None else None for r in st.readings[:frames]]
     us = [{nm: float(st.u[k, j]) for j, nm in enumerate(names)} for k in range(frames)]
     t0 = time.process_time()
@@ -317,7 +324,7 @@ def in_order_us(st: Stream, params: dict, engine: str, frames: int) -> float:
 def smoothed_rmse(st: Stream, params: dict) -> dict:
     ms = [r for r in st.readings if r is not None]
     cmds = [(float(st.t[k]), {nm: float(st.u[k, j]) for j, nm in enumerate(st.joints)}) for k in range(len(st.t))]
-    sm = smooth(st.joints, ms, cmds, params)
+    sm = smooth(st.joints, ms, cmds, params, **BENCH_FILTER_TUNING)
     idx = np.rint(sm.t * FPS).astype(int)
     e_s = np.stack([sm.q[nm] - st.truth[idx, j] for j, nm in enumerate(st.joints)], 1)
     e_f = np.stack([sm.q_filtered[nm] - st.truth[idx, j] for j, nm in enumerate(st.joints)], 1)

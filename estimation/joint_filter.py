@@ -35,8 +35,28 @@ replays the later predictions and readings (commands are kept in a time-stamped 
 reading gives the same estimate as the same readings in order.
 
 Engines: ``"fast"`` (default) runs the same equations on Python floats (the hot path, a few µs
-per joint); ``"filterpy"`` runs them through ``filterpy.kalman.KalmanFilter`` for validation.
-``tests/test_estimation_filter.py`` checks they agree.
+per joint); ``"filterpy"`` runs them through ``filterpy.kalman.KalmanFilter`` for validation
+(``estimation.filterpy_engine``). ``tests/test_estimation_filter.py`` checks they agree.
+
+Defaults: the settings the servo loop runs (``controller.servo_loop.build_loop``), measured there:
+
+- ``tau_d`` 0.2 s ties the unmodelled rate back hard (``inf`` would make d a random walk): the
+  sensor's errors are correlated over neighbouring frames (the same pose, the same slack), so in
+  the loop a free d learns a rate from them and runs the estimate ahead of a move (measured on the
+  shipped sim model: an estimate 1.2 rad ahead, then stale).
+- ``accel`` 3.0 rad/s^1.5: the nominal plant of an uncalibrated servo runs ahead of the real one
+  during a move, and with a sharp sensor (σ 0.01 rad) a smaller accel leaves the estimate on the
+  plant's side of the readings (a truth-reading stand-in: final errors up to 0.06 rad at accel 1,
+  0.02 at 3).
+- ``reset_after`` 0.1 s (3 frames), well below the loop watchdog's ``stale_after`` (0.3 s):
+  readings rejected for 3 frames in a row that agree with each other mean the model is wrong, not
+  the sensor; with 1.5 s the watchdog stopped the loop first whenever the gate locked out a sharp
+  sensor.
+- ``wide_sigma`` :data:`BLIND_SIGMA` (0.2 rad) / ``wide_inflation`` 30: a slack reading
+  (σ ≈ 0.4 rad) counts as one in 30 frames, its error being the pose's (docs/estimation.md).
+
+The figures behind these choices are in docs/controller.md and docs/estimation.md; offline
+benches that study the filter alone (``controller.bench_filter``) pass their own settings.
 """
 
 from __future__ import annotations
@@ -53,8 +73,12 @@ from estimation.consistency import chi2_ppf
 from estimation.errors import EstimationError
 from estimation.servo_model import ServoModel
 
-# Indices in a joint's state list (a flat list of floats, so a snapshot is a cheap copy).
-_Q, _D, _B, _P00, _P01, _P02, _P11, _P12, _P22, _TACC, _RUN0, _RUNN = range(12)
+from estimation.joint_state import _B, _D, _P00, _P01, _P02, _P11, _P12, _P22, _Q, _RUN0, _RUNN, _TACC
+
+#: σ (rad) of a reading above which the picture cannot tell the joint (tendon slack): the camera
+#: is blind there. The default of ``JointFilter(wide_sigma=)``; a sensor may carry its own
+#: (``blind_sigma``), which the loop passes (``controller.blind``).
+BLIND_SIGMA = 0.2
 
 ACCEPTED, REJECTED, RESET, NO_INFO = "accepted", "rejected", "reset", "no-info"
 
@@ -64,6 +88,23 @@ def _num(x, what: str) -> float:
         return float(x)
     except (TypeError, ValueError):
         raise EstimationError(f"{what} = {x!r} is not a number") from None
+
+
+def _check_settings(values: dict, *, gate: float, gate_after_reject: float, engine: str) -> None:
+    """Raise ``EstimationError`` naming the first of ``JointFilter``'s settings out of its range."""
+    for k, v in values.items():
+        v = _num(v, k)
+        if math.isnan(v) or v < 0 or (k in ("sigma0", "tau_d", "bias_tau", "wide_sigma") and v <= 0) or (
+                math.isinf(v) and k not in ("tau_d", "wide_sigma")) or (k == "wide_inflation" and v < 1):
+            raise EstimationError(f"JointFilter: {k} = {v!r} must be a number "
+                                  + ("> 0 (inf allowed)" if k in ("tau_d", "wide_sigma") else
+                                     "≥ 1, finite" if k == "wide_inflation" else
+                                     "> 0, finite" if k in ("sigma0", "bias_tau") else "≥ 0, finite"))
+    for k, v in (("gate", gate), ("gate_after_reject", gate_after_reject)):
+        if not 0.0 < v < 1.0:
+            raise EstimationError(f"JointFilter: {k} = {v} is a probability, 0 < {k} < 1")
+    if engine not in ("fast", "filterpy"):
+        raise EstimationError(f"JointFilter: engine {engine!r}; use 'fast' or 'filterpy'")
 
 
 class JointFilter:
@@ -87,13 +128,13 @@ class JointFilter:
     walk : random walk of q (rad/√s). model_error : relative error of the commanded displacement.
     bias_sigma : stationary σ of the sensor's persistent error b (rad); 0 disables it.
     bias_tau : its correlation time (s).
-    tau_d : correlation time of the unmodelled rate d (s); the default ``inf`` makes d a random
-        walk, so the angle's σ keeps growing while readings are missing.
+    tau_d : correlation time of the unmodelled rate d (s); ``inf`` makes d a random walk, so the
+        angle's σ keeps growing while readings are missing.
     history : how far back (s) a late reading can still be applied at its image time.
     reset_after : rejections lasting this long (s) make the filter trust the sensor again.
     init_sigma : the σ (rad) a joint's first accepted reading leaves at least: one reading is not
         yet confirmed, and an outlier at start must not lock the good readings out.
-    wide_sigma, wide_inflation : a reading whose σ exceeds ``wide_sigma`` (rad; default inf: off)
+    wide_sigma, wide_inflation : a reading whose σ exceeds ``wide_sigma`` (rad; inf: off)
         has its variance multiplied by ``wide_inflation`` (≥ 1). Such a reading says the picture
         cannot tell the joint (tendon slack): its error is that pose's, the same in every frame
         of it, so ``wide_inflation`` frames together count as one reading, and a still arm's
@@ -104,33 +145,21 @@ class JointFilter:
 
     def __init__(self, joints: Iterable[str], params: dict | None = None, *, q0: dict | None = None,
                  sigma0: float = 5.0, rate_sigma0: float = 1.0, gate: float = 0.99,
-                 accel: float = 0.3, free_accel: float = 30.0, walk: float = 0.02,
+                 accel: float = 3.0, free_accel: float = 30.0, walk: float = 0.02,
                  model_error: float = 0.2, bias_sigma: float = 0.03, bias_tau: float = 2.0,
-                 tau_d: float = math.inf, history: float = 1.0,
-                 reset_after: float = 1.5, gate_after_reject: float = 0.9, init_sigma: float = 1.0,
-                 wide_sigma: float = math.inf, wide_inflation: float = 1.0, engine: str = "fast"):
+                 tau_d: float = 0.2, history: float = 1.0,
+                 reset_after: float = 0.1, gate_after_reject: float = 0.9, init_sigma: float = 1.0,
+                 wide_sigma: float = BLIND_SIGMA, wide_inflation: float = 30.0, engine: str = "fast"):
         self.joints: list[str] = list(joints)
         if not self.joints:
             raise EstimationError("JointFilter needs at least one joint name")
         if len(set(self.joints)) != len(self.joints):
             raise EstimationError(f"joint names repeat: {self.joints}")
-        for k, v in dict(sigma0=sigma0, rate_sigma0=rate_sigma0, accel=accel, free_accel=free_accel,
-                         walk=walk, model_error=model_error, bias_sigma=bias_sigma, bias_tau=bias_tau,
-                         tau_d=tau_d, history=history,
-                         reset_after=reset_after, init_sigma=init_sigma, wide_sigma=wide_sigma,
-                         wide_inflation=wide_inflation).items():
-            v = _num(v, k)
-            if math.isnan(v) or v < 0 or (k in ("sigma0", "tau_d", "bias_tau", "wide_sigma") and v <= 0) or (
-                    math.isinf(v) and k not in ("tau_d", "wide_sigma")) or (k == "wide_inflation" and v < 1):
-                raise EstimationError(f"JointFilter: {k} = {v!r} must be a number "
-                                      + ("> 0 (inf allowed)" if k in ("tau_d", "wide_sigma") else
-                                         "≥ 1, finite" if k == "wide_inflation" else
-                                         "> 0, finite" if k in ("sigma0", "bias_tau") else "≥ 0, finite"))
-        for k, v in (("gate", gate), ("gate_after_reject", gate_after_reject)):
-            if not 0.0 < v < 1.0:
-                raise EstimationError(f"JointFilter: {k} = {v} is a probability, 0 < {k} < 1")
-        if engine not in ("fast", "filterpy"):
-            raise EstimationError(f"JointFilter: engine {engine!r}; use 'fast' or 'filterpy'")
+        _check_settings(dict(sigma0=sigma0, rate_sigma0=rate_sigma0, accel=accel, free_accel=free_accel,
+                             walk=walk, model_error=model_error, bias_sigma=bias_sigma, bias_tau=bias_tau,
+                             tau_d=tau_d, history=history, reset_after=reset_after, init_sigma=init_sigma,
+                             wide_sigma=wide_sigma, wide_inflation=wide_inflation),
+                        gate=gate, gate_after_reject=gate_after_reject, engine=engine)
         self._index = {n: i for i, n in enumerate(self.joints)}
         params = params or {}
         unknown = sorted(set(params) - set(self.joints))
@@ -155,12 +184,12 @@ class JointFilter:
         self.wide_sigma, self.wide_inflation = float(wide_sigma), float(wide_inflation)
         self._init_var = float(init_sigma) ** 2
         self.engine = engine
-        self._kf = None
+        # the cross-check engine (estimation.filterpy_engine) lives off the hot path; None: fast
+        self._engine = None
         if engine == "filterpy":
-            from filterpy.kalman import KalmanFilter
-            self._kf = [KalmanFilter(dim_x=3, dim_z=1) for _ in self.joints]
-            for kf in self._kf:
-                kf.H = np.array([[1.0, 0.0, 1.0]])
+            from estimation.filterpy_engine import FilterpyEngine
+
+            self._engine = FilterpyEngine(len(self.joints))
 
         nan = math.nan
         self._s: list[list[float]] = [
@@ -417,8 +446,8 @@ class JointFilter:
         if self._trace is not None:
             f = self._trace[i]  # F_total ← F_step · F_total ([f00, f01, f11, f22] of a block-triangular F)
             f[0], f[1], f[2], f[3] = E * f[0], E * f[1] + dt * f[2], phi * f[2], psi * f[3]
-        if self._kf is not None:
-            self._step_filterpy(i, qn, E, dt, phi, psi, q00, q01, q11, q22)
+        if self._engine is not None:
+            self._engine.predict(i, s, qn, E, dt, phi, psi, q00, q01, q11, q22)
             return
         d = s[_D]
         p00, p01, p02, p11, p12 = s[_P00], s[_P01], s[_P02], s[_P11], s[_P12]
@@ -434,28 +463,6 @@ class JointFilter:
         s[_P11] = phi * phi * p11 + q11
         s[_P12] = phi * psi * p12
         s[_P22] = psi * psi * s[_P22] + q22
-
-    def _load_kf(self, i: int):
-        s, kf = self._s[i], self._kf[i]
-        kf.x = np.array([[s[_Q]], [s[_D]], [s[_B]]])
-        kf.P = np.array([[s[_P00], s[_P01], s[_P02]], [s[_P01], s[_P11], s[_P12]], [s[_P02], s[_P12], s[_P22]]])
-        return s, kf
-
-    @staticmethod
-    def _store_kf(s, kf) -> None:
-        x, P = kf.x, kf.P
-        s[_Q], s[_D], s[_B] = float(x[0, 0]), float(x[1, 0]), float(x[2, 0])
-        s[_P00], s[_P01], s[_P02] = float(P[0, 0]), float(P[0, 1]), float(P[0, 2])
-        s[_P11], s[_P12], s[_P22] = float(P[1, 1]), float(P[1, 2]), float(P[2, 2])
-
-    def _step_filterpy(self, i, qn, E, dt, phi, psi, q00, q01, q11, q22) -> None:
-        s, kf = self._load_kf(i)
-        F = np.array([[E, dt, 0.0], [0.0, phi, 0.0], [0.0, 0.0, psi]])
-        # The model's nonlinear part enters as a control term: F x + B·1 = [qn + dt·d, phi·d, psi·b].
-        B = np.array([[qn - E * s[_Q]], [0.0], [0.0]])
-        Q = np.array([[q00, q01, 0.0], [q01, q11, 0.0], [0.0, 0.0, q22]])
-        kf.predict(u=np.array([[1.0]]), B=B, F=F, Q=Q)
-        self._store_kf(s, kf)
 
     # ----------------------------------------------------------------------------------------
     # Update
@@ -489,10 +496,8 @@ class JointFilter:
             s[_RUNN] = 0.0
             first = math.isnan(s[_TACC])
             s[_TACC] = t if first else max(s[_TACC], t)
-            if self._kf is not None:
-                s, kf = self._load_kf(i)
-                kf.update(np.array([[z]]), R=np.array([[r]]))
-                self._store_kf(s, kf)
+            if self._engine is not None:
+                self._engine.update(i, s, z, r)
                 if first:
                     s[_P00] = max(s[_P00], self._init_var)
                 continue

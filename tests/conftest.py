@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
@@ -9,6 +10,18 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+
+#: ``estimation.JointFilter``'s settings before the loop's tuning became its defaults. The filter
+#: tests below worked out their figures with these (a random-walk rate, accel 0.3, a 1.5 s reset,
+#: no wide-σ inflation); they pass them explicitly (``controller.bench_filter`` has the same).
+UNTUNED = {"accel": 0.3, "tau_d": math.inf, "reset_after": 1.5, "wide_sigma": math.inf, "wide_inflation": 1.0}
+
+
+def untuned_filter(*args, **kw):
+    """``JointFilter(*args, **kw)`` over :data:`UNTUNED`."""
+    from estimation import JointFilter
+
+    return JointFilter(*args, **{**UNTUNED, **kw})
 
 
 def real_data_path() -> Path:

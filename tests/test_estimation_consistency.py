@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from conftest import untuned_filter
 from estimation import JointFilter, ServoModel
 from estimation.consistency import chi2_cdf, chi2_ppf, mean_bounds, nees, nis, summary
 
@@ -44,7 +45,7 @@ def _consistency_run(commanded: bool, seed: int, n: int = 2500, nees_at=(), bias
     m = ServoModel(tau=0.08, max_speed=3.0)
     kw = dict(sigma0=1.0, rate_sigma0=0.0, accel=0.0, free_accel=0.0, walk=walk, model_error=0.0, bias_sigma=bias,
               bias_tau=bias_tau, gate=1 - 1e-9)
-    f = JointFilter(["a"], {"a": {"tau": m.tau, "max_speed": m.max_speed}}, **kw)
+    f = untuned_filter(["a"], {"a": {"tau": m.tau, "max_speed": m.max_speed}}, **kw)
     q, u = float(rng.normal()), 0.0  # truth drawn from the filter's prior N(0, 1)
     b, psi = bias * float(rng.normal()), math.exp(-dt / bias_tau)  # the sensor's persistent error
     nis_v, nees_v = [], []
@@ -90,7 +91,7 @@ def test_nees_inside_its_95_percent_bounds_over_independent_runs():
 def test_an_overconfident_sensor_shows_up_in_the_nis():
     # The same stream with σ reported 3× too small: the NIS mean must leave its bounds.
     rng = np.random.default_rng(4)
-    f = JointFilter(["a"], sigma0=1.0, rate_sigma0=0.0, free_accel=0.0, walk=0.02, bias_sigma=0.0, gate=1 - 1e-9)
+    f = untuned_filter(["a"], sigma0=1.0, rate_sigma0=0.0, free_accel=0.0, walk=0.02, bias_sigma=0.0, gate=1 - 1e-9)
     vals = []
     for k in range(1000):
         f.update(Reading(t=k / 30, q={"a": rng.normal() * 0.1}, sigma={"a": 0.1 / 3}))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from filterpy.common import Q_continuous_white_noise
 
-from conftest import ROOT
+from conftest import ROOT, untuned_filter
 from estimation import EstimationError, JointFilter, ServoModel
 
 
@@ -27,7 +27,7 @@ def test_static_state_matches_the_weighted_mean():
     # No process noise, no rate: the posterior is the inverse-variance weighted mean.
     rng = np.random.default_rng(1)
     s0 = 2.0
-    f = JointFilter(["a"], sigma0=s0, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0, bias_sigma=0.0, init_sigma=0.0,
+    f = untuned_filter(["a"], sigma0=s0, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0, bias_sigma=0.0, init_sigma=0.0,
                     gate=0.999999)
     sig = rng.uniform(0.05, 0.5, 40)
     z = 0.3 + rng.normal(size=40) * sig
@@ -41,7 +41,7 @@ def test_static_state_matches_the_weighted_mean():
 
 
 def test_process_noise_is_filterpys_continuous_white_noise_plus_walk():
-    f = JointFilter(["a"], sigma0=1e-9, rate_sigma0=0.0, free_accel=3.0, walk=0.1)
+    f = untuned_filter(["a"], sigma0=1e-9, rate_sigma0=0.0, free_accel=3.0, walk=0.1)
     f.predict(0.0)
     f.predict(0.2)
     _, _, P = f.state
@@ -120,15 +120,15 @@ def _run(f: JointFilter, events):
 def test_fast_engine_agrees_with_filterpys_kalmanfilter():
     m, events, _ = _stream()
     params = {"a": {"tau": m.tau, "max_speed": m.max_speed, "dead_time": m.dead_time}}
-    a = _run(JointFilter(["a"], params), events)
-    b = _run(JointFilter(["a"], params, engine="filterpy"), events)
+    a = _run(untuned_filter(["a"], params), events)
+    b = _run(untuned_filter(["a"], params, engine="filterpy"), events)
     assert np.allclose(a, b, rtol=1e-9, atol=1e-12)
 
 
 def test_commanded_model_tracks_the_truth():
     m, events, truth = _stream()
     params = {"a": {"tau": m.tau, "max_speed": m.max_speed, "dead_time": m.dead_time}}
-    f = JointFilter(["a"], params)
+    f = untuned_filter(["a"], params)
     est = _run(f, events)[:, 0]
     raw = np.array([r.q["a"] if r else np.nan for _, _, r in events])
     ok = np.isfinite(raw)
@@ -143,7 +143,7 @@ def test_outliers_rejected_and_consistent_readings_accepted_at_the_designed_rate
     # rejects ~1 % of good readings; 10σ outliers are all rejected.
     rng = np.random.default_rng(7)
     walk, dt, n = 0.05, 1 / 30, 4000
-    f = JointFilter(["a"], sigma0=1.0, rate_sigma0=0.0, free_accel=0.0, walk=walk, bias_sigma=0.0, gate=0.99)
+    f = untuned_filter(["a"], sigma0=1.0, rate_sigma0=0.0, free_accel=0.0, walk=walk, bias_sigma=0.0, gate=0.99)
     q, good_rej, outl_rej, outl = 0.0, 0, 0, 0
     for k in range(n):
         t = k * dt
@@ -167,9 +167,9 @@ def test_outliers_rejected_and_consistent_readings_accepted_at_the_designed_rate
 def test_late_readings_give_the_same_estimate_as_in_order():
     m, events, _ = _stream(seed=3, n=200)
     params = {"a": {"tau": m.tau, "max_speed": m.max_speed, "dead_time": m.dead_time}}
-    ref = JointFilter(["a"], params)
+    ref = untuned_filter(["a"], params)
     ref_out = _run(ref, events)
-    late = JointFilter(["a"], params, history=0.5)
+    late = untuned_filter(["a"], params, history=0.5)
     # Readings arrive 1–3 frames after their image time, and sometimes out of order.
     rng = np.random.default_rng(5)
     queue = []
@@ -194,7 +194,7 @@ def test_late_readings_give_the_same_estimate_as_in_order():
 
 
 def test_a_reading_older_than_the_history_is_dropped_and_counted():
-    f = JointFilter(["a"], history=0.2)
+    f = untuned_filter(["a"], history=0.2)
     for k in range(30):
         f.predict(k / 30)
     assert f.update(Reading(t=0.1, q={"a": 0.0}, sigma={"a": 0.1})) is False
@@ -202,7 +202,7 @@ def test_a_reading_older_than_the_history_is_dropped_and_counted():
 
 
 def test_missing_frames_grow_uncertainty_and_staleness():
-    f = JointFilter(["a", "b"], init_sigma=0.0)  # the first reading's σ as it is (see below)
+    f = untuned_filter(["a", "b"], init_sigma=0.0)  # the first reading's σ as it is (see below)
     assert f.staleness(0.0) == math.inf
     f.predict(0.0, {"a": 0.0, "b": 0.0})
     f.update(Reading(t=0.0, q={"a": 0.0, "b": 0.0}, sigma={"a": 0.05, "b": 0.05}))
@@ -214,7 +214,7 @@ def test_missing_frames_grow_uncertainty_and_staleness():
     assert all(b > a for a, b in zip(sig[5:], sig[6:]))
     assert sig[-1] > 1.5 * sig[0]
     # A commanded move without readings: σ rises with the move, never below the last posterior.
-    g = JointFilter(["a"], init_sigma=0.0)
+    g = untuned_filter(["a"], init_sigma=0.0)
     g.predict(0.0)
     g.update(Reading(t=0.0, q={"a": 0.0}, sigma={"a": 0.05}))
     s0 = g.sigma["a"]
@@ -236,7 +236,7 @@ def test_missing_frames_grow_uncertainty_and_staleness():
 
 
 def test_an_outlier_as_first_reading_does_not_lock_the_filter_out():
-    f = JointFilter(["a"], {"a": {"tau": 0.05}})
+    f = untuned_filter(["a"], {"a": {"tau": 0.05}})
     f.predict(0.0, {"a": 0.0})
     assert f.update(Reading(t=0.0, q={"a": 1.5}, sigma={"a": 0.03}))  # wrong, and confident
     assert f.sigma["a"] >= 1.0  # one reading is not confirmed
@@ -251,7 +251,7 @@ def test_wide_readings_count_as_one_per_wide_inflation_frames():
     # weighted 1/wide_inflation: a still joint seen in the slack (σ 0.5, always the same wrong
     # 0.6 rad) must not be dragged there by a second of frames; sharp readings are untouched.
     def run(**kw):
-        f = JointFilter(["b"], q0={"b": 0.0}, sigma0=0.1, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0,
+        f = untuned_filter(["b"], q0={"b": 0.0}, sigma0=0.1, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0,
                         bias_sigma=0.0, init_sigma=0.0, gate=0.999999, **kw)
         for k in range(30):
             f.update(Reading(t=k / 30, q={"b": 0.6}, sigma={"b": 0.5}))
@@ -262,18 +262,18 @@ def test_wide_readings_count_as_one_per_wide_inflation_frames():
     assert plain == pytest.approx(0.6 * (30 / 0.25) / (info + 30 / 0.25), rel=1e-9)
     assert wide == pytest.approx(0.6 * (1 / 0.25) / (info + 1 / 0.25), rel=1e-9)
     assert wide < 0.1 < 0.3 < plain
-    f = JointFilter(["b"], sigma0=2.0, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0, bias_sigma=0.0,
+    f = untuned_filter(["b"], sigma0=2.0, rate_sigma0=0.0, walk=0.0, accel=0.0, free_accel=0.0, bias_sigma=0.0,
                     init_sigma=0.0, wide_sigma=0.2, wide_inflation=30.0)
     f.update(Reading(t=0.0, q={"b": 0.3}, sigma={"b": 0.1}))  # sharp: as without the option
     assert f.state[2]["b"][0, 0] == pytest.approx(1 / (1 / 4 + 1 / 0.01), rel=1e-9)
     for bad in (dict(wide_sigma=0.0), dict(wide_inflation=0.5), dict(wide_inflation=math.inf)):
         with pytest.raises(EstimationError, match="wide_"):
-            JointFilter(["b"], **bad)
+            untuned_filter(["b"], **bad)
 
 
 def test_occlusion_burst_rejected_then_recovers_and_a_wrong_model_is_given_up():
     params = {"a": {"tau": 0.05}}
-    f = JointFilter(["a"], params)
+    f = untuned_filter(["a"], params)
     rng = np.random.default_rng(2)
     for k in range(120):
         t = k / 30
@@ -304,7 +304,7 @@ def test_occlusion_burst_rejected_then_recovers_and_a_wrong_model_is_given_up():
     (Reading(t=0.0, q={"z": 0.0}, sigma={"z": 0.1}), "unknown joint 'z'"),
 ])
 def test_bad_readings_are_refused_with_a_message(reading, match):
-    f = JointFilter(["a"])
+    f = untuned_filter(["a"])
     with pytest.raises(EstimationError, match=match) as e:
         f.update(reading)
     assert e.value.exit_code == 2
@@ -312,18 +312,18 @@ def test_bad_readings_are_refused_with_a_message(reading, match):
 
 
 def test_time_running_backwards_and_unknown_names_are_refused():
-    f = JointFilter(["a"])
+    f = untuned_filter(["a"])
     f.predict(1.0)
     with pytest.raises(EstimationError, match="backwards"):
         f.predict(0.5)
     with pytest.raises(EstimationError, match="unknown joint 'b'"):
         f.predict(2.0, {"b": 0.1})
     with pytest.raises(EstimationError, match="unknown joint"):
-        JointFilter(["a"], {"b": {"tau": 0.1}})
+        untuned_filter(["a"], {"b": {"tau": 0.1}})
     with pytest.raises(EstimationError, match="unknown parameter"):
-        JointFilter(["a"], {"a": {"tua": 0.1}})
+        untuned_filter(["a"], {"a": {"tua": 0.1}})
     with pytest.raises(EstimationError, match="tau"):
-        JointFilter(["a"], {"a": {"tau": -1}})
+        untuned_filter(["a"], {"a": {"tau": -1}})
     with pytest.raises(EstimationError, match="not a measurement"):
         f.update(object())
 
@@ -335,3 +335,27 @@ def test_the_package_imports_without_torch_or_opencv():
             "mods = {m.split('.')[0] for m in sys.modules}\n"
             "assert not {'rig', 'i2j', 'controller'} & mods, mods\n")
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
+
+
+def test_the_fast_engine_leaves_the_filterpy_cross_check_unloaded():
+    """The filterpy engine lives in its own module, loaded only by ``engine="filterpy"``."""
+    code = ("import sys; from estimation import JointFilter; f = JointFilter(['a']); f.predict(0.0); "
+            "assert 'estimation.filterpy_engine' not in sys.modules; "
+            "JointFilter(['a'], engine='filterpy'); assert 'estimation.filterpy_engine' in sys.modules")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
+
+
+def test_filterpy_engine_update_matches_the_closed_form():
+    """One reading into a known prior through ``FilterpyEngine.update``: the Kalman gain of
+    z = q + b, written out."""
+    from estimation.filterpy_engine import FilterpyEngine
+    from estimation.joint_state import _B, _P00, _P02, _P22, _Q
+
+    s = [0.0] * 12
+    s[_P00], s[_P22], s[_P02] = 0.04, 0.01, 0.0
+    s[6] = 1.0  # P11 (of d, uncorrelated: untouched by a reading of q + b)
+    FilterpyEngine(1).update(0, s, 0.5, 0.05)
+    S = 0.04 + 0.01 + 0.05
+    assert s[_Q] == pytest.approx(0.04 / S * 0.5, abs=1e-12)
+    assert s[_B] == pytest.approx(0.01 / S * 0.5, abs=1e-12)
+    assert s[_P00] == pytest.approx(0.04 - 0.04 ** 2 / S, abs=1e-12)

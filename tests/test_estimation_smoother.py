@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import KalmanFilter, rts_smoother
 
+from conftest import UNTUNED
 from estimation import ServoModel
 from estimation.smoother import rts_smooth, smooth
 
@@ -53,7 +54,7 @@ def test_smoothing_a_commanded_stream_beats_the_filter():
         q, _ = m.propagate(q, m.target(u), dt)
         q += rng.normal() * 0.02 * np.sqrt(dt)
     truth = np.array(truth)
-    r = smooth(["a"], reversed(ms), cmds, {"a": {"tau": m.tau, "max_speed": m.max_speed}})
+    r = smooth(["a"], reversed(ms), cmds, {"a": {"tau": m.tau, "max_speed": m.max_speed}}, **UNTUNED)
     idx = np.rint(r.t / dt).astype(int)
     e_f = r.q_filtered["a"] - truth[idx]
     e_s = r.q["a"] - truth[idx]
