@@ -43,67 +43,22 @@ import inspect
 import logging
 import math
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Mapping
 
 import numpy as np
 
+from controller.blind import BlindZones
+from controller.cycle_timer import COMPUTE, SECTIONS, MonotonicClock, SectionTimer, charge, compute_latency_for
 from controller.law import ControlLaw
 from controller.limits import JointLimits, as_limits, check_targets
+from controller.loop_parts import COMPUTE_BUDGET, check_sensor_joints, loop_filter_params, loop_parts
+
+# names other modules and tests know from here (their homes: controller.cycle_timer, controller.loop_parts)
+__all__ = ["COMPUTE", "COMPUTE_BUDGET", "SECTIONS", "FrameLog", "LoopResult", "LoopStopped", "SectionTimer",
+           "ServoLoop", "build_loop", "calibrated_loop_options", "loop_filter_params", "loop_threads"]
 
 log = logging.getLogger(__name__)
-
-SECTIONS = ("camera", "sensor", "filter", "control", "servo", "telemetry")
-COMPUTE = ("sensor", "filter", "control", "telemetry")
-
-
-class _MonotonicClock:
-    """Wall clock for real rigs: ``time.monotonic``."""
-
-    realtime = True
-
-    def now(self) -> float:
-        return time.monotonic()
-
-    def sleep(self, dt: float) -> None:
-        if dt > 0:
-            time.sleep(dt)
-
-
-def _is_simulated(clock) -> bool:
-    return not getattr(clock, "realtime", True)
-
-
-class SectionTimer:
-    """Durations per named section (s); ``summary()`` gives p50/p99 in ms."""
-
-    def __init__(self, sections=SECTIONS) -> None:
-        self.samples: dict[str, list[float]] = {s: [] for s in sections}
-        self.compute: list[float] = []
-
-    def add(self, section: str, seconds: float) -> None:
-        self.samples.setdefault(section, []).append(seconds)
-
-    def summary(self) -> dict:
-        out = {}
-        for s, v in self.samples.items():
-            if v:
-                a = np.asarray(v) * 1e3
-                out[s] = {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-                          "mean_ms": float(a.mean())}
-        if self.compute:
-            a = np.asarray(self.compute) * 1e3
-            out["compute"] = {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)),
-                              "mean_ms": float(a.mean())}
-            tel = np.asarray(self.samples.get("telemetry") or [0.0]) * 1e3
-            out["telemetry_share"] = float(tel.sum() / max(a.sum(), 1e-12)) if len(tel) == len(a) else math.nan
-            if len(tel) == len(a):
-                b = a - tel
-                out["compute_without_telemetry"] = {"p50_ms": float(np.percentile(b, 50)),
-                                                    "p99_ms": float(np.percentile(b, 99)), "mean_ms": float(b.mean())}
-        return out
-
 
 class LoopStopped(RuntimeError):
     """The watchdog stopped the loop (``reason``: "stale", "camera", "servo", "command")."""
@@ -230,16 +185,14 @@ class ServoLoop:
         self.limits: dict[str, JointLimits] = as_limits(limits)
         self.law = law
         self.recorder = recorder
-        self.clock = clock if clock is not None else _MonotonicClock()
+        self.clock = clock if clock is not None else MonotonicClock()
         self.truth = truth
         self.tolerance, self.hold_frames, self.stale_after = float(tolerance), int(hold_frames), float(stale_after)
         self.log_images, self.image_every = log_images, max(1, int(image_every))
         # Simulated time: the sensing-to-command latency charged to the clock, s; a number (the
         # design's compute budget by default: deterministic, whatever else runs on the machine) or
         # "measured" (the compute time this frame really took). Real time: nothing to charge.
-        if compute_latency != "measured" and not (isinstance(compute_latency, (int, float)) and compute_latency >= 0):
-            raise ValueError(f"compute_latency = {compute_latency!r}: seconds ≥ 0 or 'measured'")
-        self.compute_latency = compute_latency if _is_simulated(self.clock) else 0.0
+        self.compute_latency = compute_latency_for(self.clock, compute_latency)
         names = set(self.servos)
         for what, keys in (("limits", set(self.limits)), ("law", set(law.names))):
             if keys != names:
@@ -254,17 +207,9 @@ class ServoLoop:
         self._started = False
         self._targets: dict[str, float] = {}  # the last target of each joint (a joint left out keeps it)
         self._log_kw = _recorder_keywords(recorder)
-        if anchor_margin is not None and not (math.isfinite(anchor_margin) and anchor_margin > 0):
-            raise ValueError(f"anchor_margin = {anchor_margin!r}: a positive number of rad, or None (off)")
-        self.anchor_margin = anchor_margin
-        self.anchor_joints = None if anchor_joints is None else set(anchor_joints)
-        self.anchor_frames = max(1, int(anchor_frames))
-        zones = getattr(sensor, "blind_zones", None)
-        self.blind_zones = {n: [(float(lo), float(hi)) for lo, hi in z] for n, z in (zones or {}).items()
-                            if n in self.servos} if isinstance(zones, Mapping) else {}
-        # each joint's latest readings (value, σ), for the anchor; the joints whose map is anchored
-        self._readings = {n: deque(maxlen=self.anchor_frames) for n in self.servos}
-        self._anchored: set[str] = set()
+        # the sensor's blind zones: waypoints, readings for the anchors, the anchored joints
+        self.blind = BlindZones(getattr(sensor, "blind_zones", None), self.servos, anchor_margin, anchor_frames,
+                                anchor_joints)
         # Online static map (controller.static_map): fitted from resting frames, moved into the
         # law's feed-forward. The filter is then told the joint value each command should give
         # (its own servo model has offset 0, gain 1), so it shares the law's latest map.
@@ -277,6 +222,22 @@ class ServoLoop:
             self.maps = {n: StaticMapEstimator(law.joints[n].plant.offset, law.joints[n].plant.gain,
                                                **({"prior_sigma": tuple(prior[n])} if n in prior else {}))
                          for n in self.joints}
+
+    @property
+    def anchor_margin(self) -> float | None:
+        return self.blind.margin
+
+    @property
+    def anchor_joints(self) -> set[str] | None:
+        return self.blind.anchor_joints
+
+    @property
+    def anchor_frames(self) -> int:
+        return self.blind.frames
+
+    @property
+    def blind_zones(self) -> dict[str, list[tuple[float, float]]]:
+        return self.blind.zones
 
     # ------------------------------------------------------------------ events and safety
     def event(self, text: str, level: str = "info", t: float | None = None) -> None:
@@ -336,17 +297,11 @@ class ServoLoop:
         self.timer.add("camera", time.perf_counter() - t0)
         return frame
 
-    def _charge(self, measured: float) -> None:
-        if self.compute_latency == "measured":
-            self.clock.sleep(measured)
-        elif self.compute_latency:
-            self.clock.sleep(float(self.compute_latency))
-
     def _estimate(self, frame):
         t0 = time.perf_counter()
         m = self.sensor.measure(frame)
         t1 = time.perf_counter()
-        self._charge(t1 - t0)
+        charge(self.clock, self.compute_latency, t1 - t0)
         now = self.clock.now()
         accepted = self.filter.update(m)
         if self.filter.time is None or now > self.filter.time:
@@ -450,8 +405,7 @@ class ServoLoop:
         stale = self.filter.staleness(now)
         if stale > self.stale_after:
             raise LoopStopped("stale", f"estimate stale for {stale:.3f} s (bound {self.stale_after} s)")
-        for n, buf in self._readings.items():
-            buf.append((m.q.get(n, math.nan), m.sigma.get(n, math.nan)))
+        self.blind.remember(m)
         t0 = time.perf_counter()
         sigma = self.filter.sigma
         if hold_feedback:
@@ -467,11 +421,7 @@ class ServoLoop:
         if self.recorder is not None:
             self._record(frame, m, q, qd, targets, cmd, enc, truth, accepted)
         t3 = time.perf_counter()
-        self.timer.add("sensor", dt_sensor)
-        self.timer.add("filter", dt_filter)
-        self.timer.add("control", t1 - t0)
-        self.timer.add("telemetry", t3 - t2)
-        self.timer.compute.append(dt_sensor + dt_filter + (t1 - t0) + (t3 - t2))
+        self.timer.add_frame(dt_sensor, dt_filter, t1 - t0, t3 - t2)
         self.frames += 1
         return FrameLog(self.frames - 1, now, dict(q), dict(cmd), dict(truth) if truth else None)
 
@@ -499,57 +449,14 @@ class ServoLoop:
 
     # ------------------------------------------------------------------ blind zones
     def waypoint(self, name: str, q_now: float, target: float) -> float | None:
-        """Where joint ``name`` should stop on its way from ``q_now`` to ``target`` (rad): for a
-        target inside a blind zone, the zone's edge ``anchor_margin`` outside it on ``q_now``'s
-        side — or None (the target is seen, the joint is already in that zone or nearer to it
-        than the waypoint, or the waypoint lies outside the joint's limits)."""
-        m = self.anchor_margin
-        if m is None or not (math.isfinite(q_now) and math.isfinite(target)):
-            return None
-        if self.anchor_joints is not None and name not in self.anchor_joints:
-            return None
-        for lo, hi in self.blind_zones.get(name, ()):
-            if not lo <= target <= hi or lo <= q_now <= hi:
-                continue
-            e = hi + m if q_now > hi else lo - m
-            lim = self.limits[name]
-            if not (math.isfinite(e) and lim.lo <= e <= lim.hi and (q_now - e) * (e - target) > 0):
-                return None
-            return e
-        return None
+        """Where joint ``name`` stops on its way from ``q_now`` to ``target`` (rad), or None
+        (``controller.blind.BlindZones.waypoint`` within the joint's limits)."""
+        return self.blind.waypoint(name, q_now, target, self.limits[name])
 
     def anchor(self, name: str) -> float | None:
-        """Shift joint ``name``'s static map so that it passes through the joint's latest
-        trusted readings at the present command (the law's ``set_map``; the command does not
-        change) and clear the law's integrator. Returns the shift (rad), or None when fewer than
-        half the latest frames were read sharply enough for the law to trust."""
-        law = self.law.joints[name]
-        good = [z for z, s in self._readings[name] if math.isfinite(z) and math.isfinite(s) and s <= law.sigma_max]
-        if name not in self.command or len(good) < max(1, len(self._readings[name]) // 2):
-            return None
-        delta = float(np.mean(good)) - law.plant.joint_of_command(self.command[name])
-        law.set_map(law.plant.offset + delta, law.plant.gain)
-        # the map now passes through the reading here: whatever the integrator held (the law keeps
-        # the command through set_map by moving the shift into it) is superseded, and left in it
-        # the rest of the move would carry it into the zone, where no feedback takes it out again
-        law.x_i = 0.0
-        self._anchored.add(name)
-        return delta
-
-    def _zone_of(self, name: str, q: float) -> tuple[float, float] | None:
-        return next(((lo, hi) for lo, hi in self.blind_zones.get(name, ()) if lo <= q <= hi), None)
-
-    def _unanchor(self, q_now: Mapping[str, float], targets: Mapping[str, float]) -> None:
-        """Back to the online map's global fit for every anchored joint that leaves its zone
-        (an anchor holds at that pose only; off it, the filter would take the map's shift there
-        for a sensor bias)."""
-        for n in list(self._anchored):
-            z = self._zone_of(n, q_now[n])
-            if z is not None and z == self._zone_of(n, targets[n]):
-                continue  # from one blind target to another in the same zone: dead reckoning on
-            if n in self.maps:
-                self.law.joints[n].set_map(*self.maps[n].estimate)
-            self._anchored.discard(n)
+        """Anchor joint ``name``'s static map on its latest trusted readings at the present
+        command (``controller.blind.BlindZones.anchor``); the shift (rad) or None."""
+        return self.blind.anchor(name, self.law.joints[name], self.command.get(name))
 
     # ------------------------------------------------------------------ a run
     def run(self, targets: Mapping[str, float], timeout: float = 10.0) -> LoopResult:
@@ -563,55 +470,12 @@ class ServoLoop:
         try:
             if not self._started:
                 self.start()
-            q0, _qd, _P = self.filter.state
-            truth0 = self.truth() if self.truth is not None else None
-            start = dict(truth0 or q0)
-            full = {n: targets.get(n, self._targets.get(n, q0[n])) for n in self.joints}
-            self._targets = dict(full)
-            t_start = self.clock.now()
-            self.event(f"target {', '.join(f'{n}={v:.3f}' for n, v in full.items())} rad", "info", t_start)
-            hist: list[FrameLog] = []
-            inside = 0
-            result = LoopResult(False, 0, full, start, t_start, t_start, hist, tolerance=self.tolerance)
-            self._unanchor(q0, full)
-            via = {n: e for n in self.joints if (e := self.waypoint(n, q0[n], full[n])) is not None}
+            q0, result = self._begin(targets)
+            self.blind.unanchor(q0, result.targets, self.law.joints, self.maps)
+            via = {n: e for n in self.joints if (e := self.waypoint(n, q0[n], result.targets[n])) is not None}
             if via:
-                self.event(f"target {', '.join(f'{n}={full[n]:.3f}' for n in via)} rad in the sensor's blind zone: "
-                           f"via {', '.join(f'{n}={e:.3f}' for n, e in via.items())} rad, where the camera sees it",
-                           "info", t_start)
-                legs = dict(full, **via)
-                rested = 0
-                while True:
-                    # open loop to the waypoint: feedback would overshoot and come back, and the
-                    # reversal would leave the backlash on the other side for the last leg
-                    fl = self.step(legs, hold_feedback=set(via))
-                    hist.append(fl)
-                    still = all(self.law.joints[n].rest_age(fl.t) >= self.law.joints[n].static_time for n in via)
-                    rested = rested + 1 if still else 0
-                    if rested >= self.anchor_frames or fl.t - t_start >= timeout:
-                        break
-                for n in via if rested >= self.anchor_frames else ():  # timed out moving: no anchor
-                    d = self.anchor(n)
-                    if d is not None:
-                        self.event(f"joint {n}: static map anchored at {via[n]:.3f} rad (offset {d:+.4f} rad)",
-                                   "info", fl.t)
-                inside = 0
-            # dead reckoning from an anchor into its zone: feed-forward alone, as on the way to the
-            # waypoint — feedback on the sharp readings before the zone acts on the servo's lag (the
-            # estimate trails the reference model during the slew), and the integrator would carry
-            # that into the zone (measured: b 0.06 rad past a target in the lower zone)
-            held = {n for n in self._anchored if self._zone_of(n, full[n]) is not None}
-            while True:
-                fl = self.step(full, hold_feedback=held)
-                hist.append(fl)
-                ok = all(abs(fl.estimate[n] - full[n]) <= self.tolerance for n in self.joints)
-                inside = inside + 1 if ok else 0
-                if inside >= self.hold_frames:
-                    result.reached, result.reached_at = True, fl.t
-                    break
-                if fl.t - t_start >= timeout:
-                    self.event(f"target not reached in {timeout:g} s", "warn", fl.t)
-                    break
+                self._via_waypoints(result, via, timeout)
+            self._to_target(result, timeout)
         except LoopStopped as e:
             self.stop(e.reason, str(e))
             if result is None:
@@ -625,6 +489,62 @@ class ServoLoop:
         result.frames = len(result.history)
         result.t_end = self.clock.now()
         return result
+
+    def _begin(self, targets: Mapping[str, float]) -> tuple[dict[str, float], LoopResult]:
+        """The estimate now and an empty result toward ``targets`` completed with the joints'
+        previous targets (or, before any, their estimates)."""
+        q0, _qd, _P = self.filter.state
+        truth0 = self.truth() if self.truth is not None else None
+        start = dict(truth0 or q0)
+        full = {n: targets.get(n, self._targets.get(n, q0[n])) for n in self.joints}
+        self._targets = dict(full)
+        t_start = self.clock.now()
+        self.event(f"target {', '.join(f'{n}={v:.3f}' for n, v in full.items())} rad", "info", t_start)
+        return q0, LoopResult(False, 0, full, start, t_start, t_start, [], tolerance=self.tolerance)
+
+    def _via_waypoints(self, result: LoopResult, via: dict[str, float], timeout: float) -> None:
+        """To the blind-zone waypoints ``via`` (rad per joint) on the feed-forward alone, then
+        anchor each joint's map there once it is still (see the class docstring)."""
+        full, t_start = result.targets, result.t_start
+        self.event(f"target {', '.join(f'{n}={full[n]:.3f}' for n in via)} rad in the sensor's blind zone: "
+                   f"via {', '.join(f'{n}={e:.3f}' for n, e in via.items())} rad, where the camera sees it",
+                   "info", t_start)
+        legs = dict(full, **via)
+        rested = 0
+        while True:
+            # open loop to the waypoint: feedback would overshoot and come back, and the
+            # reversal would leave the backlash on the other side for the last leg
+            fl = self.step(legs, hold_feedback=set(via))
+            result.history.append(fl)
+            still = all(self.law.joints[n].rest_age(fl.t) >= self.law.joints[n].static_time for n in via)
+            rested = rested + 1 if still else 0
+            if rested >= self.anchor_frames or fl.t - t_start >= timeout:
+                break
+        for n in via if rested >= self.anchor_frames else ():  # timed out moving: no anchor
+            d = self.anchor(n)
+            if d is not None:
+                self.event(f"joint {n}: static map anchored at {via[n]:.3f} rad (offset {d:+.4f} rad)", "info", fl.t)
+
+    def _to_target(self, result: LoopResult, timeout: float) -> None:
+        """Frames toward the result's targets until converged or ``timeout`` s from its start."""
+        full, t_start = result.targets, result.t_start
+        # dead reckoning from an anchor into its zone: feed-forward alone, as on the way to the
+        # waypoint — feedback on the sharp readings before the zone acts on the servo's lag (the
+        # estimate trails the reference model during the slew), and the integrator would carry
+        # that into the zone (measured: b 0.06 rad past a target in the lower zone)
+        held = {n for n in self.blind.anchored if self.blind.zone_of(n, full[n]) is not None}
+        inside = 0
+        while True:
+            fl = self.step(full, hold_feedback=held)
+            result.history.append(fl)
+            ok = all(abs(fl.estimate[n] - full[n]) <= self.tolerance for n in self.joints)
+            inside = inside + 1 if ok else 0
+            if inside >= self.hold_frames:
+                result.reached, result.reached_at = True, fl.t
+                break
+            if fl.t - t_start >= timeout:
+                self.event(f"target not reached in {timeout:g} s", "warn", fl.t)
+                break
 
     def timing(self) -> dict:
         return self.timer.summary()
@@ -643,139 +563,65 @@ def _recorder_keywords(recorder) -> set[str]:
 
 
 # ------------------------------------------------------------------------------------------
-# Putting a loop together for an open rig.
-
-COMPUTE_BUDGET = 0.015  # s: the loop's compute bound (sensor + filter + control + telemetry), p99
-
-# The filter's unmodelled rate d is tied back hard (tau_d 0.2 s; JointFilter's default, inf, makes
-# d a random walk): the sensor's errors are correlated over neighbouring frames (the same pose, the
-# same slack), so in the loop a free d learns a rate from them and runs the estimate ahead of a
-# move (measured on the shipped sim model: an estimate 1.2 rad ahead, then stale). Its noise accel
-# 3.0 rad/s^1.5 (default 0.3): the nominal plant of an uncalibrated servo runs ahead of the real
-# one during a move, and with a sharp sensor (σ 0.01 rad) a smaller accel leaves the estimate on
-# the plant's side of the readings (a truth-reading stand-in: final errors up to 0.06 rad at
-# accel 1, 0.02 at 3; `i2j bench loop`: 24 → 29 of 50 targets with the earlier 96×64 sim model).
-# reset_after 0.1 s (3 frames), well below the watchdog's stale_after (0.3 s): readings rejected
-# for 3 frames in a row that agree with each other mean the model is wrong, not the sensor; with the
-# filter's default 1.5 s the watchdog stopped the loop first whenever the gate locked out a sharp
-# sensor. Measured with the shipped sim model (144×96, value map): `i2j bench loop` 33 of 50
-# targets within 0.05 rad at 0.2 s, 37 at 0.1 s, the hostile camera 12/12 converged either way; a
-# fresh filter (replay) started on a reading in the slack locks out the sharp readings after it
-# for reset_after. Replay uses the same tuning.
-# wide_sigma / wide_inflation: a slack reading (σ ≈ 0.4 rad) counts as one in 30 frames, its error
-# being the pose's (docs/estimation.md); bench loop with the model shipped before, 37 → 40 of 50.
-LOOP_FILTER_TUNING = {"accel": 3.0, "tau_d": 0.2, "reset_after": 0.1, "wide_sigma": 0.2, "wide_inflation": 30.0}
-
-
-def loop_filter_params(plants: Mapping) -> dict[str, dict[str, float]]:
-    """``estimation.JointFilter(params=)`` for the loop's plants (``{joint: ServoPlant}``): their
-    lag, dead time, and speed and dead band in joint rad, with an ideal static map (the loop tells
-    the filter joint-space goals). Replay builds its filter with the same."""
-    return {n: {"tau": p.tau, "dead_time": p.dead_time, "max_speed": abs(p.gain) * p.max_speed,
-                "deadband": abs(p.gain) * p.deadband} for n, p in plants.items()}
+# Putting a loop together for an open rig (its parts: controller.loop_parts).
 
 
 def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, filter_kw: dict | None = None,
                law_kw: dict | None = None, camera=None, **loop_kw) -> ServoLoop:
     """A :class:`ServoLoop` for an open ``rig.assembly.Rig`` and a joint sensor.
 
-    - Plants: the nominal plant of each joint (``ServoPlant.nominal``), or, with a calibration
-      (a ``CALIB.toml`` path or its loaded dict, ``controller.calibration``), the servos are
-      driven through ``compensated_servos`` and each plant is the compensated, ideal servo with
-      the fitted lag, dead time and speed.
-    - Design: at the camera's frame period, with the camera latency (the simulated camera's
-      ``latency``; one frame period for a real camera, or the calibration's measured
-      ``camera_latency``) plus the compute budget as the loop delay.
-    - Filter: ``estimation.JointFilter`` over the rig's joints with the plants' lag, dead time and
-      speed, and an ideal static map (the loop tells it joint-space goals; see ``ServoLoop``);
-      ``filter_kw`` overrides its settings (defaults here: ``LOOP_FILTER_TUNING``).
+    Its plants, limits, law and filter come from ``controller.loop_parts.loop_parts``: the nominal
+    plant of each joint, or, with a calibration (a ``CALIB.toml`` path or its loaded dict,
+    ``controller.calibration``), the compensated servos (``compensated_servos``) and their fitted
+    lag, dead time and speed; the law designed at the camera's frame period with the camera
+    latency plus the compute budget as the loop delay; ``estimation.JointFilter`` with its
+    defaults (the loop's tuning), the plants' dynamics and the sensor's blind σ; ``filter_kw``
+    overrides the filter's settings, ``law_kw`` the law's.
+
+    With a calibration, the loop learns online (from the nominal prior, with anchors) only the
+    static maps whose cross-check failed, and starts the others from the calibration's own σ
+    (:func:`calibrated_loop_options`).
 
     ``camera`` replaces the rig's camera (e.g. a perturbing wrapper); the rest of ``loop_kw`` goes
     to :class:`ServoLoop`.
     """
-    from controller.limits import limits_from_rig
-    from controller.plant import ServoPlant
-    from estimation import JointFilter
-
-    cfg = rig.cfg
-    joints = [j.name for j in cfg.joints]
-    missing = [n for n in joints if n not in getattr(sensor, "joints", joints)]
-    if missing:
-        from controller.limits import TargetError
-
-        raise TargetError(f"the sensor model measures joints {list(sensor.joints)}, the rig has {joints}: "
-                          f"no reading for {missing}; use a model trained on this rig's joints")
-    servos = dict(rig.servos)
-    plants = {j.name: ServoPlant.nominal(j) for j in cfg.joints}
-    camera = rig.camera if camera is None else camera
-    fps = float(getattr(camera, "fps", None) or cfg.camera.fps)
-    cam_latency = getattr(camera, "latency", None)
-    vision_latency = (float(cam_latency) if cam_latency is not None else 1.0 / fps)
+    joints = [j.name for j in rig.cfg.joints]
+    check_sensor_joints(sensor, joints)
     online: set[str] = set()  # joints whose static map the loop learns from the camera alone
     if calib is not None:
-        from controller.calibration import compensated_servos, load_calibration, plant_figures
+        from controller.calibration import load_calibration
 
         if not isinstance(calib, dict):
             calib = load_calibration(calib)
-        servos = compensated_servos(calib, servos)
-        for n in joints:
-            if n in calib["joint"]:
-                plants[n] = plants[n].calibrated(plant_figures(calib, n))
-        head = calib.get("calibration", {})
-        # the camera's measured delivery; the loop's own computation is COMPUTE_BUDGET below. The
-        # calibration's vision_latency also holds the network's median wall-clock time on the
-        # machine that calibrated: counted twice, and it made two calibrated runs differ (files
-        # written before camera_latency existed still use it)
-        vision_latency = float(head.get("camera_latency", head.get("vision_latency", vision_latency)))
-        # joints whose static map failed the calibration's cross-check: their offset and gain are
-        # only a starting point, learnt online from the nominal prior's σ, with the anchor
-        online = {n for n, c in calib["joint"].items() if n in joints and c.get("static_map_trusted") is False}
-        if "anchor_margin" not in loop_kw and "anchor_joints" not in loop_kw:
-            # a trusted calibration measured the map with designed excitation and its compensator
-            # takes up the backlash: an anchor would only swap that map for the network's error
-            # at the waypoint (measured: docs/controller.md, "Targets the camera cannot see")
-            loop_kw = dict(loop_kw, anchor_joints=online) if online else dict(loop_kw, anchor_margin=None)
-        if "map_prior_sigma" not in loop_kw:
-            # the compensated servo's map is the calibration's: the online fit starts from it with
-            # the calibration's own σ (floored at 1 mrad), not the nominal prior's (docs/controller.md)
-            loop_kw = dict(loop_kw, map_prior_sigma={
-                n: (max(float(c["sigma"]["offset"]), 1e-3), max(float(c["sigma"]["gain"]), 1e-3))
-                for n, c in calib["joint"].items() if n in joints and n not in online
-                and isinstance(c.get("sigma"), dict) and {"offset", "gain"} <= set(c["sigma"])})
-    from controller.law import ControlLaw
-
-    limits = limits_from_rig(cfg, plants=plants)
-    if calib is not None:
-        # Behind a compensation the servo is sent (q − offset)/gain ± (deadband + backlash/2):
-        # keep the joint range to what that leaves inside the servo's own limits, or a target near
-        # a limit becomes a goal the servo refuses (an angle-limit ServoError, torque off).
-        from controller.limits import JointLimits
-
-        for j in cfg.joints:
-            c = calib["joint"].get(j.name)
-            if c is None:
-                continue
-            slack = float(c["deadband"]) + float(c["backlash"]) / 2
-            ends = sorted(float(c["offset"]) + float(c["gain"]) * u for u in (j.min + slack, j.max - slack))
-            lim = limits[j.name]
-            lo, hi = max(lim.lo, ends[0]), min(lim.hi, ends[1])
-            if not lo < hi:  # no joint value the servo can reach through this compensation
-                from controller.calibration import CalibrationError
-
-                raise CalibrationError(
-                    f"calibration of joint {j.name!r}: offset {float(c['offset']):g} rad, gain {float(c['gain']):g} "
-                    f"and slack {slack:g} rad leave no range inside the servo's limits [{j.min:g}, {j.max:g}] rad; "
-                    "check the rig file's limits or run `i2j calibrate` again")
-            limits[j.name] = JointLimits(j.name, lo, hi, lim.rate)
-    law = ControlLaw.build(plants, {n: (lim.lo, lim.hi) for n, lim in limits.items()}, dt=1.0 / fps,
-                           loop_delay=vision_latency + COMPUTE_BUDGET, **(law_kw or {}))
-    filt = JointFilter(joints, loop_filter_params(plants), **{**LOOP_FILTER_TUNING, **(filter_kw or {})})
-    loop = ServoLoop(camera, sensor, filt, servos, limits, law, recorder, rig.clock,
+        loop_kw, online = calibrated_loop_options(calib, joints, loop_kw)
+    parts = loop_parts(rig, sensor, calib=calib, camera=camera, filter_kw=filter_kw, law_kw=law_kw)
+    loop = ServoLoop(parts.camera, sensor, parts.filter, parts.servos, parts.limits, parts.law, recorder, rig.clock,
                      truth=rig.truth if rig.truth() is not None else None, **loop_kw)
     for n in sorted(online):
         loop.event(f"joint {n}: the calibration's static map failed its cross-check; the loop learns it "
                    "online from the camera (the calibrated dynamics, dead band and backlash are used)")
     return loop
+
+
+def calibrated_loop_options(calib: dict, joints: list[str], loop_kw: dict) -> tuple[dict, set[str]]:
+    """``ServoLoop`` options for a loop behind calibration ``calib`` (``loop_kw`` wins), and the
+    joints whose static map failed the calibration's cross-check (learnt online)."""
+    # joints whose static map failed the calibration's cross-check: their offset and gain are
+    # only a starting point, learnt online from the nominal prior's σ, with the anchor
+    online = {n for n, c in calib["joint"].items() if n in joints and c.get("static_map_trusted") is False}
+    if "anchor_margin" not in loop_kw and "anchor_joints" not in loop_kw:
+        # a trusted calibration measured the map with designed excitation and its compensator
+        # takes up the backlash: an anchor would only swap that map for the network's error
+        # at the waypoint (measured: docs/controller.md, "Targets the camera cannot see")
+        loop_kw = dict(loop_kw, anchor_joints=online) if online else dict(loop_kw, anchor_margin=None)
+    if "map_prior_sigma" not in loop_kw:
+        # the compensated servo's map is the calibration's: the online fit starts from it with
+        # the calibration's own σ (floored at 1 mrad), not the nominal prior's (docs/controller.md)
+        loop_kw = dict(loop_kw, map_prior_sigma={
+            n: (max(float(c["sigma"]["offset"]), 1e-3), max(float(c["sigma"]["gain"]), 1e-3))
+            for n, c in calib["joint"].items() if n in joints and n not in online
+            and isinstance(c.get("sigma"), dict) and {"offset", "gain"} <= set(c["sigma"])})
+    return loop_kw, online
 
 
 def loop_threads(n: int = 1) -> None:
