@@ -8,8 +8,9 @@ Replay reads it back (``rig.telemetry.read_recording``) and does three things:
 
 1. **Sensor.** With ``--model`` the sensor is re-run on every recorded image (the same model or
    another), batched; without it the recorded readings are used as they are.
-2. **Filter and smoother.** The readings go through a fresh ``estimation.JointFilter`` (default
-   settings, or the process model of ``--calib``) driven by the *recorded* commands (those moved
+2. **Filter and smoother.** The readings go through a fresh ``estimation.JointFilter`` (the live
+   loop's, from ``controller.loop_parts``: its plants, nominal or of ``--calib``, and its settings)
+   driven by the *recorded* commands (those moved
    the arm the images show), then through the RTS smoother (``estimation.smoother.smooth``).
 3. **Loop.** The image stream is replayed through the same :class:`controller.servo_loop.ServoLoop`
    code as the live run, its servos replaced by :class:`RecordingServo` (which logs every command
@@ -79,9 +80,11 @@ class RecordedSensor:
     computed beforehand) for ``frame.index``. Used to replay the recorded sensor, or a re-run
     one whose readings were computed in batches."""
 
-    def __init__(self, joints: list[str], readings: dict[int, _Reading]) -> None:
+    def __init__(self, joints: list[str], readings: dict[int, _Reading], blind_sigma: float | None = None) -> None:
         self.joints = list(joints)
         self.readings = readings
+        # the re-run sensor's blind σ (controller.blind); None: the default (recorded readings)
+        self.blind_sigma = blind_sigma
 
     def measure(self, frame) -> _Reading:
         r = self.readings.get(int(frame.index))
@@ -374,37 +377,14 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
             sequential 10.4×.
             The thread count changes the network's float32 rounding (~1e-7 rad), prefetch does not.
     """
-    import logging
-
     from controller.calibration import load_calibration
-    from controller.servo_loop import LOOP_FILTER_TUNING, LoopStopped, build_loop
-    from estimation import JointFilter
-    from estimation.smoother import smooth
-    from rig.errors import CameraError, RecordingError
     from rig.load import load_rig
-    from rig.sim.clock import SimClock
-    from rig.telemetry import IMAGE_PATH, read_recording
 
-    try:
-        # read_recording imports Rerun on first use (0.8 s on the 2-core machine): an import, once per
-        # process like the others above, not part of the replay's work
-        import rerun  # noqa: F401
-    except ImportError:
-        pass  # read_recording says what to do
-
+    _import_rerun()
     say = progress or (lambda s: None)
-    t_wall0 = time.perf_counter()
-    cpu0 = time.process_time()
-    rec = read_recording(path)
+    t_wall0, cpu0 = time.perf_counter(), time.process_time()
+    rec, img, frames, t, joints = _read(path)
     t_read = time.perf_counter() - t_wall0
-    if IMAGE_PATH not in rec or not len(rec[IMAGE_PATH]):
-        raise RecordingError(f"recording {path} has no camera images ({IMAGE_PATH}): nothing to replay; "
-                             "record with images on (the loop's log_images)")
-    img = rec[IMAGE_PATH]
-    frames = np.asarray(img.frames)
-    t = np.asarray(img.times, float)
-    base = "sensor/q" if "sensor/q" in rec else "estimate/q"
-    joints = list(rec[base].names) if base in rec else []
     cfg = load_rig(rig)
     if camera_latency is None and cfg.camera.source == "sim":
         camera_latency = 0.0
@@ -413,10 +393,68 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     old = {k: (_at_frames(rec[p], joints, frames) if p in rec else None)
            for k, p in (("sensor", "sensor/q"), ("sigma", "sensor/sigma"), ("estimate", "estimate/q"),
                         ("command", "command/q"), ("target", "target/q"), ("truth", "truth/q"))}
-
     # the sensor: re-run (batched, inside the replay camera) or the recorded readings
-    sensor = None
-    t_load = 0.0
+    sensor, model_name, joints, readings, t_load = _sensor(path, rec, model, old, frames, t, joints)
+    for k in ("sensor", "estimate", "command", "target"):
+        if old[k] is None:
+            old[k] = {n: np.full(len(frames), np.nan) for n in joints}
+    # 1. the image stream through the same ServoLoop (build_loop), servos replaced by recorders
+    recorded = RecordedSensor(joints, readings, blind_sigma=getattr(sensor, "blind_sigma", None))
+    lr = _replay_loop(rec, img, frames, t, joints, cfg, calib, recorded, sensor, old["target"], batch=batch,
+                      camera_latency=camera_latency, prefetch=prefetch, workers=workers, threads=threads)
+    t_load += lr["t_warm"]
+    if sensor is not None:
+        say(f"sensor: {len(readings)} frames in {lr['cam'].sensor_s:.2f} s")
+    new_sensor = {n: np.array([readings[int(f)].q[n] if int(f) in readings else np.nan for f in frames]) for n in joints}
+    new_sigma = {n: np.array([readings[int(f)].sigma[n] if int(f) in readings else np.nan for f in frames])
+                 for n in joints}
+    # 2. a fresh filter and the RTS smoother over the readings, driven by the recorded commands
+    t0 = time.perf_counter()
+    est, smoothed, smoothed_sigma = _refilter(rec, readings, frames, joints, cfg, calib, recorded)
+    t_filter = time.perf_counter() - t0
+    loop_commands = {n: (np.array([c[0] for c in s.commands]), np.array([c[1] for c in s.commands]))
+                     for n, s in lr["servos"].items()}
+    timing = _timing(t, time.perf_counter() - t_wall0, time.process_time() - cpu0, t_load, t_read, t_filter, lr)
+    new = {"sensor": new_sensor, "sigma": new_sigma, "estimate": est, "smoothed": smoothed,
+           "smoothed_sigma": smoothed_sigma}
+    return ReplayResult(str(path), rec.truncated, joints, frames, t, old, new, loop_commands, model_name, timing,
+                        lr["events"] + [txt for _lvl, txt in lr["mem"].events])
+
+
+def _import_rerun() -> None:
+    try:
+        # read_recording imports Rerun on first use (0.8 s on the 2-core machine): an import, once per
+        # process like the others above, not part of the replay's work
+        import rerun  # noqa: F401
+    except ImportError:
+        pass  # read_recording says what to do
+
+
+def _read(path):
+    """The recording at ``path``, its image stream, the image frames' numbers and times (s) and
+    the joints it names."""
+    from rig.errors import RecordingError
+    from rig.telemetry import IMAGE_PATH, read_recording
+
+    rec = read_recording(path)
+    if IMAGE_PATH not in rec or not len(rec[IMAGE_PATH]):
+        raise RecordingError(f"recording {path} has no camera images ({IMAGE_PATH}): nothing to replay; "
+                             "record with images on (the loop's log_images)")
+    img = rec[IMAGE_PATH]
+    frames = np.asarray(img.frames)
+    t = np.asarray(img.times, float)
+    base = "sensor/q" if "sensor/q" in rec else "estimate/q"
+    joints = list(rec[base].names) if base in rec else []
+    return rec, img, frames, t, joints
+
+
+def _sensor(path, rec, model, old: dict, frames: np.ndarray, t: np.ndarray, joints: list[str]):
+    """``(sensor, model name, joints, readings, load s)``: the model loaded (its readings are made
+    later, in batches, by the replay camera), or without a model the recorded readings filed
+    under their frame numbers."""
+    from rig.errors import RecordingError
+
+    sensor, t_load, model_name = None, 0.0, None
     readings: dict[int, _Reading] = {}
     if model is not None:
         t_load0 = time.perf_counter()  # the load counts importing torch with the sensor (2-3 s once)
@@ -433,43 +471,63 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     else:
         if "sensor/q" not in rec:
             raise RecordingError(f"recording {path} has no sensor readings (sensor/q); pass --model to compute them")
-        sig = old["sigma"] if old["sigma"] is not None else {n: np.full(len(frames), 0.05) for n in joints}
-        for i, f in enumerate(frames):
-            q = {n: float(old["sensor"][n][i]) for n in joints}
-            s = {n: float(sig[n][i]) for n in joints}
-            for n in joints:
-                if math.isnan(q[n]) or math.isnan(s[n]):
-                    # a reading logged without its σ (or a σ without its reading): a run killed between
-                    # the two writes leaves one; it cannot be weighed, so it is a gap, no information
-                    q[n] = s[n] = math.nan
-            readings[int(f)] = _Reading(float(t[i]), q, s, int(f))
-        model_name = None
+        readings = _recorded_readings(old, frames, t, joints)
     if not joints:
         raise RecordingError(f"recording {path} names no joints (no sensor/q or estimate/q)")
-    for k in ("sensor", "estimate", "command", "target"):
-        if old[k] is None:
-            old[k] = {n: np.full(len(frames), np.nan) for n in joints}
+    return sensor, model_name, joints, readings, t_load
 
-    # 1. the image stream through the same ServoLoop (build_loop), servos replaced by recorders
+
+def _recorded_readings(old: dict, frames: np.ndarray, t: np.ndarray, joints: list[str]) -> dict[int, _Reading]:
+    """The recorded readings per frame number (σ 0.05 rad where the recording has none)."""
+    readings = {}
+    sig = old["sigma"] if old["sigma"] is not None else {n: np.full(len(frames), 0.05) for n in joints}
+    for i, f in enumerate(frames):
+        q = {n: float(old["sensor"][n][i]) for n in joints}
+        s = {n: float(sig[n][i]) for n in joints}
+        for n in joints:
+            if math.isnan(q[n]) or math.isnan(s[n]):
+                # a reading logged without its σ (or a σ without its reading): a run killed between
+                # the two writes leaves one; it cannot be weighed, so it is a gap, no information
+                q[n] = s[n] = math.nan
+        readings[int(f)] = _Reading(float(t[i]), q, s, int(f))
+    return readings
+
+
+def _warm_up(sensor, batch: int, n_frames: int) -> float:
+    """One network batch of each size the replay will run (the full batch and the last, shorter
+    one): the first call of a shape builds its kernels and a traced form re-specialises; once per
+    process, so counted with the model's load, not the replay's work. Returns its seconds."""
+    t_w = time.perf_counter()
+    h, w = sensor.preprocess.height, sensor.preprocess.width
+    for n in sorted({min(batch, n_frames), n_frames % batch} - {0}):
+        sensor.predict_prepared(np.zeros((n, h, w, 3), np.uint8))
+    return time.perf_counter() - t_w
+
+
+def _replay_loop(rec, img, frames, t, joints, cfg, calib, recorded, sensor, tg, *, batch, camera_latency, prefetch,
+                 workers, threads) -> dict:
+    """The recorded image stream through ``build_loop``'s loop on a ``ReplayRig``. Returns the
+    loop, its ``RecordingServo`` s, the replay camera, the memory recorder, the loop's events and
+    its timings (``t_loop``, ``t_build``, ``t_warm`` s; ``start_frames``; ``net_threads``)."""
+    import logging
+
+    from controller.servo_loop import build_loop
+    from rig.sim.clock import SimClock
+
     t0 = time.perf_counter()
     clock = SimClock(realtime=False)
     if len(t):
         clock.sleep_until(float(t[0]) - 1e-6)
     mem = MemoryRecorder()
-    cam = BatchedReplayCamera(img, clock, joints, readings, sensor=sensor, batch=batch, latency=camera_latency,
-                              truncated=rec.truncated, prefetch=prefetch, workers=workers)
+    cam = BatchedReplayCamera(img, clock, joints, recorded.readings, sensor=sensor, batch=batch,
+                              latency=camera_latency, truncated=rec.truncated, prefetch=prefetch, workers=workers)
     rrig = ReplayRig(cfg, joints, cam, clock)
-    servos = rrig.servos
     t_build0 = time.perf_counter()
-    loop = build_loop(rrig, RecordedSensor(joints, readings), calib=calib, recorder=mem, log_images=False)
+    loop = build_loop(rrig, recorded, calib=calib, recorder=mem, log_images=False)
     t_build = time.perf_counter() - t_build0  # the gain design: its first run in a process is the slow one
-    limits = loop.limits
-    tg = old["target"]
-    events = []
     quiet = logging.getLogger("controller.servo_loop")
     level = quiet.level
     quiet.setLevel(logging.ERROR)  # the replayed loop's events are collected, not printed
-    start_frames = 0
     threads_before = net_threads = None
     t_warm = 0.0
     if sensor is not None:
@@ -481,15 +539,28 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         if threads is not None:
             torch.set_num_threads(int(threads))
         net_threads = torch.get_num_threads()
-        # one warm-up batch of each size the replay will run (the full batch and the last, shorter
-        # one), on these threads: the first call of a shape builds its kernels and a traced form
-        # re-specialises; once per process, so counted with the model's load, not the replay's work
-        t_w = time.perf_counter()
-        h, w = sensor.preprocess.height, sensor.preprocess.width
-        for n in sorted({min(batch, len(frames)), len(frames) % batch} - {0}):
-            sensor.predict_prepared(np.zeros((n, h, w, 3), np.uint8))
-        t_warm = time.perf_counter() - t_w
-        t_load += t_warm
+        t_warm = _warm_up(sensor, batch, len(frames))
+    try:
+        events, start_frames = _drive(loop, cam, frames, joints, tg)
+    finally:
+        quiet.setLevel(level)
+        cam.close()
+        if threads_before is not None:
+            torch.set_num_threads(threads_before)
+    t_loop = time.perf_counter() - t0 - cam.sensor_s - t_warm  # the warm-up is the load's
+    return {"loop": loop, "servos": rrig.servos, "cam": cam, "mem": mem, "events": events, "t_loop": t_loop,
+            "t_build": t_build, "t_warm": t_warm, "start_frames": start_frames, "net_threads": net_threads}
+
+
+def _drive(loop, cam, frames, joints: list[str], tg: dict) -> tuple[list[str], int]:
+    """Start ``loop`` and step it to the recorded targets ``tg`` (per joint at the image frames,
+    rad; held where missing) until the replay camera runs out. Returns the events that ended or interrupted it and the frames it took to
+    accept a first reading."""
+    from controller.servo_loop import LoopStopped
+    from rig.errors import CameraError
+
+    limits = loop.limits
+    events, start_frames = [], 0
     try:
         loop.start()
         start_frames = cam.count  # frames the loop took to accept a first reading (as live)
@@ -510,33 +581,36 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
                 events.append(f"frame {loop.frames}: {e}")  # a stale estimate live would have stopped the run
     except (LoopStopped, CameraError) as e:
         events.append(f"loop replay ended early: {e}")
-    finally:
-        quiet.setLevel(level)
-        cam.close()
-        if threads_before is not None:
-            torch.set_num_threads(threads_before)
-    t_loop = time.perf_counter() - t0 - cam.sensor_s - t_warm  # the warm-up is the load's
-    if sensor is not None:
-        say(f"sensor: {len(readings)} frames in {cam.sensor_s:.2f} s")
-    new_sensor = {n: np.array([readings[int(f)].q[n] if int(f) in readings else np.nan for f in frames]) for n in joints}
-    new_sigma = {n: np.array([readings[int(f)].sigma[n] if int(f) in readings else np.nan for f in frames])
-                 for n in joints}
+    return events, start_frames
 
-    # 2. a fresh filter and the RTS smoother over the readings, driven by the recorded commands
-    t0 = time.perf_counter()
+
+def _recorded_commands(rec, joints: list[str]) -> list[tuple[float, dict]]:
+    """The recorded commands as ``(t s, {joint: rad})``, each placed just after its frame's image
+    time (a command is sent after its frame's image)."""
     commands = []
     if "command/q" in rec:
         cs = rec["command/q"]
         cols = _col(cs, joints)
-        # a command is sent after its frame's image: place it just after the image time
         for i in range(len(cs)):
             u = {n: float(cols[n][i]) for n in joints if math.isfinite(cols[n][i])}
             if u and math.isfinite(cs.times[i]):
                 commands.append((float(cs.times[i]) + 1e-3, u))
+    return commands
+
+
+def _refilter(rec, readings: dict, frames: np.ndarray, joints: list[str], cfg, calib, sensor):
+    """A fresh loop filter (``controller.loop_parts``: the live loop's plants and settings for
+    ``sensor``) and the RTS smoother over the readings, driven by the recorded commands told as
+    joint goals through a static map refitted from the recording. Returns the filtered estimate,
+    the smoothed estimate and its σ per joint at the image frames (rad; NaN where none)."""
+    from controller.loop_parts import loop_filter, loop_filter_params, loop_filter_settings, loop_plants
+    from estimation.smoother import smooth
+
+    commands = _recorded_commands(rec, joints)
     smap = _static_map(commands, readings, joints)
     commands = [(tc, {n: smap[n][0] + smap[n][1] * v for n, v in u.items()}) for tc, u in commands]
-    params = _filter_params_like_loop(cfg, joints, calib)
-    f = JointFilter(joints, params, **LOOP_FILTER_TUNING)  # as the live loop tuned it
+    plants = loop_plants([cfg.joint(n) for n in joints], calib)
+    f = loop_filter(joints, plants, sensor)  # as the live loop tuned it
     est = {n: np.full(len(frames), np.nan) for n in joints}
     ms = [readings.get(int(fr)) for fr in frames]
     ci = 0
@@ -556,32 +630,29 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     smoothed = {n: np.full(len(frames), np.nan) for n in joints}
     smoothed_sigma = {n: np.full(len(frames), np.nan) for n in joints}
     if usable:
-        sm = smooth(joints, usable, commands, params, **LOOP_FILTER_TUNING)
+        sm = smooth(joints, usable, commands, loop_filter_params(plants), **loop_filter_settings(sensor))
         pos = {float(m.t): i for i, m in enumerate(ms) if m is not None}
         idx = np.array([pos.get(float(x), -1) for x in sm.t])
         ok = idx >= 0
         for n in joints:
             smoothed[n][idx[ok]] = np.asarray(sm.q[n])[ok]
             smoothed_sigma[n][idx[ok]] = np.asarray(sm.sigma[n])[ok]
-    t_filter = time.perf_counter() - t0
+    return est, smoothed, smoothed_sigma
 
-    loop_commands = {n: (np.array([c[0] for c in s.commands]), np.array([c[1] for c in s.commands]))
-                     for n, s in servos.items()}
-    wall = time.perf_counter() - t_wall0
-    cpu = time.process_time() - cpu0
+
+def _timing(t: np.ndarray, wall: float, cpu: float, t_load: float, t_read: float, t_filter: float, lr: dict) -> dict:
+    """The summary's timing figures (s; speedup = recording s per s of the replay's own work)."""
+    cam = lr["cam"]
     duration = float(t[-1] - t[0]) if len(t) > 1 else 0.0
     work = wall - t_load  # loading (tracing, warming up) a model is once per process, not per frame
-    timing = {"wall_s": wall, "recording_s": duration, "speedup": duration / work if work > 0 else math.inf,
-              "model_load_s": t_load, "cpu_s": cpu, "read_s": t_read, "sensor_s": cam.sensor_s,
-              "sensor_prepare_s": cam.prepare_s,
-              "sensor_prepare_cpu_s": cam.prepare_cpu_s, "sensor_prefetch": cam.prefetch,
-              "sensor_threads": net_threads,
-              "filter_s": t_filter, "loop_s": t_loop, "loop_build_s": t_build,
-              "loop_compute_p50_ms": loop.timing().get("compute", {}).get("p50_ms"), "loop_start_frames": start_frames}
-    new = {"sensor": new_sensor, "sigma": new_sigma, "estimate": est, "smoothed": smoothed,
-           "smoothed_sigma": smoothed_sigma}
-    return ReplayResult(str(path), rec.truncated, joints, frames, t, old, new, loop_commands, model_name, timing,
-                        events + [txt for _lvl, txt in mem.events])
+    return {"wall_s": wall, "recording_s": duration, "speedup": duration / work if work > 0 else math.inf,
+            "model_load_s": t_load, "cpu_s": cpu, "read_s": t_read, "sensor_s": cam.sensor_s,
+            "sensor_prepare_s": cam.prepare_s,
+            "sensor_prepare_cpu_s": cam.prepare_cpu_s, "sensor_prefetch": cam.prefetch,
+            "sensor_threads": lr["net_threads"],
+            "filter_s": t_filter, "loop_s": lr["t_loop"], "loop_build_s": lr["t_build"],
+            "loop_compute_p50_ms": lr["loop"].timing().get("compute", {}).get("p50_ms"),
+            "loop_start_frames": lr["start_frames"]}
 
 
 def _static_map(commands: list, readings: dict, joints: list[str], rest: float = 0.3) -> dict[str, tuple[float, float]]:
@@ -609,21 +680,6 @@ def _static_map(commands: list, readings: dict, joints: list[str], rest: float =
                 continue
             est[n].add(u_now[n], m.q[n], m.sigma[n])
     return {n: e.estimate for n, e in est.items()}
-
-
-def _filter_params_like_loop(cfg, joints, calib) -> dict:
-    """``estimation.JointFilter`` parameters per joint as ``build_loop`` gives the live loop."""
-    from controller.calibration import plant_figures
-    from controller.plant import ServoPlant
-    from controller.servo_loop import loop_filter_params
-
-    plants = {}
-    for n in joints:
-        p = ServoPlant.nominal(cfg.joint(n))
-        if calib and n in calib["joint"]:
-            p = p.calibrated(plant_figures(calib, n))
-        plants[n] = p
-    return loop_filter_params(plants)
 
 
 def write_report(res: ReplayResult, out) -> list[Path]:
