@@ -49,6 +49,7 @@ from typing import Callable
 
 import numpy as np
 
+from controller.blind import SEEN_SIGMA, SEEN_SIGMA_CEILING
 from controller.calibration import (CalibrationError, Compensator, JOINT_KEYS, load_calibration, new_calibration,
                                     save_calibration)
 from controller.servo_response import PARAMS, ServoResponse, simulate
@@ -67,8 +68,9 @@ MAX_RESIDUAL_RMS = 0.08
 MIN_SPAN = 0.5
 #: Fewest usable frames per joint.
 MIN_FRAMES = 150
-#: A sensor whose σ is above this (rad) over the whole range is not used at all.
-SIGMA_CEILING = 0.5
+#: A sensor whose σ is above this (rad) over the whole range is not used at all
+#: (``controller.blind.SEEN_SIGMA_CEILING``; the floor of the σ cut is ``SEEN_SIGMA``).
+SIGMA_CEILING = SEEN_SIGMA_CEILING
 #: Largest RMS (rad) by which the probe's readings outside the window may miss the fitted model.
 MAX_CROSS_RMS = 0.06
 
@@ -264,7 +266,7 @@ def record_probe(rig, sensor, joint: str, lo: float, hi: float, plan: Excitation
             "raw": {"t_cmd": t_cmd, "u_cmd": levels, "t": t, "y": y, "sigma": s}}
 
 
-def sigma_threshold(probe_sigma, sigma_max: float = 0.15, rel: float = 1.3, ceiling: float = SIGMA_CEILING) -> float:
+def sigma_threshold(probe_sigma, sigma_max: float = SEEN_SIGMA, rel: float = 1.3, ceiling: float = SIGMA_CEILING) -> float:
     """The σ (rad) above which a frame counts as not seen: ``sigma_max``, or ``rel`` × the
     sensor's own good σ (the lower quartile over the probe) where the sensor states a larger σ
     everywhere (a cautious σ head), but never above ``ceiling``: a sensor that claims more than
@@ -431,7 +433,7 @@ def _residual_fn(rec: ExcitationRecord, used: np.ndarray, sig: np.ndarray, y: np
     return f
 
 
-def fit_joint(rec: ExcitationRecord, *, sigma_max: float = 0.15, sigma_floor: float = 0.01, n_boot: int = 30,
+def fit_joint(rec: ExcitationRecord, *, sigma_max: float = SEEN_SIGMA, sigma_floor: float = 0.01, n_boot: int = 30,
               block: int = 15, max_speed: float | None = None, seed: int = 0) -> JointFit:
     """Fit the response model to one joint's excitation record (see the module docstring).
 
@@ -440,8 +442,6 @@ def fit_joint(rec: ExcitationRecord, *, sigma_max: float = 0.15, sigma_floor: fl
     bootstrap refits give the σ of each parameter; ``block`` frames per bootstrap block.
     ``max_speed`` (command rad/s), when given, is held fixed instead of fitted.
     """
-    from scipy.optimize import least_squares
-
     N = len(rec.t)
     k0 = start_index(rec)
     t_from = rec.t_cmd[k0 + 1] if k0 + 1 < len(rec.t_cmd) else rec.t_cmd[k0]
@@ -462,53 +462,18 @@ def fit_joint(rec: ExcitationRecord, *, sigma_max: float = 0.15, sigma_floor: fl
         p = ServoResponse(offset=math.nan if False else 0.0)
         return JointFit(rec.joint, p, {k: math.inf for k in JOINT_KEYS}, math.nan, math.nan, n_used, N, span, st,
                         reasons, used=used)
-    hyst = max(0.0, st["hysteresis"])
-    fixed_v = max_speed
     free = np.ones(len(PARAMS), bool)
-    if fixed_v is not None:
+    if max_speed is not None:
         free[PARAMS.index("max_speed")] = False
+    solve = _solver(free)
     f_full = _residual_fn(rec, used, sig, y)
-
-    def solve(v0, fun):
-        v0 = np.clip(v0, _LO + 1e-9, _HI - 1e-9)
-
-        def g(vf):
-            v = v0.copy()
-            v[free] = vf
-            return fun(v)
-        r = least_squares(g, v0[free], bounds=(_LO[free], _HI[free]), loss="soft_l1", f_scale=2.5,
-                          x_scale=np.array([0.05, 0.05, 0.02, 0.02, 0.02, 0.01, 1.0])[free], diff_step=1e-3,
-                          max_nfev=400)
-        v = v0.copy()
-        v[free] = r.x
-        return v, r
-
-    best = None
-    vmax0 = fixed_v if fixed_v is not None else 6.2
-    for split in (0.1, 0.5, 0.9):  # share of the hysteresis that is backlash
-        v0 = np.array([st["offset"], st["gain"], split * hyst, (1 - split) * hyst / 2, 0.05, 0.01, vmax0])
-        v, r = solve(v0, f_full)
-        if best is None or r.cost < best[1].cost:
-            best = (v, r)
-    v_hat, r_hat = best
+    v_hat, r_hat = _best_start(solve, f_full, st, max_speed)
     res = f_full(v_hat)  # σ-weighted
     q_hat = y + res * sig
     resid = y - q_hat
     rms = float(np.sqrt(np.mean(resid ** 2)))
     chi2 = float(np.sum(res ** 2) / max(1, n_used - int(free.sum())))
-
-    # moving-block bootstrap of the weighted residuals around the fit
-    rng = np.random.default_rng(seed)
-    boot = []
-    nb = int(math.ceil(n_used / block))
-    for _ in range(n_boot):
-        starts = rng.integers(0, max(1, n_used - block + 1), nb)
-        rb = np.concatenate([res[s:s + block] for s in starts])[:n_used]
-        y_b = q_hat + rb * sig
-        f_b = _residual_fn(rec, used, sig, y_b)
-        vb, _ = solve(v_hat, f_b)
-        boot.append(vb)
-    boot = np.array(boot) if boot else np.full((1, len(PARAMS)), np.nan)
+    boot = _bootstrap(solve, rec, used, sig, v_hat, res, q_hat, n_boot, block, seed)
     sd = np.std(boot, axis=0, ddof=1) if len(boot) > 1 else np.full(len(PARAMS), np.inf)
     params = ServoResponse.from_vector(v_hat)
     sigma = {k: float(sd[i]) for i, k in enumerate(PARAMS)}
@@ -524,6 +489,59 @@ def fit_joint(rec: ExcitationRecord, *, sigma_max: float = 0.15, sigma_floor: fl
             reasons.append(f"{k} uncertain: σ = {sigma[k]:.4g} exceeds {tol:.4g}")
     return JointFit(rec.joint, params, sigma, rms, chi2, n_used, N, span, st, reasons, residuals=resid,
                     used=used, boot=boot)
+
+
+def _solver(free: np.ndarray):
+    """``solve(v0, fun) -> (v, result)``: the soft-L1 least squares of residual function ``fun``
+    over the ``free`` parameters (``PARAMS`` order) from ``v0``, inside the parameters' bounds."""
+    from scipy.optimize import least_squares
+
+    def solve(v0, fun):
+        v0 = np.clip(v0, _LO + 1e-9, _HI - 1e-9)
+
+        def g(vf):
+            v = v0.copy()
+            v[free] = vf
+            return fun(v)
+        r = least_squares(g, v0[free], bounds=(_LO[free], _HI[free]), loss="soft_l1", f_scale=2.5,
+                          x_scale=np.array([0.05, 0.05, 0.02, 0.02, 0.02, 0.01, 1.0])[free], diff_step=1e-3,
+                          max_nfev=400)
+        v = v0.copy()
+        v[free] = r.x
+        return v, r
+    return solve
+
+
+def _best_start(solve, f_full, st: dict, max_speed: float | None):
+    """The best of three fits started from the settled-level fit ``st``, the hysteresis split
+    between backlash and dead band in three ways: ``(v, least_squares result)``."""
+    hyst = max(0.0, st["hysteresis"])
+    best = None
+    vmax0 = max_speed if max_speed is not None else 6.2
+    for split in (0.1, 0.5, 0.9):  # share of the hysteresis that is backlash
+        v0 = np.array([st["offset"], st["gain"], split * hyst, (1 - split) * hyst / 2, 0.05, 0.01, vmax0])
+        v, r = solve(v0, f_full)
+        if best is None or r.cost < best[1].cost:
+            best = (v, r)
+    return best
+
+
+def _bootstrap(solve, rec: ExcitationRecord, used, sig, v_hat, res, q_hat, n_boot: int, block: int,
+               seed: int) -> np.ndarray:
+    """``[n_boot, len(PARAMS)]`` refits on a moving-block bootstrap of the weighted residuals
+    ``res`` around the fit ``q_hat`` (one row of NaN without refits)."""
+    n_used = len(res)
+    rng = np.random.default_rng(seed)
+    boot = []
+    nb = int(math.ceil(n_used / block))
+    for _ in range(n_boot):
+        starts = rng.integers(0, max(1, n_used - block + 1), nb)
+        rb = np.concatenate([res[s:s + block] for s in starts])[:n_used]
+        y_b = q_hat + rb * sig
+        f_b = _residual_fn(rec, used, sig, y_b)
+        vb, _ = solve(v_hat, f_b)
+        boot.append(vb)
+    return np.array(boot) if boot else np.full((1, len(PARAMS)), np.nan)
 
 
 def cross_check(fit: "JointFit", probe: dict, window: tuple[float, float], sigma_cut: float,
@@ -576,7 +594,7 @@ def _joint_range(jcfg, margin: float = 0.1) -> tuple[float, float]:
 
 
 def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: ExcitationPlan | None = None,
-              span: tuple[float, float] | None = None, sigma_max: float = 0.15, n_boot: int = 30,
+              span: tuple[float, float] | None = None, sigma_max: float = SEEN_SIGMA, n_boot: int = 30,
               seed: int = 0, rig=None, progress: Callable[[str], None] | None = None) -> dict:
     """Calibrate the joints of a rig through its camera and ``sensor``.
 
@@ -600,100 +618,143 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
         from rig.assembly import open_rig
 
         rig = open_rig(rig_cfg, realtime=False, seed=seed)
+    run = _Run()
     try:
         names = joints or [j.name for j in rig_cfg.joints if j.name in getattr(sensor, "joints", [j.name])]
         if not names:
             raise CalibrationError(f"the sensor's joints {list(getattr(sensor, 'joints', []))} and the rig's "
                                    f"{rig_cfg.joint_names} have none in common")
         hold = {j.name: 0.5 * sum(_joint_range(j)) for j in rig_cfg.joints}
-        fits, records, probes, reasons, cuts, warnings = {}, {}, {}, [], {}, []
         for name in names:
-            _sensor_joint_check(sensor, rig, name)
-            jcfg = rig_cfg.joint(name)
-            lo, hi = _joint_range(jcfg)
-            if span is not None:
-                lo, hi = max(lo, span[0]), min(hi, span[1])
-            others = {k: v for k, v in hold.items() if k != name}
-            say(f"joint {name}: probing [{lo:.2f}, {hi:.2f}] rad")
-            if hi - lo < MIN_SPAN:
-                reasons.append(f"joint {name}: the command window [{lo:.3f}, {hi:.3f}] is {hi - lo:.2f} rad wide; need "
-                               f"{MIN_SPAN} rad (too little excitation): widen --span or the joint's limits")
-                say(f"joint {name}: not excited (window too narrow)")
-                continue
-            if hi - lo >= 2 * plan.probe_step:
-                probe = record_probe(rig, sensor, name, lo, hi, plan, others,
-                                     below=max(float(jcfg.min), lo - 0.5))
-                probes[name] = probe
-                s_cut = sigma_threshold(probe["sigma"], sigma_max)
-                # a stretch as long as the widest window excited is long enough
-                win = choose_window(probe, s_cut, enough=plan.max_window)
-                if win is not None:  # keep clear of the slack beyond the ends
-                    win = (max(lo, win[0] + plan.edge_margin), min(hi, win[1] - plan.edge_margin))
-            else:
-                win, s_cut = (lo, hi), sigma_max
-            cuts[name] = s_cut
-            if win is not None and win[1] - win[0] > plan.max_window:
-                c = 0.5 * (win[0] + win[1])
-                win = (c - plan.max_window / 2, c + plan.max_window / 2)
-            if win is None or win[1] - win[0] < MIN_SPAN:
-                w = 0.0 if win is None else max(0.0, win[1] - win[0])
-                med = float(np.nanmedian(probes[name]["sigma"])) if name in probes else math.nan
-                reasons.append(f"joint {name}: the sensor sees it over {w:.2f} rad of command only "
-                               f"(σ ≤ {s_cut:.3g} rad; its median σ over the range is {med:.3g} rad); need "
-                               f"{MIN_SPAN} rad: the sensor is too poor to calibrate with"
-                               + (", or the window too narrow (widen --span)" if span is not None else ""))
-                say(f"joint {name}: not excited (no window the sensor sees)")
-                rig.servos[name].command(hold[name])
-                continue
-            say(f"joint {name}: exciting [{win[0]:.2f}, {win[1]:.2f}] rad")
-            rec = record_excitation(rig, sensor, name, win, plan, others, tick=abs(float(jcfg.rad_per_tick)))
-            records[name] = rec
-            say(f"joint {name}: fitting {len(rec.t)} frames")
-            fit = fit_joint(rec, sigma_max=s_cut, n_boot=n_boot, seed=seed)
-            if name in probes and fit.trusted:
-                fit.cross = cross_check(fit, probes[name], win, s_cut)
-                if fit.cross and fit.cross["rms"] > MAX_CROSS_RMS:
-                    # The cross-check tests the static map's extrapolation over the range; the
-                    # dynamics (backlash and dead band: up against down at the same pose, where a
-                    # pose-dependent sensor error cancels; τ, dead time and speed: the steps)
-                    # passed their own checks inside the window, so they stay trusted
-                    c = fit.cross
-                    fit.static_reason = (
-                        f"the sensor disagrees with the fitted map by {c['rms']:.3f} rad RMS (bias {c['bias']:+.3f}) on "
-                        f"the other stretch it sees, [{c['span'][0]:.2f}, {c['span'][1]:.2f}] rad of command, against "
-                        f"{c['rms_inside']:.3f} rad inside the window: the network's own error (a gain or offset of its "
-                        f"reading), not the servo's, would go into the static map (limit {MAX_CROSS_RMS} rad). The "
-                        "offset and gain are written as the loop's starting point only (static_map_trusted = false: "
-                        "the loop learns the map online); the dynamics are trusted")
-                    warnings.append(f"joint {name}: {fit.static_reason}")
-            fits[name] = fit
-            reasons += [f"joint {name}: {r}" for r in fit.reasons]
-            rig.servos[name].command(hold[name])
-        delivery = np.concatenate([r.delivery for r in records.values()]) if records else np.zeros(1)
-        compute = np.concatenate([r.compute for r in records.values()]) if records else np.zeros(1)
+            _calibrate_joint(run, rig, rig_cfg, sensor, name, hold, plan, span, sigma_max, n_boot, seed, say)
+        delivery = np.concatenate([r.delivery for r in run.records.values()]) if run.records else np.zeros(1)
+        compute = np.concatenate([r.compute for r in run.records.values()]) if run.records else np.zeros(1)
         latency = float(np.median(delivery) + np.median(compute))
     finally:
         if own:
             rig.close()
-    out = {"trusted": not reasons, "reasons": reasons, "warnings": warnings, "joints": fits, "names": names,
-           "sigma_cut": cuts,
-           "records": records, "probes": probes,
+    out = {"trusted": not run.reasons, "reasons": run.reasons, "warnings": run.warnings, "joints": run.fits,
+           "names": names, "sigma_cut": run.cuts,
+           "records": run.records, "probes": run.probes,
            "vision_latency": latency, "delivery_p50": float(np.median(delivery)),
            "compute_p50": float(np.median(compute)), "calibration": None}
-    if not reasons:
-        tables = {}
-        for name, fit in fits.items():
-            v = fit.values()
-            v["max_speed"] = fit.params.max_speed * abs(fit.params.gain)  # joint side, as controller.plant has it
-            if not fit.static_trusted:
-                v["static_map_trusted"] = False
-            tables[name] = {**v, "sigma": {k: fit.sigma[k] for k in JOINT_KEYS},
-                            "fit": {"residual_rms": fit.residual_rms, "chi2_dof": fit.chi2_dof, "frames": fit.frames,
-                                    "span": list(fit.span)}}
-        model = getattr(sensor, "name", None) or getattr(sensor, "path", None) or type(sensor).__name__
-        out["calibration"] = new_calibration(tables, rig=rig_cfg.path, model=str(model),
-                                             vision_latency=latency, camera_latency=out["delivery_p50"])
+    if not run.reasons:
+        out["calibration"] = _calibration(run.fits, rig_cfg, sensor, latency, out["delivery_p50"])
     return out
+
+
+@dataclass
+class _Run:
+    """What ``calibrate`` gathers joint by joint: fits, records, probes, σ cuts (rad), the reasons
+    against trusting it and the warnings."""
+
+    fits: dict = field(default_factory=dict)
+    records: dict = field(default_factory=dict)
+    probes: dict = field(default_factory=dict)
+    reasons: list = field(default_factory=list)
+    cuts: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+
+
+def _calibrate_joint(run: _Run, rig, rig_cfg, sensor, name: str, hold: dict, plan: ExcitationPlan, span,
+                     sigma_max: float, n_boot: int, seed: int, say) -> None:
+    """Probe, excite and fit joint ``name`` (the others held at ``hold``, rad) into ``run``;
+    the joint is left at its hold position."""
+    _sensor_joint_check(sensor, rig, name)
+    jcfg = rig_cfg.joint(name)
+    lo, hi = _joint_range(jcfg)
+    if span is not None:
+        lo, hi = max(lo, span[0]), min(hi, span[1])
+    others = {k: v for k, v in hold.items() if k != name}
+    say(f"joint {name}: probing [{lo:.2f}, {hi:.2f}] rad")
+    if hi - lo < MIN_SPAN:
+        run.reasons.append(f"joint {name}: the command window [{lo:.3f}, {hi:.3f}] is {hi - lo:.2f} rad wide; need "
+                           f"{MIN_SPAN} rad (too little excitation): widen --span or the joint's limits")
+        say(f"joint {name}: not excited (window too narrow)")
+        return
+    win, s_cut = _window(run, rig, sensor, name, jcfg, (lo, hi), plan, others, sigma_max)
+    run.cuts[name] = s_cut
+    if win is None or win[1] - win[0] < MIN_SPAN:
+        w = 0.0 if win is None else max(0.0, win[1] - win[0])
+        med = float(np.nanmedian(run.probes[name]["sigma"])) if name in run.probes else math.nan
+        run.reasons.append(f"joint {name}: the sensor sees it over {w:.2f} rad of command only "
+                           f"(σ ≤ {s_cut:.3g} rad; its median σ over the range is {med:.3g} rad); need "
+                           f"{MIN_SPAN} rad: the sensor is too poor to calibrate with"
+                           + (", or the window too narrow (widen --span)" if span is not None else ""))
+        say(f"joint {name}: not excited (no window the sensor sees)")
+        rig.servos[name].command(hold[name])
+        return
+    say(f"joint {name}: exciting [{win[0]:.2f}, {win[1]:.2f}] rad")
+    rec = record_excitation(rig, sensor, name, win, plan, others, tick=abs(float(jcfg.rad_per_tick)))
+    run.records[name] = rec
+    say(f"joint {name}: fitting {len(rec.t)} frames")
+    fit = fit_joint(rec, sigma_max=s_cut, n_boot=n_boot, seed=seed)
+    if name in run.probes and fit.trusted:
+        _check_static_map(fit, run.probes[name], win, s_cut)
+        if fit.static_reason:
+            run.warnings.append(f"joint {name}: {fit.static_reason}")
+    run.fits[name] = fit
+    run.reasons += [f"joint {name}: {r}" for r in fit.reasons]
+    rig.servos[name].command(hold[name])
+
+
+def _window(run: _Run, rig, sensor, name: str, jcfg, lo_hi: tuple[float, float], plan: ExcitationPlan,
+            others: dict, sigma_max: float) -> tuple[tuple[float, float] | None, float]:
+    """The excitation window (command rad, or None where the sensor sees no stretch) inside
+    ``lo_hi`` and the σ cut (rad) that decided it: from a probe (kept in ``run.probes``) where the
+    range holds two probe steps, else the whole range at ``sigma_max``; at most ``plan.max_window``
+    wide, centred."""
+    lo, hi = lo_hi
+    if hi - lo >= 2 * plan.probe_step:
+        probe = record_probe(rig, sensor, name, lo, hi, plan, others, below=max(float(jcfg.min), lo - 0.5))
+        run.probes[name] = probe
+        s_cut = sigma_threshold(probe["sigma"], sigma_max)
+        # a stretch as long as the widest window excited is long enough
+        win = choose_window(probe, s_cut, enough=plan.max_window)
+        if win is not None:  # keep clear of the slack beyond the ends
+            win = (max(lo, win[0] + plan.edge_margin), min(hi, win[1] - plan.edge_margin))
+    else:
+        win, s_cut = (lo, hi), sigma_max
+    if win is not None and win[1] - win[0] > plan.max_window:
+        c = 0.5 * (win[0] + win[1])
+        win = (c - plan.max_window / 2, c + plan.max_window / 2)
+    return win, s_cut
+
+
+def _check_static_map(fit: JointFit, probe: dict, win: tuple[float, float], s_cut: float) -> None:
+    """Cross-check a trusted fit's static map against the probe outside the window
+    (:func:`cross_check`): ``fit.cross``, and ``fit.static_reason`` where it misses by more than
+    :data:`MAX_CROSS_RMS`."""
+    fit.cross = cross_check(fit, probe, win, s_cut)
+    if fit.cross and fit.cross["rms"] > MAX_CROSS_RMS:
+        # The cross-check tests the static map's extrapolation over the range; the dynamics
+        # (backlash and dead band: up against down at the same pose, where a pose-dependent sensor
+        # error cancels; τ, dead time and speed: the steps) passed their own checks inside the
+        # window, so they stay trusted
+        c = fit.cross
+        fit.static_reason = (
+            f"the sensor disagrees with the fitted map by {c['rms']:.3f} rad RMS (bias {c['bias']:+.3f}) on "
+            f"the other stretch it sees, [{c['span'][0]:.2f}, {c['span'][1]:.2f}] rad of command, against "
+            f"{c['rms_inside']:.3f} rad inside the window: the network's own error (a gain or offset of its "
+            f"reading), not the servo's, would go into the static map (limit {MAX_CROSS_RMS} rad). The "
+            "offset and gain are written as the loop's starting point only (static_map_trusted = false: "
+            "the loop learns the map online); the dynamics are trusted")
+
+
+def _calibration(fits: dict, rig_cfg, sensor, latency: float, camera_latency: float) -> dict:
+    """The calibration dict (``controller.calibration.new_calibration``) of trusted ``fits``."""
+    tables = {}
+    for name, fit in fits.items():
+        v = fit.values()
+        v["max_speed"] = fit.params.max_speed * abs(fit.params.gain)  # joint side, as controller.plant has it
+        if not fit.static_trusted:
+            v["static_map_trusted"] = False
+        tables[name] = {**v, "sigma": {k: fit.sigma[k] for k in JOINT_KEYS},
+                        "fit": {"residual_rms": fit.residual_rms, "chi2_dof": fit.chi2_dof, "frames": fit.frames,
+                                "span": list(fit.span)}}
+    model = getattr(sensor, "name", None) or getattr(sensor, "path", None) or type(sensor).__name__
+    return new_calibration(tables, rig=rig_cfg.path, model=str(model), vision_latency=latency,
+                           camera_latency=camera_latency)
 
 
 def summary(result: dict, rig_cfg=None) -> dict:

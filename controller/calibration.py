@@ -6,8 +6,8 @@
 - drives its servos through :func:`compensated_servos` (:class:`CompensatedServo`, feed-forward of
   offset, gain, dead band and backlash by :class:`Compensator`), so the servo it sees is an ideal
   position servo in joint radians;
-- takes that servo's plant from :func:`plant_figures` (for ``controller.plant.ServoPlant.calibrated``)
-  and the filter's process model from :func:`filter_params` (for ``estimation.JointFilter(params=)``);
+- takes that servo's plant from :func:`plant_figures` (for ``controller.plant.ServoPlant.calibrated``;
+  ``controller.loop_parts`` builds the loop's plants, law and filter from it);
 - :func:`process_model` gives the fitted linear response as a python-control transfer function.
 
 Format (TOML; rad, s)::
@@ -282,29 +282,6 @@ def plant_figures(calib: dict, name: str) -> dict[str, float]:
            "backlash": 0.0, "deadband": 0.0}
     if "max_speed" in j:
         out["max_speed"] = float(j["max_speed"])
-    return out
-
-
-def filter_params(calib: dict, compensated: bool = True) -> dict[str, dict[str, float]]:
-    """Per joint the process model ``estimation.JointFilter(params=...)`` takes (rad, s).
-
-    ``compensated=True`` (the loop drives :class:`CompensatedServo`): the ideal servo of
-    :func:`plant_figures`. ``False`` (raw servo commands): the fitted static map, with the slack
-    folded into the filter's dead band (its model has no backlash state; a move settles
-    ``gain·(deadband + backlash/2)`` short of the static map either way, which is what its dead
-    band does)."""
-    out = {}
-    for n, j in calib["joint"].items():
-        if compensated:
-            p = plant_figures(calib, n)
-        else:
-            g = float(j["gain"])
-            p = {"tau": float(j["tau"]), "dead_time": float(j["dead_time"]), "offset": float(j["offset"]), "gain": g,
-                 "deadband": abs(g) * (float(j["deadband"]) + float(j["backlash"]) / 2),
-                 "backlash": abs(g) * float(j["backlash"])}
-            if "max_speed" in j:
-                p["max_speed"] = float(j["max_speed"])
-        out[n] = p
     return out
 
 

@@ -33,6 +33,7 @@ from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import Callable, Mapping
 
+from controller.blind import FEEDBACK_SIGMA
 from controller.design import Design, design_pid
 from controller.plant import NominalServo, ServoPlant
 
@@ -69,14 +70,15 @@ class JointLaw:
         integrate_band: |r − r_m| (rad) over which the feedback fades in as the reference model
             arrives (none beyond it; integration only in its inner half). Default: twice the
             servo's linear band ``tau · max_speed``, at least 0.1 rad.
-        sigma_max: an estimate less certain than this (rad) is not fed back.
+        sigma_max: an estimate less certain than this (rad) is not fed back (default
+            ``controller.blind.FEEDBACK_SIGMA``, 0.1).
         feedforward: optional ``ff(r, u_prev) -> u`` replacing the static inverse (for a
             calibration's compensation of backlash and dead band).
     """
 
     def __init__(self, plant: ServoPlant, design: Design, q_min: float, q_max: float, *,
                  rate_limit: float | None = None, integrate_band: float | None = None,
-                 feedforward: FeedForward | None = None, sigma_max: float = 0.1) -> None:
+                 feedforward: FeedForward | None = None, sigma_max: float = FEEDBACK_SIGMA) -> None:
         if not q_min < q_max:
             raise ValueError(f"joint {plant.name!r}: limits {q_min} .. {q_max} rad are empty")
         self.plant, self.design = plant, design
