@@ -201,7 +201,7 @@ def simulated_rig(rig: str = "sim"):
     on hardware use ``i2j servo``. A simulated joint's own keys in the rig file (offset, gain,
     backlash, … of ``rig.rigfile.SIM_KEYS``) are the imperfections injected."""
     from rig.errors import RigFileError
-    from rig.rigfile import load_rig
+    from rig.load import load_rig
 
     cfg = load_rig(rig)
     real = [j.name for j in cfg.joints if j.servo != "sim"] + (["camera"] if cfg.camera.source != "sim" else [])

@@ -34,7 +34,7 @@ def record_bench_run(path, model: str = "sim", targets: int = 20, seed: int = 0,
     from controller.servo_loop import build_loop, loop_threads
     from i2j.sensor import JointSensor
     from rig.assembly import open_rig
-    from rig.rigfile import load_rig
+    from rig.load import load_rig
     from rig.telemetry import Recorder
 
     cfg = load_rig("sim")

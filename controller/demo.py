@@ -21,7 +21,7 @@ from controller.limits import check_targets, limits_from_rig, parse_targets
 
 def _open(rig_arg: str, seed: int = 0, **kw):
     from rig.assembly import open_rig
-    from rig.rigfile import load_rig
+    from rig.load import load_rig
 
     cfg = load_rig(rig_arg)
     return cfg, (lambda: open_rig(cfg, realtime=False, seed=seed, **kw))

@@ -231,7 +231,7 @@ def acquire_dataset(rig: str, out: str | Path, n: int, *, seed: int = 0, progres
     """``i2j dataset acquire``: the protocol on any rig (``rig``: a rig file or ``sim``), ``n``
     samples into ``out`` (created or resumed). Returns the acquisition summary."""
     from rig.assembly import open_rig
-    from rig.rigfile import load_rig
+    from rig.load import load_rig
 
     cfg = load_rig(rig)
     out = Path(out)

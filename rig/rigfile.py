@@ -249,12 +249,3 @@ def read_toml(path: str | os.PathLike, what: str, missing_hint: str, error: type
     except tomllib.TOMLDecodeError as e:
         raise error(f"{what} {p} is not valid TOML: {e}") from None
 
-
-def __getattr__(name: str):
-    # ``from rig.rigfile import load_rig`` (the name's old home) keeps working until every caller
-    # imports it from ``rig`` (or ``rig.load``); the import is deferred, so no circle at load time
-    if name == "load_rig":
-        from rig.load import load_rig
-
-        return load_rig
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

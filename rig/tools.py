@@ -14,7 +14,7 @@ import time
 from typing import Any
 
 from rig.errors import HardwareError, I2JError, RigFileError
-from rig.rigfile import JointConfig, RigConfig, load_rig
+from rig.rigfile import JointConfig, RigConfig
 
 log = logging.getLogger(__name__)
 

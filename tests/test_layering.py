@@ -54,9 +54,8 @@ def test_static_imports_follow_the_layers(pkg):
 # No import circles, function-level imports included; the runtime path imports no training code.
 
 PACKAGES = ("i2j", "controller", "estimation", "rig")
-#: Circles the restructuring of another branch removes (rig/rigfile.py's load_rig ↔ rig/sim, issue 14).
-#: TODO(issue 14, the rig branch): empty this at merge; the test then holds the whole project to no circle.
-KNOWN_CIRCLES = ({"rig.rigfile", "rig.sim", "rig.sim.default", "rig.sim.servo", "rig.sim.sim_arm"},)
+#: Circles allowed among the project's modules: none.
+KNOWN_CIRCLES: tuple[set[str], ...] = ()
 
 
 def _modules() -> dict[str, Path]:

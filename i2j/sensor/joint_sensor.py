@@ -31,9 +31,10 @@ from i2j.sensor.preprocess import Preprocess
 from i2j.sensor.readout import ReadOut
 
 #: σ (rad) above which a reading is blind (the camera cannot tell the joint there: tendon slack),
-#: for a checkpoint without its own ``blind_sigma``: the control law's trust limit (a reading
-#: with a larger σ does not steer the joint).
-BLIND_SIGMA = 0.1
+#: for a checkpoint without its own ``blind_sigma``. The loop's filter counts such a reading as one
+#: in 30 frames (estimation's ``wide_sigma``); controller.blind names the stricter thresholds of
+#: acting on an estimate and of calibration's frame selection.
+BLIND_SIGMA = 0.2
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 SHIPPED = ("sim", "ccr-real")
