@@ -7,7 +7,7 @@
 final joints), ``i2j bench filter --json``, ``i2j calibrate --rig sim --model sim --json``,
 ``i2j demo`` then ``i2j replay demo.rrd --json`` (recorded readings and the network re-run), and
 the shipped models' readings (value and σ per joint, the plain network on one thread) on a fixed
-set of frames: 24 simulated frames (seed 7) and every 40th real photograph. ``compare`` prints, per figure, whether it is
+set of frames: 24 simulated frames (seed 7) and every 40th real photograph. Every model is loaded plain (not traced) so that the record repeats. ``compare`` prints, per figure, whether it is
 bit-identical, and the difference where it is not. Figures that move between two records of
 the same code (``--noise``: a second "before" record) are run-to-run variation — wall-clock
 timings, and what the wall clock feeds (the calibration's measured vision latency) — and are
@@ -34,8 +34,19 @@ def _toml(path: Path) -> dict:
     return d
 
 
+#: Runs the command line with every JointSensor plain (its trace at load turned off): whether the traced
+#: form is kept is decided by a timing race at load, and the two forms read 1e-7 rad apart.
+_PLAIN_CLI = """
+import sys
+from i2j.sensor import JointSensor
+JointSensor._try_trace = lambda self: None
+from i2j.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def _i2j(*args: str, cwd: str) -> dict:
-    r = subprocess.run([sys.executable, "-m", "i2j", *args], capture_output=True, text=True, cwd=cwd)
+    r = subprocess.run([sys.executable, "-c", _PLAIN_CLI, *args], capture_output=True, text=True, cwd=cwd)
     if r.returncode not in (0, 1):
         raise SystemExit(f"i2j {' '.join(args)} failed ({r.returncode}):\n{r.stderr[-2000:]}")
     return json.loads(r.stdout.strip().splitlines()[-1]) | {"_exit": r.returncode}
