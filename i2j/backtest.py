@@ -1,0 +1,338 @@
+"""The rolling-origin backtest: how a recipe reads the *next* photographs, at several origins.
+
+The real rig drifts and jumps at unpredictable times, so one train/test split cannot choose a
+recipe (DESIGN.md, "The physics that bounds the figures"). For each origin ``o`` a recipe is
+fitted on samples before ``o`` only (time order, oldest first) and scored on the next
+``horizon`` samples; with ``adapt = n`` it is then adapted on samples ``o … o+n−1`` and scored on
+``o+n … o+horizon−1``. The nearest-neighbour baseline (:func:`knn_recipe` with its defaults: 3-NN
+over the newest 100) runs on the same protocol, and :func:`table` gives each recipe's figures
+per origin, their mean, and the ratio of its MAE to the baseline's.
+
+A *recipe* is a name and a function ``fit(ds, train_idx) -> reader``; a *reader* has
+``predict(images) -> (value, sigma)``, rad ``[N, J]`` in the data set's joint order (as
+:class:`i2j.sensor.JointSensor`); a recipe that adapts has ``adapt(reader, ds, adapt_idx,
+train_idx) -> reader``. ``ds`` is a :class:`rig.dataset.Dataset` (or anything with ``joints``,
+``labels()``, ``image(i)`` and ``len``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from i2j.knn import KnnFeatures, features, fit_knn
+from i2j.metrics import per_joint
+
+#: The figures the table shows per origin, and their mean over origins.
+KEYS = ("mae", "median", "lt_0.05", "cover_2s")
+#: The targets of issue 16 on joint b: MAE ≤ 0.85 × the baseline's on every origin; the mean 2σ
+#: coverage over origins within 90–97 %.
+TARGET_RATIO = 0.85
+TARGET_COVER = (0.90, 0.97)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A way to build a reader from the samples before an origin (and, optionally, to adapt it)."""
+
+    name: str
+    fit: Callable[[Any, list[int]], Any]
+    adapt: Callable[[Any, Any, list[int], list[int]], Any] | None = None
+
+
+class CachedImages:
+    """A data set whose images are read from disk once (a backtest reads each many times)."""
+
+    def __init__(self, ds) -> None:
+        self.ds, self.joints, self.root = ds, list(ds.joints), getattr(ds, "root", None)
+        self._images: dict[int, np.ndarray] = {}
+        self._labels = np.asarray(ds.labels(), np.float64)
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def labels(self, true: bool = False) -> np.ndarray:
+        return self.ds.labels(true) if true else self._labels
+
+    def image(self, i: int) -> np.ndarray:
+        i = int(i)
+        if i not in self._images:
+            self._images[i] = self.ds.image(i)
+        return self._images[i]
+
+    def images(self, indices: Sequence[int] | None = None):
+        for i in (range(len(self)) if indices is None else indices):
+            yield self.image(i)
+
+
+def check_origins(origins: Sequence[int], n: int, horizon: int, adapt: int) -> list[int]:
+    """The origins as ints, each with at least one sample before it and one to score after."""
+    out = [int(o) for o in origins]
+    if not out:
+        raise ValueError("a backtest needs at least one origin")
+    for o in out:
+        if not 1 <= o or o + adapt >= min(n, o + horizon):
+            raise ValueError(f"origin {o}: needs samples before it and at least one to score in "
+                             f"{o + adapt}:{min(n, o + horizon)} (data set of {n}, horizon {horizon}, adapt {adapt})")
+    if adapt < 0 or horizon < 1:
+        raise ValueError(f"horizon {horizon} must be ≥ 1 and adapt {adapt} ≥ 0")
+    return out
+
+
+def run_origin(ds, recipe: Recipe, origin: int, horizon: int = 100, adapt: int = 0, start: int = 0) -> dict:
+    """One origin: fit on ``start … origin−1``, adapt on the next ``adapt``, score on the rest."""
+    train_idx = list(range(start, origin))
+    stop = min(len(ds), origin + horizon)
+    adapt_idx = list(range(origin, origin + adapt))
+    test_idx = list(range(origin + adapt, stop))
+    t0 = time.perf_counter()
+    reader = recipe.fit(ds, train_idx)
+    fit_s = time.perf_counter() - t0
+    adapt_s = None
+    if adapt:
+        if recipe.adapt is None:
+            raise ValueError(f"recipe {recipe.name!r} does not adapt: run it with adapt 0")
+        t1 = time.perf_counter()
+        reader = recipe.adapt(reader, ds, adapt_idx, train_idx)
+        adapt_s = time.perf_counter() - t1
+    value, sigma = reader.predict([ds.image(i) for i in test_idx])
+    truth = np.asarray(ds.labels(), np.float64)[test_idx]
+    return {"origin": origin, "train": [start, origin], "adapt": [origin, origin + adapt] if adapt else None,
+            "test": [origin + adapt, stop], "fit_s": fit_s, "adapt_s": adapt_s,
+            "joints": per_joint(value, sigma, truth, list(ds.joints)),
+            "pred": np.asarray(value, np.float64), "sigma": None if sigma is None else np.asarray(sigma, np.float64)}
+
+
+def backtest(ds, recipe: Recipe, origins: Sequence[int] = (500, 600, 700), horizon: int = 100,
+             adapt: int = 0, start: int = 0) -> dict:
+    """Run ``recipe`` at every origin. Returns ``{"recipe", "adapt", "horizon", "origins": [per
+    origin :func:`run_origin`], "mean": {joint: {key: mean over origins}}}``."""
+    origins = check_origins(origins, len(ds), horizon, adapt)
+    per = [run_origin(ds, recipe, o, horizon, adapt, start) for o in origins]
+    joints = list(ds.joints)
+    mean = {j: {k: float(np.mean([p["joints"][j][k] for p in per])) for k in KEYS} for j in joints}
+    return {"recipe": recipe.name, "adapt": adapt, "horizon": horizon, "origins": per, "mean": mean}
+
+
+def ratios(result: dict, baseline: dict, joint: str = "b") -> list[float]:
+    """MAE of ``result`` over the baseline's at each origin (the same origins, in order)."""
+    a = [p["origin"] for p in result["origins"]]
+    b = [p["origin"] for p in baseline["origins"]]
+    if a != b or [p["test"] for p in result["origins"]] != [p["test"] for p in baseline["origins"]]:
+        raise ValueError(f"the result's origins {a} or test blocks differ from the baseline's {b}: "
+                         "run the baseline on the same protocol (origins, horizon, adapt)")
+    out = []
+    for p, q in zip(result["origins"], baseline["origins"]):
+        m, m0 = p["joints"][joint]["mae"], q["joints"][joint]["mae"]
+        out.append(m / m0 if m0 > 0 else (1.0 if m == 0 else float("inf")))
+    return out
+
+
+def meets_targets(result: dict, baseline: dict, joint: str = "b") -> dict:
+    """Issue 16's unadapted targets: ``{"ratio_ok", "cover_ok", "worst_ratio", "mean_cover"}``."""
+    r = ratios(result, baseline, joint)
+    c = result["mean"][joint]["cover_2s"]
+    return {"ratio_ok": bool(max(r) <= TARGET_RATIO), "cover_ok": bool(TARGET_COVER[0] <= c <= TARGET_COVER[1]),
+            "worst_ratio": float(max(r)), "mean_cover": float(c)}
+
+
+def _fmt(x: float, pct: bool = False) -> str:
+    if x is None or not np.isfinite(x):
+        return "—"
+    return f"{100 * x:.0f} %" if pct else f"{x:.3f}"
+
+
+def table(results: Sequence[dict], baseline: dict, joint: str = "b") -> str:
+    """A markdown table: one row per recipe and origin (and its mean), the baseline's ratio."""
+    lines = [f"| recipe ({joint}) | origin | test | MAE | median | < 0.05 | 2σ holds | ratio to 3-NN | fit s |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for res in results:
+        r = ratios(res, baseline, joint)
+        for p, q in zip(res["origins"], r):
+            m = p["joints"][joint]
+            lines.append(f"| {res['recipe']} | {p['origin']} | {p['test'][0]}–{p['test'][1] - 1} | {_fmt(m['mae'])} | "
+                         f"{_fmt(m['median'])} | {_fmt(m['lt_0.05'], True)} | {_fmt(m['cover_2s'], True)} | "
+                         f"{_fmt(q)} | {p['fit_s'] + (p['adapt_s'] or 0):.1f} |")
+        mm = res["mean"][joint]
+        lines.append(f"| **{res['recipe']}** | mean | | **{_fmt(mm['mae'])}** | {_fmt(mm['median'])} | "
+                     f"{_fmt(mm['lt_0.05'], True)} | {_fmt(mm['cover_2s'], True)} | worst {_fmt(max(r))} | |")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------
+# The nearest-neighbour recipes (the baseline and its variants).
+
+
+class KnnSensor:
+    """A :class:`i2j.knn.KnnReader` behind the reader interface: images in, value and σ out."""
+
+    def __init__(self, reader, joints: Sequence[str]) -> None:
+        self.reader, self.joints = reader, list(joints)
+
+    def predict(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        return self.reader.predict(images)
+
+
+def _feature_bank(ds, idx: Sequence[int], spec: KnnFeatures, cache: dict) -> np.ndarray:
+    missing = [i for i in idx if i not in cache]
+    if missing:
+        for i, f in zip(missing, features([ds.image(i) for i in missing], spec)):
+            cache[i] = f
+    return np.stack([cache[i] for i in idx])
+
+
+def knn_recipe(window: int = 100, k: int = 3, spec: KnnFeatures = KnnFeatures(), weighting: str = "uniform",
+               calib: int = 20, level: int = 0, shrink: float = 1.0, adapt_level: int | None = None,
+               history: int = 1, name: str | None = None) -> Recipe:
+    """k-NN over the newest ``window`` samples before the origin (0: all of them), each side's
+    reading corrected by the level of its newest ``level`` samples (:func:`i2j.knn.fit_knn`).
+    σ is calibrated on the ``calib`` samples after each of ``history`` pseudo-origins before
+    the origin, read by the same reader fitted on the ``window`` before them. Its adaptation puts the new frames in the bank (the oldest dropped so the bank keeps its
+    size), calibrates σ on them read from the old bank, and takes the level from the newest
+    ``adapt_level`` (default: ``level``)."""
+    cache: dict[int, np.ndarray] = {}
+
+    def fit(ds, train_idx):
+        idx = train_idx[-(window + calib * history):] if window else train_idx
+        labels = np.asarray(ds.labels(), np.float64)[idx]
+        bank = _feature_bank(ds, idx, spec, cache)
+        return KnnSensor(fit_knn(bank, labels, spec, k, weighting, calib, level=level, shrink=shrink,
+                                 window=window, history=history), ds.joints)
+
+    def adapt(reader, ds, adapt_idx, train_idx):
+        idx = (train_idx[-window:] if window else train_idx)
+        keep = idx[len(adapt_idx):] if window else idx
+        all_idx = list(keep) + list(adapt_idx)
+        labels = np.asarray(ds.labels(), np.float64)[all_idx]
+        lv = level if adapt_level is None else adapt_level
+        return KnnSensor(fit_knn(_feature_bank(ds, all_idx, spec, cache), labels, spec, k, weighting,
+                                 calib=len(adapt_idx), level=lv, shrink=shrink), ds.joints)
+
+    label = name or f"{k}-NN over newest {window or 'all'}" + (f", level of newest {level} a side" if level else "")
+    return Recipe(label, fit, adapt)
+
+
+BASELINE = knn_recipe  # the baseline is knn_recipe() with its defaults
+
+
+# ------------------------------------------------------------------------------------------
+# The CNN recipes: i2j.train on the samples before the origin, i2j.adapt on the new frames.
+
+
+def cnn_recipe(config, window: int = 0, val: int = 0, name: str = "cnn", workdir=None, adapt_config=None) -> Recipe:
+    """``i2j.train.train`` with ``config`` (a :class:`i2j.train.TrainConfig`) on the newest
+    ``window`` samples before the origin (0: all), the newest ``val`` of them held out to
+    validate and calibrate σ (0: none; the config's forward block or the training residuals
+    calibrate it). With ``workdir`` each origin's checkpoint is written there; adaptation is
+    :func:`i2j.adapt.adapt_checkpoint` with ``adapt_config`` (needs ``workdir``)."""
+    from pathlib import Path
+
+    trained: dict[tuple[int, int, int], Any] = {}  # one training per sample range, shared by wrappers
+
+    def fit(ds, train_idx):
+        from i2j.train import train
+
+        key = (train_idx[0], train_idx[-1], len(train_idx))
+        if key in trained:
+            return trained[key]
+        idx = train_idx[-window:] if window else list(train_idx)
+        tr, va = (idx[:-val], idx[-val:]) if val else (idx, None)
+        out = None if workdir is None else Path(workdir) / f"{name.replace(' ', '_')}-{train_idx[-1] + 1}-{len(train_idx)}.pt"
+        res = train(ds.ds if isinstance(ds, CachedImages) else ds, tr, va, config, out=out, progress=False)
+        res.sensor.checkpoint_path = out
+        trained[key] = res.sensor
+        return res.sensor
+
+    def adapt(sensor, ds, adapt_idx, train_idx):
+        from i2j.adapt import adapt_checkpoint
+        from i2j.sensor import JointSensor
+
+        src = getattr(sensor, "checkpoint_path", None)
+        if src is None:
+            raise ValueError(f"recipe {name!r} adapts a written checkpoint: give it a workdir")
+        out = Path(src).with_name(Path(src).stem + f"-adapted{len(adapt_idx)}.pt")
+        adapt_checkpoint(str(src), ds.ds if isinstance(ds, CachedImages) else ds, adapt_idx, out, adapt_config)
+        return JointSensor.load(out)
+
+    return Recipe(name, fit, adapt)
+
+
+# ------------------------------------------------------------------------------------------
+# Wrappers: a level correction from held-out newest samples; an average of readers.
+
+
+class LevelledReader:
+    """A reader whose value has a per-side offset subtracted (side by its own reading)."""
+
+    def __init__(self, base, split: np.ndarray, offset: np.ndarray, sigma_scale: np.ndarray | None = None) -> None:
+        self.base, self.split, self.offset = base, np.asarray(split), np.asarray(offset)
+        self.sigma_scale = None if sigma_scale is None else np.asarray(sigma_scale)
+        self.joints = getattr(base, "joints", None)
+
+    def predict(self, images):
+        v, s = self.base.predict(images)
+        v = np.asarray(v, np.float64)
+        side = (v >= self.split[None, :]).astype(int)
+        v = v - np.take_along_axis(self.offset, side, 0)
+        if s is not None and self.sigma_scale is not None:
+            s = np.asarray(s, np.float64) * self.sigma_scale
+        return v, s
+
+
+def side_offsets(pred: np.ndarray, truth: np.ndarray, split: np.ndarray, shrink: float = 1.0) -> np.ndarray:
+    """Per side (by the label) and joint ``[2, J]``: ``shrink`` × the mean error (pred − truth);
+    0 where a side has fewer than 2 samples."""
+    out = np.zeros((2, truth.shape[1]))
+    for j in range(truth.shape[1]):
+        for s, sel in enumerate((truth[:, j] < split[j], truth[:, j] >= split[j])):
+            if sel.sum() >= 2:
+                out[s, j] = shrink * (pred[sel, j] - truth[sel, j]).mean()
+    return out
+
+
+def level_recipe(base: Recipe, hold: int = 20, shrink: float = 1.0, name: str | None = None,
+                 keep: dict | None = None) -> Recipe:
+    """``base`` fitted without the newest ``hold`` samples; their mean error per side (the
+    rig's level now against what the reader learnt) is subtracted from its readings. With
+    ``keep`` (a dict) the base reader of each origin is kept there, keyed by the origin."""
+
+    def fit(ds, train_idx):
+        inner = base.fit(ds, list(train_idx[:-hold]))
+        held = list(train_idx[-hold:])
+        v, _ = inner.predict([ds.image(i) for i in held])
+        y = np.asarray(ds.labels(), np.float64)[held]
+        split = np.median(np.asarray(ds.labels(), np.float64)[train_idx], axis=0)
+        if keep is not None:
+            keep[train_idx[-1] + 1] = inner
+        return LevelledReader(inner, split, side_offsets(np.asarray(v, np.float64), y, split, shrink))
+
+    return Recipe(name or f"{base.name}, level of newest {hold}", fit)
+
+
+class MeanReader:
+    """The weighted mean of several readers' values; σ² the weighted mean of their σ² plus
+    the spread of their values."""
+
+    def __init__(self, readers: Sequence, weights: Sequence[float]) -> None:
+        self.readers, self.weights = list(readers), np.asarray(weights, np.float64) / np.sum(weights)
+
+    def predict(self, images):
+        out = [r.predict(images) for r in self.readers]
+        v = np.stack([np.asarray(o[0], np.float64) for o in out])
+        s = np.stack([np.asarray(o[1], np.float64) for o in out])
+        w = self.weights[:, None, None]
+        mean = (w * v).sum(0)
+        return mean, np.sqrt((w * s ** 2).sum(0) + (w * (v - mean) ** 2).sum(0))
+
+
+def mean_recipe(recipes: Sequence[Recipe], weights: Sequence[float] | None = None, name: str | None = None) -> Recipe:
+    """Every recipe fitted on the same samples; their readings averaged (:class:`MeanReader`)."""
+    w = list(weights) if weights is not None else [1.0] * len(recipes)
+
+    def fit(ds, train_idx):
+        return MeanReader([r.fit(ds, train_idx) for r in recipes], w)
+
+    return Recipe(name or " + ".join(r.name for r in recipes), fit)

@@ -1,0 +1,120 @@
+"""Exploration on the rolling-origin backtest (i2j.backtest): recipes by name, results as JSON.
+
+    python scripts/backtest_experiments.py DATA RECIPE [RECIPE ...] [--origins 500,600,700]
+        [--adapt 20] [--out DIR] [--workdir DIR]
+
+DATA: an i2j data set of the real photographs (``i2j dataset import --format ccr``). Each recipe's
+result goes to ``OUT/<recipe>[-adapt N].json`` (figures only) and its table, beside the 3-NN
+baseline on the same protocol, to stdout. ``list`` prints the recipe names. Trainings use one
+torch thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from i2j.backtest import (CachedImages, Recipe, backtest, cnn_recipe, knn_recipe, level_recipe,  # noqa: E402
+                          mean_recipe, table)
+from i2j.knn import KnnFeatures  # noqa: E402
+
+
+def shipped_config(**over):
+    """Today's ccr-real flags (scripts/train_shipped.sh), trained on the photos before the origin."""
+    from i2j.preprocess import Preprocess
+    from i2j.train import TrainConfig, default_preprocess
+
+    base = default_preprocess("fast").to_dict()
+    base.update(width=64, height=48, crop=[0.25, 0.0, 1.0, 0.8])
+    kw = dict(recency_halflife=150.0, augment=[], jitter=0.0, epochs=30, forward_block=100,
+              forward_correction="sides", threads=1, seed=0, input=Preprocess.from_dict(base).to_dict())
+    kw.update(over)
+    return TrainConfig.from_preset("default", **kw)
+
+
+def recipes(workdir: Path) -> dict[str, Recipe]:
+    cnn = cnn_recipe(shipped_config(forward_block=0), name="fast hl150", workdir=workdir)
+    knnl = knn_recipe(level=6, name="3-NN level 6")
+    r = {
+        "knn3-w100": knn_recipe(),
+        "knn-level6": knnl,
+        "cnn-hl150": cnn,
+        "cnn-hl150-level20": level_recipe(cnn, 20),
+        "mean-cnn-knnlevel6": mean_recipe([cnn, knnl]),
+        "mean-cnnlevel20-knnlevel6": mean_recipe([level_recipe(cnn, 20), knnl]),
+        "knn3-w50": knn_recipe(window=50, name="3-NN over newest 50"),
+        "knn3-w75": knn_recipe(window=75, name="3-NN over newest 75"),
+        "knn3inv-w75": knn_recipe(window=75, weighting="inverse", name="3-NN (1/d) over newest 75"),
+        "knn-grad-w75": knn_recipe(window=75, spec=KnnFeatures(kind="grad"), name="3-NN gradients, newest 75"),
+        "shipped": cnn_recipe(shipped_config(), name="shipped ccr-real recipe", workdir=workdir),
+        "shipped-nofwd": cnn_recipe(shipped_config(forward_block=0), name="shipped, no forward block",
+                                    val=0, workdir=workdir),
+        "fast-w100": cnn_recipe(shipped_config(forward_block=0, recency_halflife=None), window=100, val=0,
+                                name="fast on newest 100", workdir=workdir),
+    }
+    return r
+
+
+def strip(res: dict) -> dict:
+    """A backtest result without its prediction arrays (JSON)."""
+    out = dict(res)
+    out["origins"] = [{k: v for k, v in p.items() if k not in ("pred", "sigma")} for p in res["origins"]]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("data")
+    ap.add_argument("recipe", nargs="+")
+    ap.add_argument("--origins", default="500,600,700")
+    ap.add_argument("--adapt", type=int, default=0)
+    ap.add_argument("--out", default="backtest-results")
+    ap.add_argument("--workdir", default=None, help="where CNN checkpoints go (default OUT/ckpt)")
+    a = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    from rig.dataset import Dataset
+
+    out = Path(a.out)
+    work = Path(a.workdir) if a.workdir else out / "ckpt"
+    work.mkdir(parents=True, exist_ok=True)
+    reg = recipes(work)
+    if a.recipe == ["list"]:
+        print("\n".join(f"{k}: {v.name}" for k, v in reg.items()))
+        return 0
+    bad = [r for r in a.recipe if r not in reg]
+    if bad:
+        print(f"unknown recipe(s) {bad}: 'list' names them", file=sys.stderr)
+        return 2
+    ds = CachedImages(Dataset(a.data))
+    origins = [int(o) for o in a.origins.split(",")]
+    base = backtest(ds, knn_recipe(), origins, adapt=a.adapt)
+    results = []
+    for key in a.recipe:
+        t0 = time.time()
+        res = backtest(ds, reg[key], origins, adapt=a.adapt)
+        res["wall_s"] = time.time() - t0
+        results.append(res)
+        tag = key + (f"-adapt{a.adapt}" if a.adapt else "")
+        (out / f"{tag}.json").write_text(json.dumps(strip(res), indent=1))
+        np.savez(out / f"{tag}.npz", **{f"pred{p['origin']}": p["pred"] for p in res["origins"]},
+                 **{f"sigma{p['origin']}": p["sigma"] for p in res["origins"] if p["sigma"] is not None})
+        print(f"{key}: {res['wall_s']:.0f} s", file=sys.stderr, flush=True)
+    for j in ("b", "a"):
+        print(table([base] + results, base, j))
+        print()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,194 @@
+"""The nearest-neighbour reader (i2j.knn) and the rolling-origin backtest (i2j.backtest).
+
+Synthetic photographs: a bright bar whose angle is the joint b, on a noisy background; the
+rig's drift is an offset added to the labels from some sample on. One test reads the real
+photographs (the baseline's figures of issue 16) and skips where they are absent.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from i2j.backtest import (CachedImages, Recipe, backtest, check_origins, knn_recipe, meets_targets, ratios,
+                          run_origin, table)
+from i2j.knn import KnnFeatures, feature, features, fit_knn, fit_sigma, knn_values, neighbours
+
+
+def bar_image(b: float, seed: int, w: int = 96, h: int = 72) -> np.ndarray:
+    """A BGR frame whose bar points at angle b/2 (rad) from the frame's lower middle."""
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 40, (h, w, 3), dtype=np.uint8)
+    c = (w // 2, h - 4)
+    tip = (int(c[0] + 0.8 * h * np.sin(b / 2)), int(c[1] - 0.8 * h * np.cos(b / 2)))
+    cv2.line(img, c, tip, (255, 255, 255), 5)
+    return img
+
+
+class SynthDataset:
+    """An in-memory data set of bar images: joints a (constant) and b; ``drift`` rad is added
+    to b's label from sample ``jump`` on (the image is unchanged: the rig's map moved)."""
+
+    def __init__(self, n: int = 300, seed: int = 0, jump: int | None = None, drift: float = 0.0) -> None:
+        rng = np.random.default_rng(seed)
+        self.b_seen = rng.uniform(-2.5, 2.5, n)
+        b = self.b_seen.copy()
+        if jump is not None:
+            b[jump:] += drift
+        self._labels = np.stack([np.full(n, 1.5), b], 1)
+        self.joints = ["a", "b"]
+        self.root = None
+        self.seed = seed
+
+    def __len__(self) -> int:
+        return len(self._labels)
+
+    def labels(self, true: bool = False) -> np.ndarray:
+        return self._labels.copy()
+
+    def image(self, i: int) -> np.ndarray:
+        return bar_image(self.b_seen[i], self.seed * 100_000 + int(i))
+
+
+# -- the reader ----------------------------------------------------------------------------
+
+
+def test_feature_is_zero_mean_unit_norm_of_the_crop():
+    img = bar_image(1.0, 0)
+    f = feature(img)
+    assert f.shape == (32 * 24,)
+    assert abs(float(f.mean())) < 1e-5 and abs(float(np.linalg.norm(f)) - 1.0) < 1e-5
+    # the crop is honoured: a change outside it leaves the feature alone, inside it does not
+    other = img.copy()
+    other[:, : int(0.25 * img.shape[1]) - 1] = 255
+    np.testing.assert_allclose(feature(other), f, atol=1e-6)
+    other[:, -5:] = 255
+    assert np.abs(feature(other) - f).max() > 1e-3
+    g = feature(img, KnnFeatures(size=(16, 12), kind="pixel+grad"))
+    assert g.shape == (16 * 12 * 3,)
+
+
+def test_feature_refuses_a_bad_crop_and_image():
+    with pytest.raises(ValueError, match="crop"):
+        KnnFeatures(crop=(0.5, 0, 0.4, 1))
+    with pytest.raises(ValueError, match="kind"):
+        KnnFeatures(kind="hog")
+    with pytest.raises(ValueError, match="image of shape"):
+        feature(np.zeros((4,), np.uint8))
+
+
+def test_neighbours_are_the_nearest_and_leave_one_out_skips_self():
+    train = np.array([[0.0], [1.0], [2.0], [10.0]], np.float32)
+    idx, dist = neighbours(train, np.array([[1.2]], np.float32), 2)
+    assert list(idx[0]) == [1, 2]
+    np.testing.assert_allclose(dist[0], [0.2, 0.8], atol=1e-5)
+    idx, _ = neighbours(train, train, 1, exclude_self=True)
+    assert list(idx[:, 0]) == [1, 0, 1, 2]
+    v, spread = knn_values(np.array([[0.0], [2.0], [4.0], [6.0]]), np.array([[0, 1]]), np.ones((1, 2)))
+    assert v[0, 0] == pytest.approx(1.0) and spread[0, 0] == pytest.approx(1.0)
+
+
+def test_fit_sigma_holds_its_target_share():
+    rng = np.random.default_rng(1)
+    spread = rng.uniform(0.05, 0.5, 400)
+    err = rng.normal(0, 1, 400) * spread
+    scale, floor = fit_sigma(err, spread, 0.95)
+    sigma = scale * np.sqrt(spread ** 2 + floor ** 2)
+    assert np.mean(np.abs(err) <= 2 * sigma) >= 0.95
+    assert np.mean(np.abs(err) <= 2 * sigma * 0.8) < 0.95  # and it is no wider than needed
+
+
+def test_reader_reads_the_bar_and_level_corrects_a_drift():
+    ds = SynthDataset(240, seed=3, jump=180, drift=0.6)
+    F = features([ds.image(i) for i in range(len(ds))])
+    Y = ds.labels()
+    plain = fit_knn(F[100:200], Y[100:200])
+    v, s = plain.predict([ds.image(i) for i in range(200, 240)])
+    assert v.shape == s.shape == (40, 2)
+    err_plain = np.abs(v[:, 1] - Y[200:240, 1]).mean()
+    leveled = fit_knn(F[100:200], Y[100:200], level=5)
+    v2, _ = leveled.predict([ds.image(i) for i in range(200, 240)])
+    err_level = np.abs(v2[:, 1] - Y[200:240, 1]).mean()
+    assert err_level < 0.6 * err_plain  # the newest 5 a side saw the drift
+    # without drift the bar is read to about the spacing of the bank
+    clean = SynthDataset(240, seed=4)
+    Fc = features([clean.image(i) for i in range(240)])
+    vc, _ = fit_knn(Fc[:200], clean.labels()[:200]).read(Fc[200:])
+    assert np.abs(vc[:, 1] - clean.labels()[200:, 1]).mean() < 0.15
+    np.testing.assert_allclose(vc[:, 0], 1.5)  # a constant joint reads its constant
+
+
+# -- the backtest --------------------------------------------------------------------------
+
+
+def test_backtest_scores_the_next_block_only_with_samples_before_the_origin():
+    ds = CachedImages(SynthDataset(260, seed=5))
+    seen = []
+
+    class Constant:
+        def __init__(self, value):
+            self.value = value
+
+        def predict(self, images):
+            n = len(images)
+            return np.tile(self.value, (n, 1)), np.ones((n, 2))
+
+    def fit(d, train_idx):
+        seen.append(list(train_idx))
+        return Constant(d.labels()[train_idx].mean(0))
+
+    res = backtest(ds, Recipe("mean", fit), origins=(100, 200), horizon=50)
+    assert [s[-1] for s in seen] == [99, 199] and seen[0][0] == 0
+    assert [p["test"] for p in res["origins"]] == [[100, 150], [200, 250]]
+    y = ds.labels()[100:150, 1]
+    assert res["origins"][0]["joints"]["b"]["mae"] == pytest.approx(np.abs(seen and ds.labels()[:100, 1].mean() - y).mean())
+    assert res["mean"]["b"]["mae"] == pytest.approx(np.mean([p["joints"]["b"]["mae"] for p in res["origins"]]))
+
+
+def test_backtest_adapts_on_the_first_frames_and_scores_the_rest():
+    ds = CachedImages(SynthDataset(300, seed=6, jump=200, drift=0.8))
+    plain = backtest(ds, knn_recipe(window=100), origins=(200,), horizon=100, adapt=20)
+    assert plain["origins"][0]["adapt"] == [200, 220] and plain["origins"][0]["test"] == [220, 300]
+    unadapted = run_origin(ds, knn_recipe(window=100), 200, horizon=100)
+    adapted_mae = plain["origins"][0]["joints"]["b"]["mae"]
+    # the 20 new frames carry the drift: the adapted reader (they are its newest, level 5 a side) beats the old one
+    leveled = backtest(ds, knn_recipe(window=100, level=5), origins=(200,), horizon=100, adapt=20)
+    assert leveled["origins"][0]["joints"]["b"]["mae"] < 0.5 * unadapted["joints"]["b"]["mae"]
+    assert adapted_mae <= unadapted["joints"]["b"]["mae"] + 1e-9
+
+
+def test_ratios_table_and_targets():
+    ds = CachedImages(SynthDataset(260, seed=7, jump=130, drift=0.7))
+    base = backtest(ds, knn_recipe(), origins=(150, 200), horizon=50)
+    better = backtest(ds, knn_recipe(level=5, name="leveled"), origins=(150, 200), horizon=50)
+    assert ratios(base, base) == [1.0, 1.0]
+    r = ratios(better, base)
+    assert r[0] < 0.85
+    md = table([base, better], base)
+    assert md.count("\n") == 1 + 2 * 3 and "leveled" in md and "| 150 |" in md
+    t = meets_targets(base, base)
+    assert t["ratio_ok"] is False and t["worst_ratio"] == 1.0
+    other = backtest(ds, knn_recipe(), origins=(150,), horizon=50)
+    with pytest.raises(ValueError, match="differ"):
+        ratios(other, base)
+
+
+def test_origins_are_checked():
+    with pytest.raises(ValueError, match="origin 0"):
+        check_origins([0], 100, 10, 0)
+    with pytest.raises(ValueError, match="origin 95"):
+        check_origins([95], 100, 10, 10)
+    with pytest.raises(ValueError, match="at least one origin"):
+        check_origins([], 100, 10, 0)
+    assert check_origins(["50"], 100, 10, 0) == [50]
+
+
+@pytest.mark.real_data
+def test_baseline_reproduces_the_issue_figures(ccr_real):
+    """3-NN over the newest 100 → the next 100 on joint b: 0.83, 0.27, 0.57 (issue 16)."""
+    from rig.dataset import Dataset
+
+    res = backtest(CachedImages(Dataset(ccr_real)), knn_recipe(), origins=(500, 600, 700))
+    mae = [p["joints"]["b"]["mae"] for p in res["origins"]]
+    np.testing.assert_allclose(mae, [0.83, 0.27, 0.57], atol=0.006)
