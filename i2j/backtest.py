@@ -23,7 +23,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from i2j.knn import KnnFeatures, features, fit_knn
+from i2j.knn import KnnFeatures, adapt_knn, features, fit_knn
 from i2j.metrics import per_joint
 
 #: The figures the table shows per origin, and their mean over origins.
@@ -186,9 +186,11 @@ def _feature_bank(ds, idx: Sequence[int], spec: KnnFeatures, cache: dict) -> np.
 
 def knn_recipe(window: int = 100, k: int = 3, spec: KnnFeatures = KnnFeatures(), weighting: str = "uniform",
                calib: int = 20, level: int = 0, shrink: float = 1.0, adapt_level: int | None = None,
-               history: int = 1, name: str | None = None) -> Recipe:
+               history: int = 1, dedrift: int = 0, iters: int = 1, shift: bool = False,
+               name: str | None = None) -> Recipe:
     """k-NN over the newest ``window`` samples before the origin (0: all of them), each side's
-    reading corrected by the level of its newest ``level`` samples (:func:`i2j.knn.fit_knn`).
+    reading corrected by the level of its newest ``level`` samples, its labels de-drifted over
+    ``dedrift`` samples a side ``iters`` times (:func:`i2j.knn.fit_knn`).
     σ is calibrated on the ``calib`` samples after each of ``history`` pseudo-origins before
     the origin, read by the same reader fitted on the ``window`` before them. Its adaptation puts the new frames in the bank (the oldest dropped so the bank keeps its
     size), calibrates σ on them read from the old bank, and takes the level from the newest
@@ -200,18 +202,22 @@ def knn_recipe(window: int = 100, k: int = 3, spec: KnnFeatures = KnnFeatures(),
         labels = np.asarray(ds.labels(), np.float64)[idx]
         bank = _feature_bank(ds, idx, spec, cache)
         return KnnSensor(fit_knn(bank, labels, spec, k, weighting, calib, level=level, shrink=shrink,
-                                 window=window, history=history), ds.joints)
+                                 window=window, history=history, dedrift=dedrift, iters=iters), ds.joints)
 
     def adapt(reader, ds, adapt_idx, train_idx):
+        if shift:
+            new = _feature_bank(ds, adapt_idx, spec, cache)
+            return KnnSensor(adapt_knn(reader.reader, new, np.asarray(ds.labels(), np.float64)[adapt_idx]), ds.joints)
         idx = (train_idx[-window:] if window else train_idx)
         keep = idx[len(adapt_idx):] if window else idx
         all_idx = list(keep) + list(adapt_idx)
         labels = np.asarray(ds.labels(), np.float64)[all_idx]
         lv = level if adapt_level is None else adapt_level
         return KnnSensor(fit_knn(_feature_bank(ds, all_idx, spec, cache), labels, spec, k, weighting,
-                                 calib=len(adapt_idx), level=lv, shrink=shrink), ds.joints)
+                                 calib=len(adapt_idx), level=lv, shrink=shrink, dedrift=dedrift, iters=iters), ds.joints)
 
-    label = name or f"{k}-NN over newest {window or 'all'}" + (f", level of newest {level} a side" if level else "")
+    label = name or (f"{k}-NN over newest {window or 'all'}" + (f", level of newest {level} a side" if level else "")
+                     + (f", de-drifted over {dedrift} a side" if dedrift else ""))
     return Recipe(label, fit, adapt)
 
 
@@ -241,7 +247,7 @@ def cnn_recipe(config, window: int = 0, val: int = 0, name: str = "cnn", workdir
         idx = train_idx[-window:] if window else list(train_idx)
         tr, va = (idx[:-val], idx[-val:]) if val else (idx, None)
         out = None if workdir is None else Path(workdir) / f"{name.replace(' ', '_')}-{train_idx[-1] + 1}-{len(train_idx)}.pt"
-        res = train(ds.ds if isinstance(ds, CachedImages) else ds, tr, va, config, out=out, progress=False)
+        res = train(ds, tr, va, config, out=out, progress=False)
         res.sensor.checkpoint_path = out
         trained[key] = res.sensor
         return res.sensor
@@ -254,7 +260,7 @@ def cnn_recipe(config, window: int = 0, val: int = 0, name: str = "cnn", workdir
         if src is None:
             raise ValueError(f"recipe {name!r} adapts a written checkpoint: give it a workdir")
         out = Path(src).with_name(Path(src).stem + f"-adapted{len(adapt_idx)}.pt")
-        adapt_checkpoint(str(src), ds.ds if isinstance(ds, CachedImages) else ds, adapt_idx, out, adapt_config)
+        adapt_checkpoint(str(src), ds, adapt_idx, out, adapt_config)
         return JointSensor.load(out)
 
     return Recipe(name, fit, adapt)
@@ -336,3 +342,55 @@ def mean_recipe(recipes: Sequence[Recipe], weights: Sequence[float] | None = Non
         return MeanReader([r.fit(ds, train_idx) for r in recipes], w)
 
     return Recipe(name or " + ".join(r.name for r in recipes), fit)
+
+
+# ------------------------------------------------------------------------------------------
+# Training on de-drifted labels: the bank's labels moved to the rig's state now (i2j.knn).
+
+
+class Relabelled:
+    """A data set whose labels of some samples are replaced (the images are the same)."""
+
+    def __init__(self, ds, indices: Sequence[int], labels: np.ndarray) -> None:
+        self.ds, self.joints, self.root = ds, list(ds.joints), getattr(ds, "root", None)
+        self._labels = np.asarray(ds.labels(), np.float64).copy()
+        self._labels[list(indices)] = labels
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def labels(self, true: bool = False) -> np.ndarray:
+        return self.ds.labels(true) if true else self._labels.copy()
+
+    def image(self, i: int) -> np.ndarray:
+        return self.ds.image(i)
+
+
+def dedrift_recipe(base: Recipe, window: int = 300, dedrift: int = 5, k: int = 3, spec: KnnFeatures = KnnFeatures(),
+                   iters: int = 1, name: str | None = None) -> Recipe:
+    """``base`` fitted on the newest ``window`` samples before the origin with their labels
+    de-drifted to the rig's state at the origin (:func:`i2j.knn.dedrift_labels`, nearest
+    neighbours in ``spec``'s features). Its adaptation fits ``base`` afresh on those samples
+    and the new frames, the old labels moved to the new frames' state (:func:`i2j.knn.adapt_knn`)."""
+    from i2j.knn import dedrift_labels
+
+    cache: dict[int, np.ndarray] = {}
+
+    def window_of(train_idx):
+        return list(train_idx[-window:]) if window else list(train_idx)
+
+    def fit(ds, train_idx):
+        idx = window_of(train_idx)
+        y = np.asarray(ds.labels(), np.float64)[idx]
+        moved = dedrift_labels(_feature_bank(ds, idx, spec, cache), y, k, "uniform", dedrift, np.median(y, 0), iters)
+        return base.fit(Relabelled(ds, idx, moved), idx)
+
+    def adapt(reader, ds, adapt_idx, train_idx):
+        idx = window_of(train_idx)
+        y = np.asarray(ds.labels(), np.float64)
+        knn = fit_knn(_feature_bank(ds, idx, spec, cache), y[idx], spec, k, calib=0, dedrift=dedrift, iters=iters)
+        knn = adapt_knn(knn, _feature_bank(ds, adapt_idx, spec, cache), y[adapt_idx])
+        both = idx + list(adapt_idx)
+        return base.fit(Relabelled(ds, both, knn.labels), both)
+
+    return Recipe(name or f"{base.name} on labels de-drifted over {dedrift}", fit, adapt)

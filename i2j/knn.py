@@ -203,15 +203,56 @@ def level_offsets(bank: np.ndarray, labels: np.ndarray, k: int, weighting: str, 
     return out
 
 
-def _core(feats, labels, spec, k, weighting, level, shrink) -> KnnReader:
+def running_mean(z: np.ndarray, m: int) -> np.ndarray:
+    """The mean of each element's ``m`` nearest in order (a centred window, shifted inward at
+    the ends), shape of ``z``."""
+    c = np.concatenate([[0.0], np.cumsum(z)])
+    n = len(z)
+    lo = np.clip(np.arange(n) - m // 2, 0, max(n - m, 0))
+    hi = np.minimum(lo + m, n)
+    return (c[hi] - c[lo]) / (hi - lo)
+
+
+def dedrift_labels(bank: np.ndarray, labels: np.ndarray, k: int, weighting: str, m: int, split: np.ndarray,
+                   iters: int = 1) -> np.ndarray:
+    """The bank's labels moved to where the rig is now, rad ``[N, J]``.
+
+    The map image → label moves over time by an offset c(t) per side of each joint (each
+    tendon drifts on its own; DESIGN.md). A sample's leave-one-out residual (reading − label)
+    is about the mean c of its neighbours minus its own c, so −residual, averaged over the
+    ``m`` samples of its side nearest in time, traces c(t) up to a constant; each label is
+    moved by the difference between that trace at the newest samples and at its own time.
+    ``iters`` repeats it on the moved labels (0 or ``m`` 0: labels unchanged).
+    """
+    y = np.asarray(labels, np.float64).copy()
+    if m <= 0 or iters <= 0 or len(bank) <= k + 2:
+        return y
+    idx, dist = neighbours(bank, bank, k, exclude_self=True)
+    side_of = [(labels[:, j] < split[j], labels[:, j] >= split[j]) for j in range(labels.shape[1])]
+    for _ in range(iters):
+        v, _ = knn_values(y, idx, dist, weighting)
+        res = v - y
+        for j in range(labels.shape[1]):
+            for sel in side_of[j]:
+                if sel.sum() < 2:
+                    continue
+                trace = running_mean(-res[sel, j], min(m, int(sel.sum())))
+                now = float(np.mean(-res[sel, j][-min(m, int(sel.sum())):]))
+                y[sel, j] -= trace - now
+    return y
+
+
+def _core(feats, labels, spec, k, weighting, level, shrink, dedrift=0, iters=1) -> KnnReader:
     split = np.median(labels, axis=0)
+    labels = dedrift_labels(feats, labels, k, weighting, dedrift, split, iters)
     off = shrink * level_offsets(feats, labels, k, weighting, level, split)
     j = labels.shape[1]
     return KnnReader(spec, k, weighting, feats, labels, split, off, np.ones(j), np.zeros(j))
 
 
 def forward_residuals(feats: np.ndarray, labels: np.ndarray, spec: KnnFeatures, k: int, weighting: str,
-                      level: int, shrink: float, window: int, horizon: int, origins: int) -> tuple[np.ndarray, np.ndarray]:
+                      level: int, shrink: float, window: int, horizon: int, origins: int,
+                      dedrift: int = 0, iters: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Errors and spreads ``[M, J]`` of the reader on the samples after pseudo-origins inside the
     data: at ``n − horizon·i`` for i = 1 … ``origins``, a reader fitted on the ``window`` samples
     before reads the next ``horizon``: what the next block will suffer, drift included."""
@@ -222,7 +263,7 @@ def forward_residuals(feats: np.ndarray, labels: np.ndarray, spec: KnnFeatures, 
         lo = max(0, p - window)
         if p - lo <= k + level + 1:
             break
-        early = _core(feats[lo:p], labels[lo:p], spec, k, weighting, level, shrink)
+        early = _core(feats[lo:p], labels[lo:p], spec, k, weighting, level, shrink, dedrift, iters)
         v, spread = early.read_raw(feats[p:p + horizon])
         errs.append(v - labels[p:p + horizon])
         spreads.append(spread)
@@ -233,12 +274,14 @@ def forward_residuals(feats: np.ndarray, labels: np.ndarray, spec: KnnFeatures, 
 
 def fit_knn(feats: np.ndarray, labels: np.ndarray, spec: KnnFeatures = KnnFeatures(), k: int = 3,
             weighting: str = "uniform", calib: int = 20, target: float = 0.95, level: int = 0,
-            shrink: float = 1.0, window: int = 0, history: int = 1) -> KnnReader:
+            shrink: float = 1.0, window: int = 0, history: int = 1, dedrift: int = 0, iters: int = 1) -> KnnReader:
     """A reader over the newest ``window`` (0: all) of ``feats`` ``[N, D]`` (time order, oldest
     first) with labels rad ``[N, J]``.
 
     ``level``: the newest samples whose residual corrects each side's reading
-    (:func:`level_offsets`: that many per side, times ``shrink``; 0: off). σ is calibrated on forward splits
+    (:func:`level_offsets`: that many per side, times ``shrink``; 0: off). ``dedrift``: the
+    bank's labels are first moved to the rig's state now (:func:`dedrift_labels` over ``dedrift``
+    samples a side, ``iters`` times; 0: off). σ is calibrated on forward splits
     (:func:`forward_residuals`): at ``history`` pseudo-origins ``calib`` apart, the same reader
     fitted on the ``window`` samples before reads the next ``calib`` (give ``window + calib ·
     history`` samples for full-size early banks). With ``calib`` 0, or too few samples, σ comes
@@ -251,11 +294,49 @@ def fit_knn(feats: np.ndarray, labels: np.ndarray, spec: KnnFeatures = KnnFeatur
     w = min(window or n, n)
     err = np.zeros((0, labels.shape[1]))
     if calib:
-        err, spread = forward_residuals(feats, labels, spec, k, weighting, level, shrink, w, calib, history)
+        err, spread = forward_residuals(feats, labels, spec, k, weighting, level, shrink, w, calib, history,
+                                        dedrift, iters)
     if not len(err):
         idx, dist = neighbours(feats[n - w:], feats[n - w:], k, exclude_self=True)
         v, spread = knn_values(labels[n - w:], idx, dist, weighting)
         err = v - labels[n - w:]
     fits = [fit_sigma(err[:, j], spread[:, j], target) for j in range(labels.shape[1])]
-    reader = _core(feats[n - w:], labels[n - w:], spec, k, weighting, level, shrink)
+    reader = _core(feats[n - w:], labels[n - w:], spec, k, weighting, level, shrink, dedrift, iters)
     return replace(reader, scale=np.array([f[0] for f in fits]), floor=np.array([f[1] for f in fits]))
+
+
+def side_masks(values: np.ndarray, split: float) -> tuple[np.ndarray, np.ndarray]:
+    """The two sides of a joint's ``split``: ``values < split`` and ``values >= split``."""
+    return values < split, values >= split
+
+
+def adapt_knn(reader: KnnReader, feats: np.ndarray, labels: np.ndarray, target: float = 0.95) -> KnnReader:
+    """``reader`` moved to the rig's state of a few new labelled frames (``feats`` ``[M, D]``,
+    ``labels`` rad ``[M, J]``), which join its bank.
+
+    The new frames, read by the old bank, are off by an offset per side of each joint (the rig
+    jumped or drifted; each tendon on its own); the bank's labels on that side are moved by it.
+    σ's scale is fitted on the new frames, each read with the offset fitted on the others
+    (leave-one-out), so that 2σ holds ``target`` of them; σ never narrows below the old.
+    """
+    feats = np.asarray(feats, np.float32)
+    labels = np.asarray(labels, np.float64).reshape(len(feats), -1)
+    v, spread = reader.read_raw(feats)
+    v = v + np.take_along_axis(reader.offset, (v >= reader.split[None, :]).astype(int), 0)  # the raw reading
+    res = v - labels
+    moved = reader.labels.copy()
+    err = np.zeros_like(res)
+    for j in range(labels.shape[1]):
+        for new_side, bank_side in zip(side_masks(labels[:, j], reader.split[j]),
+                                       side_masks(reader.labels[:, j], reader.split[j])):
+            n = int(new_side.sum())
+            if n == 0:
+                continue
+            moved[bank_side, j] -= res[new_side, j].mean()
+            loo = (res[new_side, j].sum() - res[new_side, j]) / max(n - 1, 1) if n > 1 else np.zeros(1)
+            err[new_side, j] = res[new_side, j] - loo
+    fits = [fit_sigma(err[:, j], spread[:, j], target) for j in range(labels.shape[1])]
+    scale = np.maximum([f[0] for f in fits], reader.scale)
+    floor = np.maximum([f[1] for f in fits], reader.floor)
+    return replace(reader, bank=np.concatenate([reader.bank, feats]), labels=np.concatenate([moved, labels]),
+                   offset=np.zeros_like(reader.offset), scale=scale, floor=floor)

@@ -23,8 +23,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from i2j.backtest import (CachedImages, Recipe, backtest, cnn_recipe, knn_recipe, level_recipe,  # noqa: E402
-                          mean_recipe, table)
+from i2j.backtest import (CachedImages, Recipe, backtest, cnn_recipe, dedrift_recipe, knn_recipe,  # noqa: E402
+                          level_recipe, mean_recipe, table)
 from i2j.knn import KnnFeatures  # noqa: E402
 
 
@@ -44,8 +44,16 @@ def shipped_config(**over):
 def recipes(workdir: Path) -> dict[str, Recipe]:
     cnn = cnn_recipe(shipped_config(forward_block=0), name="fast hl150", workdir=workdir)
     knnl = knn_recipe(level=6, name="3-NN level 6")
+    knndd = knn_recipe(dedrift=5, calib=50, history=4, name="3-NN de-drifted 5")
+    cnndd = dedrift_recipe(cnn_recipe(shipped_config(forward_block=0, recency_halflife=None),
+                                      name="fast dd5 w100", workdir=workdir), window=100)
     r = {
         "knn3-w100": knn_recipe(),
+        "knn-dd5": knndd,
+        "cnn-dd5-w300": dedrift_recipe(cnn_recipe(shipped_config(forward_block=0, recency_halflife=None),
+                                                  name="fast dd5 w300", workdir=workdir), window=300),
+        "cnn-dd5-w100": cnndd,
+        "mean-knndd5-cnndd5w100": mean_recipe([knndd, cnndd], name="mean of 3-NN dd5 and fast dd5 w100"),
         "knn-level6": knnl,
         "cnn-hl150": cnn,
         "cnn-hl150-level20": level_recipe(cnn, 20),

@@ -13,7 +13,8 @@ import pytest
 
 from i2j.backtest import (CachedImages, Recipe, backtest, check_origins, knn_recipe, meets_targets, ratios,
                           run_origin, table)
-from i2j.knn import KnnFeatures, feature, features, fit_knn, fit_sigma, knn_values, neighbours
+from i2j.knn import (KnnFeatures, adapt_knn, dedrift_labels, feature, features, fit_knn, fit_sigma, knn_values,
+                     neighbours, running_mean)
 
 
 def bar_image(b: float, seed: int, w: int = 96, h: int = 72) -> np.ndarray:
@@ -119,6 +120,33 @@ def test_reader_reads_the_bar_and_level_corrects_a_drift():
     np.testing.assert_allclose(vc[:, 0], 1.5)  # a constant joint reads its constant
 
 
+def test_dedrift_moves_old_labels_to_the_newest_state():
+    ds = SynthDataset(200, seed=8, jump=100, drift=0.5)
+    F = features([ds.image(i) for i in range(200)])
+    Y = ds.labels()
+    moved = dedrift_labels(F, Y, 3, "uniform", 8, np.median(Y, 0))
+    # the labels before the jump now carry it (about +0.5), those after are about unchanged
+    assert abs(np.median(moved[20:80, 1] - Y[20:80, 1]) - 0.5) < 0.15
+    assert abs(np.median(moved[120:, 1] - Y[120:, 1])) < 0.1
+    np.testing.assert_allclose(moved[:, 0], Y[:, 0])  # a constant joint has no drift
+    np.testing.assert_allclose(running_mean(np.array([0.0, 0, 3, 3]), 3), [1, 1, 2, 2])
+
+
+def test_adapt_knn_moves_the_bank_to_the_new_frames_state():
+    ds = SynthDataset(260, seed=9, jump=200, drift=-0.7)
+    F = features([ds.image(i) for i in range(260)])
+    Y = ds.labels()
+    old = fit_knn(F[100:200], Y[100:200])
+    new = adapt_knn(old, F[200:220], Y[200:220])
+    assert new.bank.shape[0] == 120
+    v_old, _ = old.read(F[220:])
+    v_new, s_new = new.read(F[220:])
+    e_old = np.abs(v_old[:, 1] - Y[220:, 1]).mean()
+    e_new = np.abs(v_new[:, 1] - Y[220:, 1]).mean()
+    assert e_old > 0.5 and e_new < 0.4 * e_old
+    assert np.all(new.scale >= old.scale) and np.all(s_new > 0)
+
+
 # -- the backtest --------------------------------------------------------------------------
 
 
@@ -148,14 +176,16 @@ def test_backtest_scores_the_next_block_only_with_samples_before_the_origin():
 
 def test_backtest_adapts_on_the_first_frames_and_scores_the_rest():
     ds = CachedImages(SynthDataset(300, seed=6, jump=200, drift=0.8))
-    plain = backtest(ds, knn_recipe(window=100), origins=(200,), horizon=100, adapt=20)
-    assert plain["origins"][0]["adapt"] == [200, 220] and plain["origins"][0]["test"] == [220, 300]
-    unadapted = run_origin(ds, knn_recipe(window=100), 200, horizon=100)
-    adapted_mae = plain["origins"][0]["joints"]["b"]["mae"]
-    # the 20 new frames carry the drift: the adapted reader (they are its newest, level 5 a side) beats the old one
-    leveled = backtest(ds, knn_recipe(window=100, level=5), origins=(200,), horizon=100, adapt=20)
-    assert leveled["origins"][0]["joints"]["b"]["mae"] < 0.5 * unadapted["joints"]["b"]["mae"]
-    assert adapted_mae <= unadapted["joints"]["b"]["mae"] + 1e-9
+    res = backtest(ds, knn_recipe(window=100, shift=True), origins=(200,), horizon=100, adapt=20)
+    p = res["origins"][0]
+    assert p["adapt"] == [200, 220] and p["test"] == [220, 300] and p["joints"]["b"]["count"] == 80
+    # the same reader unadapted, on the same 80 frames: the 20 new frames carried the drift
+    old = knn_recipe(window=100).fit(ds, list(range(200)))
+    v, _ = old.predict([ds.image(i) for i in range(220, 300)])
+    unadapted = np.abs(v[:, 1] - ds.labels()[220:300, 1]).mean()
+    assert unadapted > 0.6 and p["joints"]["b"]["mae"] < 0.4 * unadapted
+    with pytest.raises(ValueError, match="does not adapt"):
+        backtest(ds, Recipe("no adapt", knn_recipe().fit), origins=(200,), adapt=20)
 
 
 def test_ratios_table_and_targets():
