@@ -394,3 +394,21 @@ def dedrift_recipe(base: Recipe, window: int = 300, dedrift: int = 5, k: int = 3
         return base.fit(Relabelled(ds, both, knn.labels), both)
 
     return Recipe(name or f"{base.name} on labels de-drifted over {dedrift}", fit, adapt)
+
+
+def summary_table(results: Sequence[dict], baseline: dict, joint: str = "b") -> str:
+    """A markdown table, one row per recipe: MAE at each origin (its ratio to the baseline),
+    the mean MAE, the worst ratio, 2σ coverage at each origin and its mean, seconds to fit."""
+    origins = [p["origin"] for p in baseline["origins"]]
+    head = " | ".join(f"MAE {o}" for o in origins)
+    cov = " | ".join(f"2σ {o}" for o in origins)
+    lines = [f"| recipe ({joint}) | {head} | mean MAE | worst ratio | {cov} | mean 2σ | fit s |",
+             "|---" * (2 * len(origins) + 5) + "|"]
+    for res in results:
+        r = ratios(res, baseline, joint)
+        maes = " | ".join(f"{_fmt(p['joints'][joint]['mae'])} ({_fmt(q)})" for p, q in zip(res["origins"], r))
+        covs = " | ".join(_fmt(p["joints"][joint]["cover_2s"], True) for p in res["origins"])
+        secs = max(p["fit_s"] + (p["adapt_s"] or 0) for p in res["origins"])
+        lines.append(f"| {res['recipe']} | {maes} | {_fmt(res['mean'][joint]['mae'])} | {_fmt(max(r))} | {covs} | "
+                     f"{_fmt(res['mean'][joint]['cover_2s'], True)} | {secs:.1f} |")
+    return "\n".join(lines)

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from i2j.backtest import (CachedImages, Recipe, backtest, cnn_recipe, dedrift_recipe, knn_recipe,  # noqa: E402
-                          level_recipe, mean_recipe, table)
+                          level_recipe, mean_recipe, summary_table, table)
 from i2j.knn import KnnFeatures  # noqa: E402
 
 
@@ -50,8 +50,11 @@ def recipes(workdir: Path) -> dict[str, Recipe]:
     r = {
         "knn3-w100": knn_recipe(),
         "knn-dd5": knndd,
+        "knn-dd5-shift": knn_recipe(dedrift=5, calib=50, history=4, shift=True, name="3-NN de-drifted 5, shift adapt"),
         "cnn-dd5-w300": dedrift_recipe(cnn_recipe(shipped_config(forward_block=0, recency_halflife=None),
                                                   name="fast dd5 w300", workdir=workdir), window=300),
+        "cnn-dd5-w300-hl100": dedrift_recipe(cnn_recipe(shipped_config(forward_block=0, recency_halflife=100.0),
+                                                        name="fast dd5 w300 hl100", workdir=workdir), window=300),
         "cnn-dd5-w100": cnndd,
         "mean-knndd5-cnndd5w100": mean_recipe([knndd, cnndd], name="mean of 3-NN dd5 and fast dd5 w100"),
         "knn-level6": knnl,
@@ -119,6 +122,8 @@ def main(argv=None) -> int:
                  **{f"sigma{p['origin']}": p["sigma"] for p in res["origins"] if p["sigma"] is not None})
         print(f"{key}: {res['wall_s']:.0f} s", file=sys.stderr, flush=True)
     for j in ("b", "a"):
+        print(summary_table([base] + results, base, j))
+        print()
         print(table([base] + results, base, j))
         print()
     return 0
