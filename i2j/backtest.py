@@ -221,7 +221,10 @@ def knn_recipe(window: int = 100, k: int = 3, spec: KnnFeatures = KnnFeatures(),
     return Recipe(label, fit, adapt)
 
 
-BASELINE = knn_recipe  # the baseline is knn_recipe() with its defaults
+def baseline() -> Recipe:
+    """Issue 16's baseline: 3-NN over the newest 100, grey, crop x 0.25–1 y 0–0.8, 32×24 area
+    resize, zero mean, unit norm, the mean b of the 3 nearest (σ on a forward split of 20)."""
+    return knn_recipe(name="3-NN over newest 100 (baseline)")
 
 
 # ------------------------------------------------------------------------------------------

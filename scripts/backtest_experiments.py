@@ -6,7 +6,10 @@
 DATA: an i2j data set of the real photographs (``i2j dataset import --format ccr``). Each recipe's
 result goes to ``OUT/<recipe>[-adapt N].json`` (figures only) and its table, beside the 3-NN
 baseline on the same protocol, to stdout. ``list`` prints the recipe names. Trainings use one
-torch thread.
+torch thread. The chosen recipe's table (docs/journal/backtest.md):
+
+    python scripts/backtest_experiments.py DATA knn-dd5 --origins 500,600,700
+    python scripts/backtest_experiments.py DATA knn-dd5-shift --origins 500,600,700,720 --adapt 20
 """
 
 from __future__ import annotations
@@ -15,7 +18,6 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +25,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from i2j.backtest import (CachedImages, Recipe, backtest, cnn_recipe, dedrift_recipe, knn_recipe,  # noqa: E402
+from i2j.backtest import (CachedImages, Recipe, backtest, baseline, cnn_recipe, dedrift_recipe, knn_recipe,  # noqa: E402
                           level_recipe, mean_recipe, summary_table, table)
 from i2j.knn import KnnFeatures  # noqa: E402
 
@@ -48,7 +50,7 @@ def recipes(workdir: Path) -> dict[str, Recipe]:
     cnndd = dedrift_recipe(cnn_recipe(shipped_config(forward_block=0, recency_halflife=None),
                                       name="fast dd5 w100", workdir=workdir), window=100)
     r = {
-        "knn3-w100": knn_recipe(),
+        "knn3-w100": baseline(),
         "knn-dd5": knndd,
         "knn-dd5-shift": knn_recipe(dedrift=5, calib=50, history=4, shift=True, name="3-NN de-drifted 5, shift adapt"),
         "cnn-dd5-w300": dedrift_recipe(cnn_recipe(shipped_config(forward_block=0, recency_halflife=None),
@@ -67,10 +69,6 @@ def recipes(workdir: Path) -> dict[str, Recipe]:
         "knn3inv-w75": knn_recipe(window=75, weighting="inverse", name="3-NN (1/d) over newest 75"),
         "knn-grad-w75": knn_recipe(window=75, spec=KnnFeatures(kind="grad"), name="3-NN gradients, newest 75"),
         "shipped": cnn_recipe(shipped_config(), name="shipped ccr-real recipe", workdir=workdir),
-        "shipped-nofwd": cnn_recipe(shipped_config(forward_block=0), name="shipped, no forward block",
-                                    val=0, workdir=workdir),
-        "fast-w100": cnn_recipe(shipped_config(forward_block=0, recency_halflife=None), window=100, val=0,
-                                name="fast on newest 100", workdir=workdir),
     }
     return r
 
@@ -109,7 +107,7 @@ def main(argv=None) -> int:
         return 2
     ds = CachedImages(Dataset(a.data))
     origins = [int(o) for o in a.origins.split(",")]
-    base = backtest(ds, knn_recipe(), origins, adapt=a.adapt)
+    base = backtest(ds, baseline(), origins, adapt=a.adapt)
     results = []
     for key in a.recipe:
         t0 = time.time()

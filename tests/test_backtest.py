@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from i2j.backtest import (CachedImages, Recipe, backtest, check_origins, knn_recipe, meets_targets, ratios,
-                          run_origin, table)
+from i2j.backtest import (CachedImages, Recipe, backtest, baseline, check_origins, knn_recipe, meets_targets, ratios,
+                          table)
 from i2j.knn import (KnnFeatures, adapt_knn, dedrift_labels, feature, features, fit_knn, fit_sigma, knn_values,
                      neighbours, running_mean)
 
@@ -170,7 +170,7 @@ def test_backtest_scores_the_next_block_only_with_samples_before_the_origin():
     assert [s[-1] for s in seen] == [99, 199] and seen[0][0] == 0
     assert [p["test"] for p in res["origins"]] == [[100, 150], [200, 250]]
     y = ds.labels()[100:150, 1]
-    assert res["origins"][0]["joints"]["b"]["mae"] == pytest.approx(np.abs(seen and ds.labels()[:100, 1].mean() - y).mean())
+    assert res["origins"][0]["joints"]["b"]["mae"] == pytest.approx(np.abs(ds.labels()[:100, 1].mean() - y).mean())
     assert res["mean"]["b"]["mae"] == pytest.approx(np.mean([p["joints"]["b"]["mae"] for p in res["origins"]]))
 
 
@@ -219,6 +219,6 @@ def test_baseline_reproduces_the_issue_figures(ccr_real):
     """3-NN over the newest 100 → the next 100 on joint b: 0.83, 0.27, 0.57 (issue 16)."""
     from rig.dataset import Dataset
 
-    res = backtest(CachedImages(Dataset(ccr_real)), knn_recipe(), origins=(500, 600, 700))
+    res = backtest(CachedImages(Dataset(ccr_real)), baseline(), origins=(500, 600, 700))
     mae = [p["joints"]["b"]["mae"] for p in res["origins"]]
     np.testing.assert_allclose(mae, [0.83, 0.27, 0.57], atol=0.006)
