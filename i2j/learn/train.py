@@ -303,15 +303,10 @@ def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: 
     if len(X) < 2:
         raise TrainError(f"training needs at least 2 samples, got {len(X)}")
     n, J = Y.shape
-    if state is None:
-        mean = Y.mean(0)
-        scale = np.maximum(Y.std(0), 1e-3)
-        model.set_output_affine(mean, scale)
-    scale_t = model.out_scale.clone()
-    pfn, pnames = _perturb_fn(config.augment)
+    if state is None:  # the output map starts at the labels' mean and spread
+        model.set_output_affine(Y.mean(0), np.maximum(Y.std(0), 1e-3))
     w = recency_weights(n, config.recency_halflife)
     w_t = torch.as_tensor(w / w.sum(), dtype=torch.float64)
-    Yt = torch.as_tensor(Y, dtype=torch.float32)
     history: list[dict] = list(state["history"]) if state else []
     start_epoch = int(state["epoch"]) if state else 0
     net: nn.Module = model
@@ -319,94 +314,161 @@ def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: 
         net = nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     per_rank = max(1, config.batch_size // world)
     steps = max(1, n // (per_rank * world))
-
-    bar = None
-    if progress and rank == 0:
-        from tqdm import tqdm
-
-        bar = tqdm(total=config.epochs, initial=start_epoch, desc=f"train {config.arch}", unit="epoch", file=sys.stderr)
+    batches = _Batches(model, net, pre, X, Y, config)
+    bar = _progress_bar(progress and rank == 0, config, start_epoch)
 
     epoch = 0
     opt = None
     opt_stage = None
     for stage, n_ep, lr0 in config.stages():
         frozen = stage == "transfer"
-        for p in model.backbone_parameters():
-            p.requires_grad_(not frozen)
-        params = [p for p in model.parameters() if p.requires_grad]
+        params = _stage_parameters(model, frozen)
         for e in range(n_ep):
             epoch += 1
             if epoch <= start_epoch or (stop_after is not None and epoch > stop_after):
                 continue
             if opt is None or opt_stage != stage:
-                cls = torch.optim.AdamW if config.optimizer == "adamw" else torch.optim.Adam
-                opt = cls(params, lr=lr0, weight_decay=config.weight_decay)
-                opt_stage = stage
-                if state and state.get("stage") == stage and state.get("optimizer"):
-                    try:
-                        opt.load_state_dict(state["optimizer"])
-                    except Exception:
-                        pass  # a changed parameter set: start the optimiser afresh
-            # everything random in this epoch derives from (seed, epoch): resumable and identical
-            torch.manual_seed(config.seed * 100003 + epoch)
-            g = torch.Generator().manual_seed(config.seed * 7919 + epoch)
-            rng = np.random.default_rng([config.seed, epoch])
-            order = torch.multinomial(w_t, steps * per_rank * world, replacement=True, generator=g)
-            order = order.view(steps, world, per_rank)[:, rank]
+                opt, opt_stage = _open_optimizer(params, stage, lr0, config, state), stage
+            g, rng, order = _epoch_draws(config.seed, epoch, w_t, steps, per_rank, world, rank)
             net.train()
-            if frozen:  # frozen convolutions keep their batch-norm statistics too
-                frozen_ids = {id(p) for p in model.backbone_parameters()}
-                for m in model.modules():
-                    if isinstance(m, nn.BatchNorm2d) and any(id(p) in frozen_ids for p in m.parameters()):
-                        m.eval()
-            tot = 0.0
-            for s in range(steps):
-                if config.cosine:
-                    frac = ((e * steps + s) / max(1, n_ep * steps))
-                    lr = lr0 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
-                else:
-                    lr = lr0
-                for gp in opt.param_groups:
-                    gp["lr"] = lr
-                idx = order[s].numpy()
-                xb = X[idx]
-                if pfn is not None and config.augment_p > 0 and pnames:
-                    xb = xb.copy()
-                    for k in range(len(xb)):
-                        if rng.random() < config.augment_p:
-                            xb[k] = pfn(xb[k], pnames[int(rng.integers(len(pnames)))], rng)
-                x = pre.tensor(xb)
-                if config.jitter > 0 and pre.mean is None and pre.std is None:  # jitter works on [0, 1] images
-                    x = jitter(x, g, config.jitter).contiguous(memory_format=torch.channels_last)
-                yb = Yt[idx]
-                value, log_sigma = net(x)
-                err = (value - yb) / scale_t
-                mse = (err ** 2).mean()
-                loss = value_sigma_loss(err, log_sigma - torch.log(scale_t), config)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                tot += float(mse.detach())
-            entry = {"epoch": epoch, "stage": stage, "lr": float(opt.param_groups[0]["lr"]),
-                     "train_loss": tot / steps}
-            if world > 1:
-                import torch.distributed as dist
-
-                t = torch.tensor([entry["train_loss"]])
-                dist.all_reduce(t)
-                entry["train_loss"] = float(t) / world
-            if val is not None and len(val[0]):
-                v, _ = predict_arrays(model, pre, val[0])
-                err = np.abs(v - val[1])
-                entry["val_mae"] = float(err.mean())
-                for j in range(J):
-                    entry[f"val_mae_{j}"] = float(err[:, j].mean())
+            if frozen:
+                _freeze_backbone_norms(model)
+            lrs = [_step_lr(config, lr0, e, s, steps, n_ep) for s in range(steps)]
+            loss = batches.epoch(opt, order, lrs, g, rng)
+            entry = _epoch_entry(model, pre, val, J, world,
+                                 {"epoch": epoch, "stage": stage, "lr": float(opt.param_groups[0]["lr"]),
+                                  "train_loss": loss})
             history.append(entry)
             if bar is not None:
                 bar.set_postfix({k: f"{entry[k]:.3g}" for k in ("train_loss", "val_mae") if k in entry})
                 bar.update(1)
             if on_epoch is not None and rank == 0:
                 on_epoch(entry, {"epoch": epoch, "stage": stage, "optimizer": opt.state_dict(), "history": history})
+    _fit_finish(model, bar, world)
+    return history
+
+
+def _progress_bar(show: bool, config: TrainConfig, start_epoch: int):
+    """A tqdm bar over the epochs on stderr, or None when ``show`` is false."""
+    if not show:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=config.epochs, initial=start_epoch, desc=f"train {config.arch}", unit="epoch", file=sys.stderr)
+
+
+def _stage_parameters(model: JointNet, frozen: bool) -> list:
+    """Freeze (or thaw) the backbone for a stage; the parameters the stage trains."""
+    for p in model.backbone_parameters():
+        p.requires_grad_(not frozen)
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+def _epoch_draws(seed: int, epoch: int, w_t: torch.Tensor, steps: int, per_rank: int, world: int, rank: int):
+    """Everything random in one epoch derives from (seed, epoch): resumable and identical.
+
+    Seeds torch's global generator and returns ``(g, rng, order)``: a torch generator (sampling,
+    jitter), a numpy generator (augmentation) and this rank's sample indices ``[steps, per_rank]``
+    drawn by the recency weights ``w_t``."""
+    torch.manual_seed(seed * 100003 + epoch)
+    g = torch.Generator().manual_seed(seed * 7919 + epoch)
+    rng = np.random.default_rng([seed, epoch])
+    order = torch.multinomial(w_t, steps * per_rank * world, replacement=True, generator=g)
+    return g, rng, order.view(steps, world, per_rank)[:, rank]
+
+
+def _open_optimizer(params: list, stage: str, lr0: float, config: TrainConfig, state: dict | None):
+    """The optimiser of one stage, at learning rate ``lr0``; resumed from ``state`` where it was saved in that stage."""
+    cls = torch.optim.AdamW if config.optimizer == "adamw" else torch.optim.Adam
+    opt = cls(params, lr=lr0, weight_decay=config.weight_decay)
+    if state and state.get("stage") == stage and state.get("optimizer"):
+        try:
+            opt.load_state_dict(state["optimizer"])
+        except Exception:
+            pass  # a changed parameter set: start the optimiser afresh
+    return opt
+
+
+def _freeze_backbone_norms(model: JointNet) -> None:
+    """Frozen convolutions keep their batch-norm statistics too: those batch norms go to eval mode."""
+    frozen_ids = {id(p) for p in model.backbone_parameters()}
+    for m in model.modules():
+        if isinstance(m, nn.BatchNorm2d) and any(id(p) in frozen_ids for p in m.parameters()):
+            m.eval()
+
+
+def _step_lr(config: TrainConfig, lr0: float, e: int, s: int, steps: int, n_ep: int) -> float:
+    """The learning rate of step ``s`` of epoch ``e`` (both 0-based) of a stage of ``n_ep`` epochs:
+    ``lr0``, or with ``config.cosine`` a cosine from ``lr0`` down to 5 % of it over the stage."""
+    if not config.cosine:
+        return lr0
+    frac = ((e * steps + s) / max(1, n_ep * steps))
+    return lr0 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
+class _Batches:
+    """The training steps of :func:`fit` over inputs ``X [N,H,W,3]`` (uint8) and labels ``Y [N,J]`` (rad)."""
+
+    def __init__(self, model: JointNet, net: nn.Module, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
+                 config: TrainConfig) -> None:
+        self.net, self.pre, self.X, self.config = net, pre, X, config
+        self.scale_t = model.out_scale.clone()
+        self.pfn, self.pnames = _perturb_fn(config.augment)
+        self.Yt = torch.as_tensor(Y, dtype=torch.float32)
+
+    def inputs(self, idx: np.ndarray, g: torch.Generator, rng: np.random.Generator) -> torch.Tensor:
+        """The network's input batch for samples ``idx``: perturbed (``augment``), preprocessed, jittered."""
+        config, xb = self.config, self.X[idx]
+        if self.pfn is not None and config.augment_p > 0 and self.pnames:
+            xb = xb.copy()
+            for k in range(len(xb)):
+                if rng.random() < config.augment_p:
+                    xb[k] = self.pfn(xb[k], self.pnames[int(rng.integers(len(self.pnames)))], rng)
+        x = self.pre.tensor(xb)
+        if config.jitter > 0 and self.pre.mean is None and self.pre.std is None:  # jitter works on [0, 1] images
+            x = jitter(x, g, config.jitter).contiguous(memory_format=torch.channels_last)
+        return x
+
+    def epoch(self, opt, order: torch.Tensor, lrs: list[float], g: torch.Generator, rng: np.random.Generator) -> float:
+        """One epoch: step ``s`` trains on samples ``order[s]`` at learning rate ``lrs[s]``.
+        Returns the mean normalised MSE of the value over the steps."""
+        tot = 0.0
+        for s, lr in enumerate(lrs):
+            for gp in opt.param_groups:
+                gp["lr"] = lr
+            idx = order[s].numpy()
+            x = self.inputs(idx, g, rng)
+            yb = self.Yt[idx]
+            value, log_sigma = self.net(x)
+            err = (value - yb) / self.scale_t
+            mse = (err ** 2).mean()
+            loss = value_sigma_loss(err, log_sigma - torch.log(self.scale_t), self.config)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            tot += float(mse.detach())
+        return tot / len(lrs)
+
+
+def _epoch_entry(model: JointNet, pre: Preprocess, val, J: int, world: int, entry: dict) -> dict:
+    """``entry`` (one epoch's history) with its train loss averaged over ranks and the validation MAE (rad)."""
+    if world > 1:
+        import torch.distributed as dist
+
+        t = torch.tensor([entry["train_loss"]])
+        dist.all_reduce(t)
+        entry["train_loss"] = float(t) / world
+    if val is not None and len(val[0]):
+        v, _ = predict_arrays(model, pre, val[0])
+        err = np.abs(v - val[1])
+        entry["val_mae"] = float(err.mean())
+        for j in range(J):
+            entry[f"val_mae_{j}"] = float(err[:, j].mean())
+    return entry
+
+
+def _fit_finish(model: JointNet, bar, world: int) -> None:
+    """After the last epoch: close the bar, share rank 0's batch-norm statistics, thaw, eval mode."""
     if bar is not None:
         bar.close()
     if world > 1:  # batch-norm statistics are per rank: rank 0's become everyone's
@@ -417,7 +479,6 @@ def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: 
     for p in model.parameters():
         p.requires_grad_(True)
     model.eval()
-    return history
 
 
 # ------------------------------------------------------------------------------------------
