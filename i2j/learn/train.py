@@ -532,7 +532,6 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     the learning curves beside it. Samples are taken in the order given (time order matters
     for recency weighting).
     """
-    from i2j.sensor.models.vgg16 import VGG16Joints, load_imagenet_features
     from i2j.sensor import JointSensor
 
     t_start = time.time()
@@ -543,38 +542,92 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
         raise TrainError(f"need at least 2 training samples, got {len(train_idx)}")
     joints = list(ds.joints)
     pre = config.preprocess()
+    out_path = Path(out) if out else None
+    model, state = _start_model(config, joints, pre, out_path, resume)
+    _check_recipe(config, val_idx)
+    zones = check_zones(config.slack, ds.joints)
+    config = replace(config, slack={n: [list(z) for z in zs] for n, zs in zones.items()})
+    Y, Yv, X, Xv = _load_data(ds, config, train_idx, val_idx, pre, progress and rank == 0)
+    provenance = _provenance(ds, train_idx, val_idx, Y, joints)
+
+    def on_epoch(entry, train_state):
+        if out_path is not None:
+            save_checkpoint(out_path, _pack(model, config, pre, joints, provenance, train_state["history"], {},
+                                            train_state))
+            _write_curves(train_state["history"], out_path)
+
+    # with slack zones the network is fitted (and its per-epoch val_mae scored) on the visible
+    # coordinate; the value map and σ below are fitted against the joint itself
+    history = _fit_model(model, pre, X, visible_labels(Y, joints, zones), config,
+                         val=(Xv, visible_labels(Yv, joints, zones)) if len(Xv) else None, progress=progress,
+                         state=state, on_epoch=on_epoch, stop_after=stop_after)
+    if stop_after is not None and len(history) < config.epochs:
+        return TrainResult(out_path, None, history, {}, time.time() - t_start)
+    fb = int(config.forward_block or 0)
+    if fb and len(train_idx) >= 2 * fb:
+        calibration = _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx,
+                                       val=(Xv, Yv, val_idx))
+    elif len(Xv):
+        calibration = _calibrate_on_validation(model, pre, X, Y, Xv, Yv, val_idx, joints, zones, config, provenance)
+    else:
+        v, s = predict_arrays(model, pre, X)
+        calibration = calibrate(v, s, Y, joints, on="training residuals (no validation set: optimistic)")
+    _apply_sigma_floor(model, pre, X, Y, joints, calibration)
+    final = _pack(model, config, pre, joints, provenance, history, calibration,
+                  {"epoch": len(history), "stage": history[-1]["stage"] if history else "",
+                   "optimizer": None, "history": history})
+    if out_path is not None and rank == 0:
+        save_checkpoint(out_path, final)
+        _write_curves(history, out_path)
+    return TrainResult(out_path, JointSensor.from_checkpoint(final), history, calibration, time.time() - t_start)
+
+
+def _start_model(config: TrainConfig, joints: list[str], pre: Preprocess, out_path: Path | None,
+                 resume: bool) -> tuple[JointNet, dict | None]:
+    """The model to train, seeded by ``config.seed`` (with ``config.weights``: VGG-16's ImageNet
+    convolutions), or with ``resume`` the one in ``out_path`` → ``(model, train_state or None)``."""
+    from i2j.sensor.models.vgg16 import VGG16Joints, load_imagenet_features
+
     torch.manual_seed(config.seed)
     model = build_model(config.arch, len(joints), pre, **config.model_options)
     if config.weights:
         if not isinstance(model, VGG16Joints):
             raise TrainError(f"--weights loads torchvision VGG-16 convolutions: it needs --arch vgg16, not {config.arch}")
         load_imagenet_features(model, config.weights)
-    out_path = Path(out) if out else None
-    state = None
     if resume and config.arch == "fast_ensemble":
         raise TrainError("--resume works for single models; an ensemble trains its members in one run")
-    if resume:
-        if out_path is None or not out_path.is_file():
-            raise TrainError(f"--resume: no checkpoint at {out_path} to resume from")
-        d = read_checkpoint(out_path)
-        if not d.get("train_state"):
-            raise TrainError(f"--resume: {out_path} has no training state (a shipped or stripped file)")
-        if d["arch"] != config.arch:
-            raise TrainError(f"--resume: {out_path} holds a {d['arch']!r} model, the run asks for {config.arch!r}")
-        # the data are loaded with this run's input settings and labelled in this data set's joint
-        # order: a checkpoint trained otherwise would resume on inputs or labels it never saw
-        def zones_of(z):  # as check_zones gives them, for comparing what the labels were
-            return {n: [list(x) for x in zs] for n, zs in check_zones(z or {}, joints).items()}
+    if not resume:
+        return model, None
+    if out_path is None or not out_path.is_file():
+        raise TrainError(f"--resume: no checkpoint at {out_path} to resume from")
+    d = read_checkpoint(out_path)
+    if not d.get("train_state"):
+        raise TrainError(f"--resume: {out_path} has no training state (a shipped or stripped file)")
+    if d["arch"] != config.arch:
+        raise TrainError(f"--resume: {out_path} holds a {d['arch']!r} model, the run asks for {config.arch!r}")
+    _check_resumable(d, config, joints, pre, out_path)
+    return model_from_checkpoint(d, str(out_path)), d["train_state"]
 
-        for what, theirs, ours in (("joints", list(d["joints"]), joints),
-                                   ("input settings", Preprocess.from_dict(d["preprocess"]).to_dict(), pre.to_dict()),
-                                   ("model options", dict(d.get("model_options") or {}), dict(config.model_options)),
-                                   ("slack zones", zones_of((d.get("config") or {}).get("slack")), zones_of(config.slack))):
-            if theirs != ours:
-                raise TrainError(f"--resume: {out_path} was trained with {what} {theirs}, the run asks for {ours}: "
-                                 "resume with the same options, or train afresh into another --out")
-        model = model_from_checkpoint(d, str(out_path))
-        state = d["train_state"]
+
+def _check_resumable(d: dict, config: TrainConfig, joints: list[str], pre: Preprocess, out_path: Path) -> None:
+    """Refuse to resume checkpoint ``d`` when it was trained on other inputs or labels than this run's.
+
+    The data are loaded with this run's input settings and labelled in this data set's joint
+    order: a checkpoint trained otherwise would resume on inputs or labels it never saw."""
+    def zones_of(z):  # as check_zones gives them, for comparing what the labels were
+        return {n: [list(x) for x in zs] for n, zs in check_zones(z or {}, joints).items()}
+
+    for what, theirs, ours in (("joints", list(d["joints"]), joints),
+                               ("input settings", Preprocess.from_dict(d["preprocess"]).to_dict(), pre.to_dict()),
+                               ("model options", dict(d.get("model_options") or {}), dict(config.model_options)),
+                               ("slack zones", zones_of((d.get("config") or {}).get("slack")), zones_of(config.slack))):
+        if theirs != ours:
+            raise TrainError(f"--resume: {out_path} was trained with {what} {theirs}, the run asks for {ours}: "
+                             "resume with the same options, or train afresh into another --out")
+
+
+def _check_recipe(config: TrainConfig, val_idx: list[int]) -> None:
+    """Refuse a recipe whose options contradict each other (one line naming the option)."""
     if config.forward_sigma not in FORWARD_SIGMA:
         raise TrainError(f"forward_sigma {config.forward_sigma!r}: choose one of {', '.join(FORWARD_SIGMA)}")
     if config.forward_correction not in FORWARD_CORRECTIONS:
@@ -590,92 +643,91 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     if config.slack and not config.value_map:
         raise TrainError("--slack trains on the visible coordinate; the value map maps it back to the joint: "
                          "give --value-map KNOTS (e.g. 20) and a --val-range")
-    zones = check_zones(config.slack, ds.joints)
-    config = replace(config, slack={n: [list(z) for z in zs] for n, zs in zones.items()})
+
+
+def _load_data(ds, config: TrainConfig, train_idx: list[int], val_idx: list[int], pre: Preprocess,
+               progress: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(Y, Yv, X, Xv)``: the labels (rad, [N,J]) of the training and validation samples
+    (``config.labels``: commanded or true) and their inputs (uint8 [N,H,W,3], as ``pre`` makes them)."""
     labels = ds.labels(true=config.labels == "true")
     used = np.concatenate([labels[train_idx], labels[val_idx]]) if val_idx else labels[train_idx]
     if not np.isfinite(used).all():
         raise TrainError(f"the data set {getattr(ds, 'root', '')} has no {config.labels} values for some samples "
                          "(true values exist only in simulation): train with labels='label'")
     Y = labels[train_idx]
-    Yv = labels[val_idx] if val_idx else np.zeros((0, len(joints)))
-    X = load_inputs(ds, train_idx, pre, progress and rank == 0)
-    Xv = load_inputs(ds, val_idx, pre, progress and rank == 0)
-    provenance = {"dataset": str(getattr(ds, "root", "")), "dataset_name": Path(str(getattr(ds, "root", ""))).name,
-                  "dataset_meta": {k: v for k, v in (getattr(ds, "meta", {}) or {}).items()
-                                   if isinstance(v, (str, int, float, list))},
-                  "train_range": index_ranges(train_idx), "val_range": index_ranges(val_idx),
-                  "label_ranges": {j: [float(Y[:, k].min()), float(Y[:, k].max())] for k, j in enumerate(joints)},
-                  "software_version": _version(), "adapted_on": []}
+    Yv = labels[val_idx] if val_idx else np.zeros((0, len(ds.joints)))
+    X = load_inputs(ds, train_idx, pre, progress)
+    Xv = load_inputs(ds, val_idx, pre, progress)
+    return Y, Yv, X, Xv
 
-    def pack(history, calibration, train_state=None) -> dict:
-        d = {"arch": config.arch, "model_options": dict(config.model_options),
-             "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
-             "preprocess": pre.to_dict(), "joints": joints, "config": config.to_dict(),
-             "calibration": calibration, "history": history, "provenance": provenance}
-        if train_state is not None:
-            d["train_state"] = train_state
-        return d
 
-    def on_epoch(entry, train_state):
-        if out_path is not None:
-            save_checkpoint(out_path, pack(train_state["history"], {}, train_state))
-            _write_curves(train_state["history"], out_path)
+def _provenance(ds, train_idx: list[int], val_idx: list[int], Y: np.ndarray, joints: list[str]) -> dict:
+    """Where a checkpoint came from: the data set, the sample ranges, the label ranges (rad), the version."""
+    return {"dataset": str(getattr(ds, "root", "")), "dataset_name": Path(str(getattr(ds, "root", ""))).name,
+            "dataset_meta": {k: v for k, v in (getattr(ds, "meta", {}) or {}).items()
+                             if isinstance(v, (str, int, float, list))},
+            "train_range": index_ranges(train_idx), "val_range": index_ranges(val_idx),
+            "label_ranges": {j: [float(Y[:, k].min()), float(Y[:, k].max())] for k, j in enumerate(joints)},
+            "software_version": _version(), "adapted_on": []}
 
-    # with slack zones the network is fitted (and its per-epoch val_mae scored) on the visible
-    # coordinate; the value map and σ below are fitted against the joint itself
-    history = _fit_model(model, pre, X, visible_labels(Y, joints, zones), config,
-                         val=(Xv, visible_labels(Yv, joints, zones)) if len(Xv) else None, progress=progress,
-                         state=state, on_epoch=on_epoch, stop_after=stop_after)
-    if stop_after is not None and len(history) < config.epochs:
-        return TrainResult(out_path, None, history, {}, time.time() - t_start)
-    fb = int(config.forward_block or 0)
-    if fb and len(train_idx) >= 2 * fb:
-        calibration = _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx,
-                                       val=(Xv, Yv, val_idx))
-    elif len(Xv):
-        v, s = predict_arrays(model, pre, Xv)
-        flat = [j for j in range(len(joints)) if flat_block(Yv[:, j], Y[:, j])]
-        maps, slack_cal = {}, {}
-        if config.value_map:
-            for j in range(len(joints)):
-                if j in flat and joints[j] in zones:
-                    raise TrainError(f"--slack {joints[j]}: its labels barely vary in the validation set "
-                                     f"{index_ranges(val_idx)}, so the way back from the visible coordinate cannot be "
-                                     "fitted there: give a --val-range that spans the joint's range")
-                if j in flat:
-                    continue
-                if joints[j] in zones:
-                    slack_cal[j] = fit_slack(v[:, j], s[:, j], Yv[:, j], zones[joints[j]], Y[:, j], config.value_map)
-                    v[:, j], s[:, j] = serve_slack(v[:, j], s[:, j], slack_cal[j])
-                    continue
-                maps[j] = fit_value_map(v[:, j], Yv[:, j], config.value_map)
-                v[:, j] = apply_value_map(v[:, j], np.asarray(maps[j]["x"]), np.asarray(maps[j]["y"]))
-        calibration = calibrate(v, s, Yv, joints, on=f"validation {index_ranges(val_idx)}", bins=config.sigma_bins)
-        for j, m in maps.items():
-            calibration[joints[j]]["value_map"] = m
-        for j, c in slack_cal.items():
-            calibration[joints[j]]["slack"] = c
-        if flat:  # a joint held constant over the validation set cannot calibrate its σ there
-            vt, st = predict_arrays(model, pre, X)
-            for j in flat:
-                on = "training residuals (in-sample: optimistic)"
-                msg = (f"joint {joints[j]}: its labels barely vary in the validation set {index_ranges(val_idx)}: "
-                       f"σ scale from {on}")
-                warnings.warn(msg, stacklevel=2)
-                provenance.setdefault("warnings", []).append(msg)
-                calibration[joints[j]] = dict(calibrate(vt[:, [j]], st[:, [j]], Y[:, [j]], [joints[j]], on=on)[joints[j]],
-                                              val_flat=True, val_mae=calibration[joints[j]]["mae"])
-    else:
-        v, s = predict_arrays(model, pre, X)
-        calibration = calibrate(v, s, Y, joints, on="training residuals (no validation set: optimistic)")
-    _apply_sigma_floor(model, pre, X, Y, joints, calibration)
-    final = pack(history, calibration, {"epoch": len(history), "stage": history[-1]["stage"] if history else "",
-                                        "optimizer": None, "history": history})
-    if out_path is not None and rank == 0:
-        save_checkpoint(out_path, final)
-        _write_curves(history, out_path)
-    return TrainResult(out_path, JointSensor.from_checkpoint(final), history, calibration, time.time() - t_start)
+
+def _pack(model: JointNet, config: TrainConfig, pre: Preprocess, joints: list[str], provenance: dict,
+          history: list[dict], calibration: dict, train_state: dict | None = None) -> dict:
+    """The checkpoint dictionary of ``model`` as it stands (see :mod:`i2j.sensor.checkpoint`)."""
+    d = {"arch": config.arch, "model_options": dict(config.model_options),
+         "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
+         "preprocess": pre.to_dict(), "joints": joints, "config": config.to_dict(),
+         "calibration": calibration, "history": history, "provenance": provenance}
+    if train_state is not None:
+        d["train_state"] = train_state
+    return d
+
+
+def _calibrate_on_validation(model, pre, X, Y, Xv, Yv, val_idx, joints, zones, config, provenance) -> dict:
+    """The calibration of ``model`` fitted on the validation samples ``Xv``/``Yv``: the value maps
+    and slack read-outs (``config.value_map``), then σ's scale of the corrected readings.
+    A joint held constant over the validation set calibrates σ on its training residuals instead."""
+    v, s = predict_arrays(model, pre, Xv)
+    flat = [j for j in range(len(joints)) if flat_block(Yv[:, j], Y[:, j])]
+    maps, slack_cal = (_fit_readout_maps(v, s, Y, Yv, val_idx, joints, zones, flat, config.value_map)
+                       if config.value_map else ({}, {}))
+    calibration = calibrate(v, s, Yv, joints, on=f"validation {index_ranges(val_idx)}", bins=config.sigma_bins)
+    for j, m in maps.items():
+        calibration[joints[j]]["value_map"] = m
+    for j, c in slack_cal.items():
+        calibration[joints[j]]["slack"] = c
+    if flat:  # a joint held constant over the validation set cannot calibrate its σ there
+        vt, st = predict_arrays(model, pre, X)
+        for j in flat:
+            on = "training residuals (in-sample: optimistic)"
+            msg = (f"joint {joints[j]}: its labels barely vary in the validation set {index_ranges(val_idx)}: "
+                   f"σ scale from {on}")
+            warnings.warn(msg, stacklevel=3)
+            provenance.setdefault("warnings", []).append(msg)
+            calibration[joints[j]] = dict(calibrate(vt[:, [j]], st[:, [j]], Y[:, [j]], [joints[j]], on=on)[joints[j]],
+                                          val_flat=True, val_mae=calibration[joints[j]]["mae"])
+    return calibration
+
+
+def _fit_readout_maps(v, s, Y, Yv, val_idx, joints, zones, flat, knots) -> tuple[dict, dict]:
+    """Fit each joint's value map (``knots`` knots) or, for a joint with slack ``zones``, its slack
+    read-out, on the validation readings ``v``/``s`` [N,J] (rad) against ``Yv``; corrects ``v``
+    and ``s`` in place as the sensor will serve them → ``(maps, slack)`` by joint index."""
+    maps, slack_cal = {}, {}
+    for j in range(len(joints)):
+        if j in flat and joints[j] in zones:
+            raise TrainError(f"--slack {joints[j]}: its labels barely vary in the validation set "
+                             f"{index_ranges(val_idx)}, so the way back from the visible coordinate cannot be "
+                             "fitted there: give a --val-range that spans the joint's range")
+        if j in flat:
+            continue
+        if joints[j] in zones:
+            slack_cal[j] = fit_slack(v[:, j], s[:, j], Yv[:, j], zones[joints[j]], Y[:, j], knots)
+            v[:, j], s[:, j] = serve_slack(v[:, j], s[:, j], slack_cal[j])
+            continue
+        maps[j] = fit_value_map(v[:, j], Yv[:, j], knots)
+        v[:, j] = apply_value_map(v[:, j], np.asarray(maps[j]["x"]), np.asarray(maps[j]["y"]))
+    return maps, slack_cal
 
 
 def _fit_model(model, pre, X, Y, config, val=None, progress=True, state=None, on_epoch=None, stop_after=None):
@@ -792,26 +844,8 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
     (no drift line) and takes its σ scale from the validation set, or else from the final model's
     training residuals (in-sample, optimistic); a warning and ``provenance["warnings"]`` say so.
     """
-    method = config.forward_sigma
-    n = len(X)
-    if method == "next" and n < 3 * fb:
-        msg = (f"forward_sigma 'next' needs 3 forward blocks of {fb} training samples, there are {n}: "
-               "σ from the block's two halves cross-fitted ('cross') instead")
-        warnings.warn(msg, stacklevel=2)
-        provenance.setdefault("warnings", []).append(msg)
-        method = "cross"
-    block = index_ranges(train_idx[-fb:])
-    if progress:
-        print(f"forward split: training without the newest {fb} samples, scoring on them", file=sys.stderr)
-    vf, sf = _forward_predict(pre, X, Y, config, joints, n - fb, slice(n - fb, n), progress)
-    yf = Y[-fb:]
-    if method == "next":
-        prev = index_ranges(train_idx[-2 * fb:-fb])
-        if progress:
-            print(f"forward split 2: training without the newest {2 * fb} samples, its drift line on {prev} "
-                  f"judged on {block}", file=sys.stderr)
-        vp, _ = _forward_predict(pre, X, Y, config, joints, n - 2 * fb, slice(n - 2 * fb, n - fb), progress)
-        yp = Y[-2 * fb:-fb]
+    method = _forward_method(config.forward_sigma, len(X), fb, provenance)
+    split = _ForwardSplit(pre, X, Y, config, joints, fb, train_idx, method == "next", progress)
     off = model.out_offset.numpy().astype(float).copy()
     sc = model.out_scale.numpy().astype(float).copy()
     cal = {}
@@ -826,20 +860,71 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
         return residuals[key]
 
     for j, name in enumerate(joints):
-        if flat_block(yf[:, j], Y[:, j]):
-            v, s_, y, on = fallback(j)
-            c = calibrate(v[:, [j]], s_[:, [j]], y[:, [j]], [name], on=on)[name]
-            msg = (f"joint {name}: its labels barely vary in the forward block {block} (spread "
-                   f"{float(np.std(yf[:, j])):.3g} rad): no drift line (identity gain), σ scale from {on}")
-            warnings.warn(msg, stacklevel=2)
-            provenance.setdefault("warnings", []).append(msg)
-            cal[name] = dict(c, drift_gain=1.0, drift_offset=0.0, forward_flat=True,
-                             forward_mae=float(np.abs(vf[:, j] - yf[:, j]).mean()))
+        if flat_block(split.yf[:, j], Y[:, j]):
+            cal[name] = split.flat_joint(j, name, *fallback(j), provenance)
             continue
-        kind = config.forward_correction
-        drift = _Drift(kind, vf[:, j], yf[:, j])
+        cal[name], drift = split.drift_joint(j, name, config.forward_correction, method)
+        if drift.fit is None:
+            off[j], sc[j] = drift.a + drift.k * off[j], drift.k * sc[j]
+        else:
+            cal[name]["value_map"] = {"x": list(drift.fit["x"]), "y": list(drift.fit["y"])}
+    model.set_output_affine(off, sc)
+    provenance["forward_block"] = split.block
+    provenance["forward_sigma"] = method
+    return cal
+
+
+def _forward_method(method: str, n: int, fb: int, provenance: dict) -> str:
+    """``method`` of fitting σ, or 'cross' where 'next' lacks the 3 forward blocks of ``fb`` samples it
+    needs among ``n`` (a warning and ``provenance["warnings"]`` say so)."""
+    if method == "next" and n < 3 * fb:
+        msg = (f"forward_sigma 'next' needs 3 forward blocks of {fb} training samples, there are {n}: "
+               "σ from the block's two halves cross-fitted ('cross') instead")
+        warnings.warn(msg, stacklevel=4)
+        provenance.setdefault("warnings", []).append(msg)
+        method = "cross"
+    return method
+
+
+class _ForwardSplit:
+    """The forward split's readings: ``vf``/``sf`` [fb,J] (values, raw σ; rad) of a model trained
+    without the newest block ``fb`` samples, on that block (labels ``yf``); with ``with_prev``
+    also ``vp`` on the block before (labels ``yp``) from a model trained without both."""
+
+    def __init__(self, pre, X, Y, config, joints, fb, train_idx, with_prev: bool, progress: bool) -> None:
+        n = len(X)
+        self.fb, self.Y = fb, Y
+        self.block = index_ranges(train_idx[-fb:])
+        if progress:
+            print(f"forward split: training without the newest {fb} samples, scoring on them", file=sys.stderr)
+        self.vf, self.sf = _forward_predict(pre, X, Y, config, joints, n - fb, slice(n - fb, n), progress)
+        self.yf = Y[-fb:]
+        self.prev = self.vp = self.yp = None
+        if with_prev:
+            self.prev = index_ranges(train_idx[-2 * fb:-fb])
+            if progress:
+                print(f"forward split 2: training without the newest {2 * fb} samples, its drift line on {self.prev} "
+                      f"judged on {self.block}", file=sys.stderr)
+            self.vp, _ = _forward_predict(pre, X, Y, config, joints, n - 2 * fb, slice(n - 2 * fb, n - fb), progress)
+            self.yp = Y[-2 * fb:-fb]
+
+    def flat_joint(self, j, name, v, s_, y, on, provenance) -> dict:
+        """Joint ``j``'s calibration where its labels barely vary in the forward block: no drift
+        (identity gain), σ scale from the final model's readings ``v``/``s_`` against ``y`` (``on``)."""
+        vf, yf = self.vf, self.yf
+        c = calibrate(v[:, [j]], s_[:, [j]], y[:, [j]], [name], on=on)[name]
+        msg = (f"joint {name}: its labels barely vary in the forward block {self.block} (spread "
+               f"{float(np.std(yf[:, j])):.3g} rad): no drift line (identity gain), σ scale from {on}")
+        warnings.warn(msg, stacklevel=4)
+        provenance.setdefault("warnings", []).append(msg)
+        return dict(c, drift_gain=1.0, drift_offset=0.0, forward_flat=True,
+                    forward_mae=float(np.abs(vf[:, j] - yf[:, j]).mean()))
+
+    def scored(self, j: int, kind: str, drift: _Drift) -> tuple[dict, dict]:
+        """Per σ method, the corrected readings of the block and the gain on σ for each sample
+        (from a drift fitted elsewhere) → ``(scored, extra)``, extra: what the block before showed."""
+        vf, yf, fb = self.vf, self.yf, self.fb
         extra: dict = {}
-        # per method, the drift (fitted elsewhere) that scores each sample of the block
         scored = {"in-sample": (drift.apply(vf[:, j]), np.full(fb, drift.k))}
         cv, cg = np.empty(fb), np.empty(fb)
         halves = (np.arange(fb) < fb // 2, np.arange(fb) >= fb // 2)
@@ -847,15 +932,23 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
             d_half = _Drift(kind, vf[fit_on, j], yf[fit_on, j])
             cv[score], cg[score] = d_half.apply(vf[score, j]), d_half.k
         scored["cross"] = (cv, cg)
-        if method == "next":
-            if flat_block(yp[:, j], Y[:, j]):  # the block before shows no drift: judge the identity
+        if self.vp is not None:
+            vp, yp = self.vp, self.yp
+            if flat_block(yp[:, j], self.Y[:, j]):  # the block before shows no drift: judge the identity
                 d_prev = _Drift(kind)
                 extra["prev_flat"] = True
             else:
                 d_prev = _Drift(kind, vp[:, j], yp[:, j])
             scored["next"] = (d_prev.apply(vf[:, j]), np.full(fb, d_prev.k))
-            extra.update(prev_block=prev, **d_prev.record("prev_"),
+            extra.update(prev_block=self.prev, **d_prev.record("prev_"),
                          prev_mae_uncorrected=float(np.abs(vp[:, j] - yp[:, j]).mean()))
+        return scored, extra
+
+    def drift_joint(self, j: int, name: str, kind: str, method: str) -> tuple[dict, _Drift]:
+        """Joint ``j``'s drift (``kind``) fitted on the block and its calibration, σ by ``method``."""
+        vf, sf, yf, block = self.vf, self.sf, self.yf, self.block
+        drift = _Drift(kind, vf[:, j], yf[:, j])
+        scored, extra = self.scored(j, kind, drift)
         what = "line" if kind == "line" else "sides correction"
         on = {"in-sample": (f"forward split: trained without samples {block}, scored on them after the {what} "
                             "fitted on the same residuals (in-sample: optimistic about the next block)"),
@@ -868,19 +961,11 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
         # which scales σ too; sides only shift): calibrate exactly that, so the served σ is the calibrated one
         fitted = {m: calibrate(cv_[:, None], (cg_ * sf[:, j])[:, None], yf[:, [j]], [name], on=on[m])[name]
                   for m, (cv_, cg_) in scored.items()}
-        cal[name] = dict(fitted[method], sigma_method=method, drift_correction=kind, **drift.record(),
-                         forward_mae=float(np.abs(vf[:, j] - yf[:, j]).mean()),
-                         mae_corrected=float(np.abs(drift.apply(vf[:, j]) - yf[:, j]).mean()),
-                         # the other methods' scales on the same block, for comparison only (not applied)
-                         sigma_scale_by_method={m: c["sigma_scale"] for m, c in fitted.items()}, **extra)
-        if drift.fit is None:
-            off[j], sc[j] = drift.a + drift.k * off[j], drift.k * sc[j]
-        else:
-            cal[name]["value_map"] = {"x": list(drift.fit["x"]), "y": list(drift.fit["y"])}
-    model.set_output_affine(off, sc)
-    provenance["forward_block"] = block
-    provenance["forward_sigma"] = method
-    return cal
+        return dict(fitted[method], sigma_method=method, drift_correction=kind, **drift.record(),
+                    forward_mae=float(np.abs(vf[:, j] - yf[:, j]).mean()),
+                    mae_corrected=float(np.abs(drift.apply(vf[:, j]) - yf[:, j]).mean()),
+                    # the other methods' scales on the same block, for comparison only (not applied)
+                    sigma_scale_by_method={m: c["sigma_scale"] for m, c in fitted.items()}, **extra), drift
 
 
 def _version() -> str:
