@@ -97,11 +97,7 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
     """Both phases (see the module docstring); returns the figures (rad, s, ms). ``threads``:
     torch threads for the network (``servo_loop.loop_threads``). ``rig``: ``"sim"`` or a rig file
     whose servos and camera are all simulated (:func:`simulated_rig`)."""
-    from controller.perturbed_camera import PerturbedCamera
-    from controller.servo_loop import build_loop, loop_threads
-    from i2j.perturb import PERTURBATIONS
-    from rig.assembly import open_rig
-    from rig.telemetry import Recorder
+    from controller.servo_loop import loop_threads
 
     loop_threads(threads)
     if sensor is None:
@@ -114,6 +110,29 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
         tmp = tempfile.TemporaryDirectory(prefix="i2j-bench-loop-")
         record = os.path.join(tmp.name, "bench.rrd")
     t_wall = time.perf_counter()
+    pos = _positioning(cfg, sensor, calib, record, targets, seed, hold_frames)
+    hostile, violations = _hostile_camera(cfg, sensor, calib, perturbed, seed, hold_frames)
+    if tmp is not None:
+        tmp.cleanup()
+        record = None
+    out = _bench_figures(pos, hostile, pos["violations"] + violations, calib is not None, threads)
+    out.update(per_target=pos["per_target"], wall_s=time.perf_counter() - t_wall,
+               criteria={"tolerance_rad": TOL, "settle_ratio_max": 1.5, "overshoot_max": 0.1, "p99_ms_max": 15.0})
+    if record:
+        out["recording"] = record
+    out["pass"] = bool(out["reached"] == out["targets"] and out["median_settle_ratio"] <= 1.5
+                       and out["max_overshoot"] <= 0.1 and out["p99_ms"] <= 15.0 and out["limit_violations"] == 0
+                       and out["perturbed"]["timed_out"] == 0)
+    return out
+
+
+def _positioning(cfg, sensor, calib, record: str, targets: int, seed: int, hold_frames: int) -> dict:
+    """Phase 1: ``targets`` random targets one after the other on one simulated rig, recorded to
+    ``record`` → per-target figures, frames, the loop timer's summary (ms), limit violations."""
+    from controller.servo_loop import build_loop
+    from rig.assembly import open_rig
+    from rig.telemetry import Recorder
+
     per_target: list[dict] = []
     with open_rig(cfg, seed=seed) as rig, Recorder(record, joints=rig.joints) as rec:
         loop = build_loop(rig, sensor, calib=calib, recorder=rec, hold_frames=hold_frames)
@@ -129,15 +148,21 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
                 loop = build_loop(rig, sensor, calib=calib, recorder=rec, hold_frames=hold_frames)
                 loop.timer = timer
                 watches.append(_LimitWatch(loop, limits))
-        frames = rec.frames
-        timing = timer.summary()
-        violations = [v for w in watches for v in w.violations]
-        max_excess = max(w.max_excess for w in watches)
-    ratios = np.array([p["settle_ratio"] for p in per_target], float)
-    ratios_est = np.array([p["settle_ratio_estimate"] for p in per_target], float)
-    reached = sum(p["reached"] for p in per_target)
+        return {"per_target": per_target, "frames": rec.frames, "timing": timer.summary(),
+                "violations": [v for w in watches for v in w.violations],
+                "max_excess": max(w.max_excess for w in watches)}
+
+
+def _hostile_camera(cfg, sensor, calib, perturbed: int, seed: int, hold_frames: int) -> tuple[list[dict], list[str]]:
+    """Phase 2: ``perturbed`` runs, each on a fresh rig with one perturbation and occlusion bursts
+    on every frame → (one outcome per run, the limit violations)."""
+    from controller.perturbed_camera import PerturbedCamera
+    from controller.servo_loop import build_loop
+    from i2j.perturb import PERTURBATIONS
+    from rig.assembly import open_rig
 
     hostile: list[dict] = []
+    violations: list[str] = []
     for k in range(perturbed):
         name = PERTURBATIONS[k % len(PERTURBATIONS)]
         with open_rig(cfg, seed=seed + 100 + k) as rig:
@@ -155,12 +180,18 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
                             "limit_violations": len(watch.violations), "max_excess_rad": watch.max_excess,
                             "rejected": loop.filter.stats.get("rejected", 0)})
             violations += watch.violations
-    if tmp is not None:
-        tmp.cleanup()
-        record = None
+    return hostile, violations
+
+
+def _bench_figures(pos: dict, hostile: list[dict], violations: list[str], calibrated: bool, threads: int) -> dict:
+    """The summary figures (rad, ms) of phase 1 (``pos``: :func:`_positioning`) and phase 2
+    (``hostile``), with all the limit ``violations`` of both."""
+    per_target, timing = pos["per_target"], pos["timing"]
+    ratios = np.array([p["settle_ratio"] for p in per_target], float)
+    ratios_est = np.array([p["settle_ratio_estimate"] for p in per_target], float)
     comp = timing.get("compute", {})
-    out = {
-        "targets": len(per_target), "reached": reached,
+    return {
+        "targets": len(per_target), "reached": sum(p["reached"] for p in per_target),
         "median_settle_ratio": float(np.nanmedian(ratios)) if np.isfinite(ratios).any() else math.nan,
         "max_settle_ratio": float(np.nanmax(ratios)) if np.isfinite(ratios).any() else math.nan,
         "settle_ratio_over": "targets whose true joints ended within the tolerance",
@@ -172,22 +203,14 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
         "p99_ms": comp.get("p99_ms", math.nan), "p50_ms": comp.get("p50_ms", math.nan),
         "telemetry_share": timing.get("telemetry_share", math.nan),
         "p99_ms_without_telemetry": timing.get("compute_without_telemetry", {}).get("p99_ms", math.nan),
-        "sections_ms": {k: v for k, v in timing.items() if isinstance(v, dict)},
-        "frames": frames, "calibrated": calib is not None, "torch_threads": threads, "cpu_count": os.cpu_count(),
+        "sections_ms": {k: v for k, v in timing.items() if isinstance(v, dict)}, "frames": pos["frames"],
+        "calibrated": calibrated, "torch_threads": threads, "cpu_count": os.cpu_count(),
         "perturbed": {"runs": len(hostile), "converged": sum(h["outcome"] == "converged" for h in hostile),
                       "stopped_safely": sum(h["outcome"] == "stopped" for h in hostile),
                       "within_tol": sum(h["within_tol"] for h in hostile),
                       "timed_out": sum(h["outcome"] == "timeout" for h in hostile), "per_run": hostile},
-        "limit_violations": len(violations), "violations": violations[:10], "max_excess_rad": max_excess,
-        "per_target": per_target, "wall_s": time.perf_counter() - t_wall,
-        "criteria": {"tolerance_rad": TOL, "settle_ratio_max": 1.5, "overshoot_max": 0.1, "p99_ms_max": 15.0},
+        "limit_violations": len(violations), "violations": violations[:10], "max_excess_rad": pos["max_excess"],
     }
-    if record:
-        out["recording"] = record
-    out["pass"] = bool(out["reached"] == out["targets"] and out["median_settle_ratio"] <= 1.5
-                       and out["max_overshoot"] <= 0.1 and out["p99_ms"] <= 15.0 and out["limit_violations"] == 0
-                       and out["perturbed"]["timed_out"] == 0)
-    return out
 
 
 def compare(calib, **kw) -> dict:
