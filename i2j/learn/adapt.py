@@ -142,80 +142,137 @@ def adapt_model(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
                          "(use the default fine-tune, --full-steps)")
     J = Y.shape[1]
     maps = list(value_maps) if value_maps is not None else [None] * J
-
-    def mapped(v: np.ndarray, vmap: dict | None) -> np.ndarray:
-        return apply_sides(v, vmap) if vmap else v  # any {"x", "y"} knots, as the sensor applies them
-
     model = copy.deepcopy(model).eval()
     if cfg.full_steps > 0:
         _finetune_all(model, pre, X, Y, cfg)
     v0, _ = predict_arrays(model, pre, X)
     info: dict = {"n": int(len(X)), "correction": cfg.correction, "joints": {}}
-    off = model.out_offset.numpy().astype(float).copy()
-    sc = model.out_scale.numpy().astype(float).copy()
-    new_maps: list[dict | None] = []
-    for j in range(J):
-        if cfg.correction == "line":
-            a, k = fit_affine(v0[:, j], Y[:, j], cfg.prior)
-            off[j] = a + k * off[j]
-            sc[j] = k * sc[j]
-            info["joints"][j] = {"correction": "line", "gain": k, "offset": a,
-                                 "mae_before": float(np.abs(mapped(v0[:, j], maps[j]) - Y[:, j]).mean())}
-            new_maps.append(None)
-        else:
-            m0 = mapped(v0[:, j], maps[j])
-            fit = fit_sides(m0, Y[:, j], 2 * cfg.prior, cfg.min_side)
-            kind = "sides" if fit else "offset (no split with enough frames a side)"
-            fit = fit or fit_offset(m0, Y[:, j], 2 * cfg.prior)
-            info["joints"][j] = {"correction": kind, "offset_below": fit["below"], "offset_above": fit["above"],
-                                 "split": fit["x"] if kind == "sides" else None,
-                                 "mae_before": float(np.abs(m0 - Y[:, j]).mean())}
-            new_maps.append(compose_value_maps(maps[j], fit))
-    if cfg.correction == "line":
-        model.set_output_affine(off, sc)
-
+    new_maps = _fit_corrections(model, v0, Y, maps, cfg, info["joints"])
     if cfg.head_steps > 0:
-        torch.manual_seed(cfg.seed)
-        with torch.no_grad():
-            feats = model.embedding(pre.tensor(X))
-        head = model.head
-        old = [p.detach().clone() for p in head.parameters()]
-        opt = torch.optim.Adam(head.parameters(), lr=cfg.head_lr)
-        Yt = torch.as_tensor(Y, dtype=torch.float32)
-        scale_t = model.out_scale.abs().detach()
-        for _ in range(cfg.head_steps):
-            value, log_sigma = model._output(head(feats))
-            err = (value - Yt) / scale_t
-            reg = sum(((p - q) ** 2).sum() for p, q in zip(head.parameters(), old))
-            loss = (err ** 2).mean() + cfg.anchor * reg
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        model.eval()
-
+        _finetune_head(model, pre, X, Y, cfg)
     v1, s1 = predict_arrays(model, pre, X)
     scales = []
     for j in range(J):
-        served = mapped(v1[:, j], new_maps[j])
+        served = _mapped(v1[:, j], new_maps[j])
         if cfg.head_steps > 0:
             res = np.abs(Y[:, j] - served)  # in-sample after fine-tune: widened by the prior below
         elif cfg.correction == "line":
             res = np.abs(loo_affine_residuals(v0[:, j], Y[:, j], cfg.prior))
         else:
-            res = np.abs(loo_sides_residuals(mapped(v0[:, j], maps[j]), Y[:, j], 2 * cfg.prior, cfg.min_side))
-        z = res / np.maximum(s1[:, j], 1e-9)
-        bins = sigma_bins[j] if sigma_bins is not None else None
-        if bins:
-            z = z / np.asarray(bins["factor"], float)[np.searchsorted(np.asarray(bins["edges"], float), served)]
-        s_new = float(np.quantile(z, cfg.cover) / 2.0)
-        if sigma_scale is not None:  # a few frames are weak evidence: they may widen σ, never narrow it
-            s_new = max(s_new, float(sigma_scale[j]))
-        scales.append(max(s_new, 1e-3))
+            res = np.abs(loo_sides_residuals(_mapped(v0[:, j], maps[j]), Y[:, j], 2 * cfg.prior, cfg.min_side))
+        scales.append(_adapted_scale(res, s1[:, j], served, sigma_bins[j] if sigma_bins is not None else None,
+                                     float(sigma_scale[j]) if sigma_scale is not None else None, cfg.cover))
         info["joints"][j].update(mae_after=float(np.abs(served - Y[:, j]).mean()), sigma_scale=scales[-1])
         if cfg.correction == "sides":
             info["joints"][j]["value_map"] = new_maps[j]
     info["sigma_scale"] = scales
     return model, info
+
+
+def _mapped(v: np.ndarray, vmap: dict | None) -> np.ndarray:
+    """Readings ``v`` (rad) through the value map ``vmap`` (any ``{"x", "y"}`` knots, as the sensor applies them)."""
+    return apply_sides(v, vmap) if vmap else v
+
+
+def _fit_corrections(model: JointNet, v0: np.ndarray, Y: np.ndarray, maps: list, cfg: AdaptConfig,
+                     info: dict) -> list[dict | None]:
+    """Fit each joint's correction of the readings ``v0 [N,J]`` (rad) to ``Y``: a line folded into
+    ``model``'s output map, or sides on top of the old value map ``maps[j]``. Fills ``info`` per
+    joint; returns the new value maps (None for a line)."""
+    off = model.out_offset.numpy().astype(float).copy()
+    sc = model.out_scale.numpy().astype(float).copy()
+    new_maps: list[dict | None] = []
+    for j in range(Y.shape[1]):
+        if cfg.correction == "line":
+            a, k = fit_affine(v0[:, j], Y[:, j], cfg.prior)
+            off[j] = a + k * off[j]
+            sc[j] = k * sc[j]
+            info[j] = {"correction": "line", "gain": k, "offset": a,
+                       "mae_before": float(np.abs(_mapped(v0[:, j], maps[j]) - Y[:, j]).mean())}
+            new_maps.append(None)
+        else:
+            m0 = _mapped(v0[:, j], maps[j])
+            fit = fit_sides(m0, Y[:, j], 2 * cfg.prior, cfg.min_side)
+            kind = "sides" if fit else "offset (no split with enough frames a side)"
+            fit = fit or fit_offset(m0, Y[:, j], 2 * cfg.prior)
+            info[j] = {"correction": kind, "offset_below": fit["below"], "offset_above": fit["above"],
+                       "split": fit["x"] if kind == "sides" else None,
+                       "mae_before": float(np.abs(m0 - Y[:, j]).mean())}
+            new_maps.append(compose_value_maps(maps[j], fit))
+    if cfg.correction == "line":
+        model.set_output_affine(off, sc)
+    return new_maps
+
+
+def _finetune_head(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, cfg: AdaptConfig) -> None:
+    """``cfg.head_steps`` Adam steps on the head alone (features fixed), anchored to its old weights."""
+    torch.manual_seed(cfg.seed)
+    with torch.no_grad():
+        feats = model.embedding(pre.tensor(X))
+    head = model.head
+    old = [p.detach().clone() for p in head.parameters()]
+    opt = torch.optim.Adam(head.parameters(), lr=cfg.head_lr)
+    Yt = torch.as_tensor(Y, dtype=torch.float32)
+    scale_t = model.out_scale.abs().detach()
+    for _ in range(cfg.head_steps):
+        value, log_sigma = model._output(head(feats))
+        err = (value - Yt) / scale_t
+        reg = sum(((p - q) ** 2).sum() for p, q in zip(head.parameters(), old))
+        loss = (err ** 2).mean() + cfg.anchor * reg
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+
+
+def _adapted_scale(res: np.ndarray, sigma: np.ndarray, served: np.ndarray, bins: dict | None,
+                   old: float | None, cover: float) -> float:
+    """One joint's new σ scale: 2σ holds ``cover`` of the residuals ``res`` [N] (rad) against the
+    network's σ [N] (over the band factors ``bins`` at the ``served`` readings); never below the
+    ``old`` scale (a few frames are weak evidence: they may widen σ, never narrow it), nor 1e-3."""
+    z = res / np.maximum(sigma, 1e-9)
+    if bins:
+        z = z / np.asarray(bins["factor"], float)[np.searchsorted(np.asarray(bins["edges"], float), served)]
+    s_new = float(np.quantile(z, cover) / 2.0)
+    if old is not None:
+        s_new = max(s_new, old)
+    return max(s_new, 1e-3)
+
+
+def _adapted_calibration(cal: dict, info: dict, joints: list[str], cfg: AdaptConfig, n: int,
+                         prov: dict) -> tuple[dict, dict]:
+    """The checkpoint's calibration ``cal`` with :func:`adapt_model`'s ``info`` in it (the new σ
+    scale; with sides the composed value map, with a line the old map dropped, a warning in
+    ``prov`` saying so) → ``(calibration, the per-joint info for the provenance)``."""
+    jinfo = {}
+    for k, j in enumerate(joints):
+        ji = info["joints"][k]
+        cal[j] = dict(cal.get(j) or {}, sigma_scale=ji["sigma_scale"], on=f"adaptation ({n} frames, leave-one-out)")
+        if cfg.correction == "sides":
+            cal[j]["value_map"] = ji["value_map"]  # the old map with the sides on top
+        elif cal[j].pop("value_map", None) is not None:
+            # the map corrected the old network's reading; the adapted line is fitted on the
+            # network's own output and replaces it (a map on top would correct twice)
+            msg = f"joint {j}: the value map of the model was dropped; the adaptation's line replaces it"
+            warnings.warn(msg, stacklevel=3)
+            prov["warnings"] = list(prov.get("warnings") or []) + [msg]
+        jinfo[j] = {kk: v for kk, v in ji.items() if kk != "value_map"}
+    return cal, jinfo
+
+
+def _drop_coupled_maps(cal: dict, prov: dict) -> dict:
+    """``cal`` without its coupled maps (a warning in ``prov`` names the joints): a coupled map
+    (i2j coupled-map) was fitted on the readings before this adaptation, of both joints it
+    couples, and on today's readings it would correct the wrong error."""
+    dropped = [j for j, c in cal.items() if isinstance(c, dict) and c.get("coupled_map")]
+    if not dropped:
+        return cal
+    cal = {j: ({k: v for k, v in c.items() if k != "coupled_map"} if isinstance(c, dict) else c) for j, c in cal.items()}
+    msg = (f"joint(s) {', '.join(dropped)}: the coupled map was dropped (fitted on the readings before the "
+           "adaptation); fit it again with 'i2j coupled-map' on held-out frames of today's rig")
+    warnings.warn(msg, stacklevel=3)
+    prov["warnings"] = list(prov.get("warnings") or []) + [msg]
+    return cal
 
 
 def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: AdaptConfig | None = None) -> dict:
@@ -252,30 +309,9 @@ def adapt_checkpoint(model_name: str, ds, indices: Sequence[int], out, config: A
             check_value_map(vm, f"{path}: joint {j}'s value_map")
     cfg = config or AdaptConfig()
     new_model, info = adapt_model(model, pre, X, Y, cfg, sigma_scale=old_scale, sigma_bins=old_bins, value_maps=old_maps)
-    cal = dict(d.get("calibration") or {})
-    jinfo = {}
     prov = dict(d.get("provenance") or {})
-    for k, j in enumerate(joints):
-        ji = info["joints"][k]
-        cal[j] = dict(cal.get(j) or {}, sigma_scale=ji["sigma_scale"], on=f"adaptation ({len(indices)} frames, leave-one-out)")
-        if cfg.correction == "sides":
-            cal[j]["value_map"] = ji["value_map"]  # the old map with the sides on top
-        elif cal[j].pop("value_map", None) is not None:
-            # the map corrected the old network's reading; the adapted line is fitted on the
-            # network's own output and replaces it (a map on top would correct twice)
-            msg = f"joint {j}: the value map of the model was dropped; the adaptation's line replaces it"
-            warnings.warn(msg, stacklevel=2)
-            prov["warnings"] = list(prov.get("warnings") or []) + [msg]
-        jinfo[j] = {kk: v for kk, v in ji.items() if kk != "value_map"}
-    dropped = [j for j, c in cal.items() if isinstance(c, dict) and c.get("coupled_map")]
-    if dropped:
-        # a coupled map (i2j coupled-map) was fitted on the readings before this adaptation, of
-        # both joints it couples: on today's readings it would correct the wrong error
-        cal = {j: ({k: v for k, v in c.items() if k != "coupled_map"} if isinstance(c, dict) else c) for j, c in cal.items()}
-        msg = (f"joint(s) {', '.join(dropped)}: the coupled map was dropped (fitted on the readings before the "
-               "adaptation); fit it again with 'i2j coupled-map' on held-out frames of today's rig")
-        warnings.warn(msg, stacklevel=2)
-        prov["warnings"] = list(prov.get("warnings") or []) + [msg]
+    cal, jinfo = _adapted_calibration(dict(d.get("calibration") or {}), info, joints, cfg, len(indices), prov)
+    cal = _drop_coupled_maps(cal, prov)
     prov["adapted_on"] = list(prov.get("adapted_on") or []) + [{
         "dataset": str(ds.root), "dataset_name": Path(str(ds.root)).name, "range": index_ranges(indices),
         "n": len(indices), "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -880,7 +880,7 @@ def _forward_method(method: str, n: int, fb: int, provenance: dict) -> str:
     if method == "next" and n < 3 * fb:
         msg = (f"forward_sigma 'next' needs 3 forward blocks of {fb} training samples, there are {n}: "
                "σ from the block's two halves cross-fitted ('cross') instead")
-        warnings.warn(msg, stacklevel=4)
+        warnings.warn(msg, stacklevel=3)
         provenance.setdefault("warnings", []).append(msg)
         method = "cross"
     return method
@@ -915,7 +915,7 @@ class _ForwardSplit:
         c = calibrate(v[:, [j]], s_[:, [j]], y[:, [j]], [name], on=on)[name]
         msg = (f"joint {name}: its labels barely vary in the forward block {self.block} (spread "
                f"{float(np.std(yf[:, j])):.3g} rad): no drift line (identity gain), σ scale from {on}")
-        warnings.warn(msg, stacklevel=4)
+        warnings.warn(msg, stacklevel=3)
         provenance.setdefault("warnings", []).append(msg)
         return dict(c, drift_gain=1.0, drift_offset=0.0, forward_flat=True,
                     forward_mae=float(np.abs(vf[:, j] - yf[:, j]).mean()))
