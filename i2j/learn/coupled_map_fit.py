@@ -107,6 +107,41 @@ def _pairs(spec: list[str] | None, joints: list[str]) -> list[tuple[str, str]]:
     return out
 
 
+def _truth(ds, indices: list[int], joints: list[str], truth: str) -> tuple[str, np.ndarray]:
+    """``(truth, Y)``: which values the maps are fitted to (``"auto"``: the true values where every
+    frame has them, i.e. simulation, else the labels) and those values [N,J] (rad)."""
+    if truth == "auto":
+        try:
+            truth = "true" if np.isfinite(truth_of(ds, indices, joints, "true")).all() else "label"
+        except EvaluationError:  # none at all (a real rig); a missing joint is named below
+            truth = "label"
+    Y = truth_of(ds, indices, joints, truth)  # names a missing joint or a bad `truth`
+    if not np.isfinite(Y).all():
+        raise TrainError(f"the data set {ds.root} has no {truth} values for some of the frames: use --truth label")
+    return truth, Y
+
+
+def _held_out_score(V: np.ndarray, Y: np.ndarray, j: int, o: int, n_fit: int, other: str, joints: list[str],
+                    fit_kw: dict) -> dict:
+    """Joint ``j``'s map (corrected by joint ``o``) fitted on the first ``n_fit`` readings ``V``
+    [N,J] and scored on the rest against ``Y`` (rad) → ``{"held_out": …}`` (or, with too few
+    frames to hold some back, ``held_out`` None and ``not_scored`` saying why)."""
+    try:
+        m = fit_coupled_map(V[:n_fit, j], V[:n_fit, o], Y[:n_fit, j], other_name=other, **fit_kw)
+    except TrainError as e:  # enough frames for the map, too few to hold some back: say so
+        return {"held_out": None, "not_scored": f"no held-out score: {e}"}
+    _, ko, kk, c = check_coupled_map(m, joints)
+    e0 = V[n_fit:, j] - Y[n_fit:, j]
+    e1 = apply_coupled_map(V[n_fit:, j], V[n_fit:, o], ko, kk, c) - Y[n_fit:, j]
+    sharp = np.abs(e0) <= m["fit"]["max_error"]
+    return {"held_out": {"frames": int(len(e0)), "rms_before": float(np.sqrt(np.mean(e0 ** 2))),
+                         "rms_after": float(np.sqrt(np.mean(e1 ** 2))),
+                         # the frames the map is fitted for (error ≤ max_error before it)
+                         "seen_frames": int(sharp.sum()),
+                         "mae_before_seen": float(np.mean(np.abs(e0[sharp]))) if sharp.any() else None,
+                         "mae_after_seen": float(np.mean(np.abs(e1[sharp]))) if sharp.any() else None}}
+
+
 def coupled_map_checkpoint(model: str, ds, indices, out: str, *, pairs: list[str] | None = None,
                            truth: str = "auto", holdout: float = 0.2, progress: bool = True, **fit_kw) -> dict:
     """Fit coupled maps for a checkpoint on labelled frames ``indices`` of data set ``ds`` and write
@@ -123,14 +158,7 @@ def coupled_map_checkpoint(model: str, ds, indices, out: str, *, pairs: list[str
     joints = list(d["joints"])
     todo = _pairs(pairs, joints)
     indices = list(indices)
-    if truth == "auto":  # the true values where every frame has them (simulation), else the labels
-        try:
-            truth = "true" if np.isfinite(truth_of(ds, indices, joints, "true")).all() else "label"
-        except EvaluationError:  # none at all (a real rig); a missing joint is named below
-            truth = "label"
-    Y = truth_of(ds, indices, joints, truth)  # names a missing joint or a bad `truth`
-    if not np.isfinite(Y).all():
-        raise TrainError(f"the data set {ds.root} has no {truth} values for some of the frames: use --truth label")
+    truth, Y = _truth(ds, indices, joints, truth)
     # the readings as the sensor serves them, without the maps being (re)fitted
     base = dict(d, calibration={j: {k: v for k, v in (c or {}).items() if not (k == "coupled_map" and j in dict(todo))}
                                 for j, c in (d.get("calibration") or {}).items()})
@@ -142,24 +170,8 @@ def coupled_map_checkpoint(model: str, ds, indices, out: str, *, pairs: list[str
     for name, other in todo:
         j, o = joints.index(name), joints.index(other)
         entry = {"other": other}
-        m = None
         if 0 < holdout < 1 and len(V) - n_fit >= 20:
-            try:
-                m = fit_coupled_map(V[:n_fit, j], V[:n_fit, o], Y[:n_fit, j], other_name=other, **fit_kw)
-            except TrainError as e:  # enough frames for the map, too few to hold some back: say so
-                entry["held_out"] = None
-                entry["not_scored"] = f"no held-out score: {e}"
-        if m is not None:
-            _, ko, kk, c = check_coupled_map(m, joints)
-            e0 = V[n_fit:, j] - Y[n_fit:, j]
-            e1 = apply_coupled_map(V[n_fit:, j], V[n_fit:, o], ko, kk, c) - Y[n_fit:, j]
-            sharp = np.abs(e0) <= m["fit"]["max_error"]
-            entry["held_out"] = {"frames": int(len(e0)), "rms_before": float(np.sqrt(np.mean(e0 ** 2))),
-                                 "rms_after": float(np.sqrt(np.mean(e1 ** 2))),
-                                 # the frames the map is fitted for (error ≤ max_error before it)
-                                 "seen_frames": int(sharp.sum()),
-                                 "mae_before_seen": float(np.mean(np.abs(e0[sharp]))) if sharp.any() else None,
-                                 "mae_after_seen": float(np.mean(np.abs(e1[sharp]))) if sharp.any() else None}
+            entry.update(_held_out_score(V, Y, j, o, n_fit, other, joints, fit_kw))
         m = fit_coupled_map(V[:, j], V[:, o], Y[:, j], other_name=other, **fit_kw)
         m["fit"].update(dataset=Path(str(ds.root)).name, range=f"{indices[0]}:{indices[-1] + 1}" if indices else "", truth=truth)
         cal.setdefault(name, {})["coupled_map"] = m
