@@ -403,8 +403,33 @@ PAPER_REF: dict = {}
 
 
 def write_markdown(path: Path, summary: dict, files: dict, history_len: int) -> None:
+    """``report.md``: the evaluation's figures section by section, the paper's beside them where it
+    has them (``summary``: the evaluation's summary; ``files``: the report's figure files)."""
     PAPER_REF.update(PAPER)
     joints = list(summary["joints"])
+    L = _md_accuracy(summary, joints)
+    if summary.get("perturbed"):
+        L += _md_robustness(summary, joints)
+    if summary.get("kfold"):
+        L += _md_kfold(summary["kfold"], joints)
+    if summary.get("backbones"):
+        L += _md_backbones(summary["backbones"], joints, files)
+    L.append("## Feature maps of the first convolution block")
+    L.append("")
+    fm = files.get("feature_maps.png")
+    L.append("![feature maps](feature_maps.png)" if fm else "(not available for this model)")
+    L.append("")
+    L.append("## Learning curves (from the checkpoint's history)")
+    L.append("")
+    L.append("![learning curves](learning_curves.png)" if history_len else
+             "The checkpoint carries no training history.")
+    L.append("")
+    L.append("All figures: `summary.json`.")
+    path.write_text("\n".join(L) + "\n")
+
+
+def _md_accuracy(summary: dict, joints: list[str]) -> list[str]:
+    """The report's head: what was scored, the accuracy table, the figures of the errors and of σ."""
     L: list[str] = []
     L.append(f"# Evaluation of `{summary.get('model')}` ({summary.get('arch')})")
     L.append("")
@@ -422,104 +447,96 @@ def write_markdown(path: Path, summary: dict, files: dict, history_len: int) -> 
         L.append(f"Prediction time here: {summary['ms_per_image']:.1f} ms per image (batched, this machine's CPU); "
                  f"the paper: {PAPER['seconds_per_image']} s per image on an RTX 3060.")
         L.append("")
-    L.append("![error histogram](error_histogram.png)")
-    L.append("")
-    L.append("![thresholds](thresholds.png)")
-    L.append("")
-    L.append("![predictions](predictions.png)")
-    L.append("")
-    L.append("![errors](errors.png)")
-    L.append("")
+    for name, png in (("error histogram", "error_histogram"), ("thresholds", "thresholds"),
+                      ("predictions", "predictions"), ("errors", "errors")):
+        L.append(f"![{name}]({png}.png)")
+        L.append("")
     L.append("## Uncertainty (not in the paper)")
     L.append("")
     L.append("Share of errors inside ±kσ; a calibrated σ follows the dashed Gaussian line (68 % at 1σ, 95 % at 2σ).")
     L.append("")
     L.append("![calibration](calibration.png)")
     L.append("")
-    if summary.get("perturbed"):
-        L.append("## Robustness (the paper: every perturbed MAE < 0.4 rad)")
-        L.append("")
-        series = [("this model", summary)]
-        aug = summary.get("augmentation")
-        if aug:
-            series += [("trained without augmentation", aug["without"]), ("trained with augmentation", aug["with"])]
-        L += _robust_table(series, joints)
-        L.append("")
-        if aug:
-            L.append(f"The two comparison models were trained on samples {aug['train'][0]}:{aug['train'][1]} "
-                     f"with the same recipe, {aug['with'].get('augment') and len(aug['with']['augment'])} perturbations "
-                     f"as augmentation or none, and tested on {aug['test'][0]}:{aug['test'][1]}.")
-            L.append("")
-        L.append("![robustness](robustness.png)")
-        L.append("")
-    kf = summary.get("kfold")
-    if kf:
-        L.append(f"## {kf['k']}-fold cross-validation without shuffling (the paper: MAE 0.03–0.04 rad per fold)")
-        L.append("")
-        multi = len(joints) > 1
-        per_head = "".join(f" MAE `{j}` |" for j in joints) if multi else ""
-        L.append(f"| fold | test samples | MAE (rad) |{per_head} MSE (rad²) | < 0.05 rad | > 0.15 rad | inside 2σ |")
-        L.append("|---|---|---|" + ("---|" * len(joints) if multi else "") + "---|---|---|---|")
-        for r in kf["folds"]:
-            m = r["overall"]
-            per = "".join(f" {_f(r['joints'][j]['mae'])} |" for j in joints) if multi else ""
-            L.append(f"| {r['fold'] + 1} | {r['test'][0]}:{r['test'][1]} | {_f(m['mae'])} |{per} {_f(m['mse'])} | "
-                     f"{_pct(m['lt_0.05'])} | {_pct(m['gt_0.15'])} | {_pct(m['cover_2s'])} |")
-        per_all = ""
-        if multi:
-            for j in joints:
-                a = np.array([r["joints"][j]["mae"] for r in kf["folds"]], dtype=float)
-                per_all += f" {_f(float(a.mean()))} ± {_f(float(a.std()))} |"
-        L.append(f"| all | | {_f(kf['mae']['mean'])} ± {_f(kf['mae']['std'])} (range {_f(kf['mae']['min'])}–"
-                 f"{_f(kf['mae']['max'])}) |{per_all} {_f(kf['mse']['mean'])} | | | |")
-        if multi:
-            L.append("")
-            L.append("MAE and the shares pool every joint's errors; the per-joint columns are each joint's MAE.")
-        L.append("")
-        r0, r1 = kf.get("range") or (kf["folds"][0]["test"][0], kf["folds"][-1]["test"][1])
-        L.append(f"Samples {r0}:{r1} in {kf['k']} contiguous folds. Each fold trains a fresh model "
-                 f"({kf['config'].get('arch')}, {kf['config'].get('epochs')} epochs) on the other {kf['k'] - 2} folds, "
-                 "validates on the fold before the test fold in time (σ is calibrated there), and tests on its "
-                 "fold: the paper's 8:1:1 at k = 10.")
-        L.append("")
-        L.append("![k-fold](kfold.png)")
-        L.append("")
-    bb = summary.get("backbones")
-    if bb:
-        L.append("## Backbones (test MSE, rad²)")
-        L.append("")
-        L.append(f"Each trained on samples {bb['train'][0]}:{bb['train'][1]}, tested on {bb['test'][0]}:{bb['test'][1]}; "
-                 "MSE and MAE pool every joint (per joint in brackets); the paper's MSE is of its one joint.")
-        L.append("")
-        L.append("| backbone | paper | ours: MSE | ours: MAE (rad) | epochs | ms / image | note |")
-        L.append("|---|---|---|---|---|---|---|")
-        for a, r in bb["rows"].items():
-            if r.get("available"):
-                per = ""
-                if len(joints) > 1 and r.get("joints"):
-                    per = " (" + ", ".join(f"{j} {_f(r['joints'][j]['mae'])}" for j in joints) + ")"
-                L.append(f"| {a} | {_f(r.get('paper_test_mse'))} | {_f(r['test_mse'])} | {_f(r['test_mae'])}{per} | "
-                         f"{r.get('epochs')} | {_f(r.get('ms_per_image'), 3)} | "
-                         f"{'ImageNet weights' if r.get('pretrained') else 'from random weights'} |")
-            else:
-                msg = str(r.get("error", "not available")).replace("|", "/")
-                L.append(f"| {a} | {_f(r.get('paper_test_mse'))} | not run | – | – | – | {msg} |")
-        L.append("")
-        if "backbones.png" in files:
-            L.append("![backbones](backbones.png)")
-            L.append("")
-    L.append("## Feature maps of the first convolution block")
+    return L
+
+
+def _md_robustness(summary: dict, joints: list[str]) -> list[str]:
+    """The robustness section: MAE under each perturbation (with the augmentation comparison)."""
+    L = ["## Robustness (the paper: every perturbed MAE < 0.4 rad)", ""]
+    series = [("this model", summary)]
+    aug = summary.get("augmentation")
+    if aug:
+        series += [("trained without augmentation", aug["without"]), ("trained with augmentation", aug["with"])]
+    L += _robust_table(series, joints)
     L.append("")
-    fm = files.get("feature_maps.png")
-    L.append("![feature maps](feature_maps.png)" if fm else "(not available for this model)")
+    if aug:
+        L.append(f"The two comparison models were trained on samples {aug['train'][0]}:{aug['train'][1]} "
+                 f"with the same recipe, {aug['with'].get('augment') and len(aug['with']['augment'])} perturbations "
+                 f"as augmentation or none, and tested on {aug['test'][0]}:{aug['test'][1]}.")
+        L.append("")
+    L.append("![robustness](robustness.png)")
     L.append("")
-    L.append("## Learning curves (from the checkpoint's history)")
+    return L
+
+
+def _md_kfold(kf: dict, joints: list[str]) -> list[str]:
+    """The k-fold section: one row per fold, then all folds together (mean ± std)."""
+    L = [f"## {kf['k']}-fold cross-validation without shuffling (the paper: MAE 0.03–0.04 rad per fold)", ""]
+    multi = len(joints) > 1
+    per_head = "".join(f" MAE `{j}` |" for j in joints) if multi else ""
+    L.append(f"| fold | test samples | MAE (rad) |{per_head} MSE (rad²) | < 0.05 rad | > 0.15 rad | inside 2σ |")
+    L.append("|---|---|---|" + ("---|" * len(joints) if multi else "") + "---|---|---|---|")
+    for r in kf["folds"]:
+        m = r["overall"]
+        per = "".join(f" {_f(r['joints'][j]['mae'])} |" for j in joints) if multi else ""
+        L.append(f"| {r['fold'] + 1} | {r['test'][0]}:{r['test'][1]} | {_f(m['mae'])} |{per} {_f(m['mse'])} | "
+                 f"{_pct(m['lt_0.05'])} | {_pct(m['gt_0.15'])} | {_pct(m['cover_2s'])} |")
+    per_all = ""
+    if multi:
+        for j in joints:
+            a = np.array([r["joints"][j]["mae"] for r in kf["folds"]], dtype=float)
+            per_all += f" {_f(float(a.mean()))} ± {_f(float(a.std()))} |"
+    L.append(f"| all | | {_f(kf['mae']['mean'])} ± {_f(kf['mae']['std'])} (range {_f(kf['mae']['min'])}–"
+             f"{_f(kf['mae']['max'])}) |{per_all} {_f(kf['mse']['mean'])} | | | |")
+    if multi:
+        L.append("")
+        L.append("MAE and the shares pool every joint's errors; the per-joint columns are each joint's MAE.")
     L.append("")
-    L.append("![learning curves](learning_curves.png)" if history_len else
-             "The checkpoint carries no training history.")
+    r0, r1 = kf.get("range") or (kf["folds"][0]["test"][0], kf["folds"][-1]["test"][1])
+    L.append(f"Samples {r0}:{r1} in {kf['k']} contiguous folds. Each fold trains a fresh model "
+             f"({kf['config'].get('arch')}, {kf['config'].get('epochs')} epochs) on the other {kf['k'] - 2} folds, "
+             "validates on the fold before the test fold in time (σ is calibrated there), and tests on its "
+             "fold: the paper's 8:1:1 at k = 10.")
     L.append("")
-    L.append("All figures: `summary.json`.")
-    path.write_text("\n".join(L) + "\n")
+    L.append("![k-fold](kfold.png)")
+    L.append("")
+    return L
+
+
+def _md_backbones(bb: dict, joints: list[str], files: dict) -> list[str]:
+    """The backbones section: test MSE and MAE of each comparison backbone beside the paper's."""
+    L = ["## Backbones (test MSE, rad²)", ""]
+    L.append(f"Each trained on samples {bb['train'][0]}:{bb['train'][1]}, tested on {bb['test'][0]}:{bb['test'][1]}; "
+             "MSE and MAE pool every joint (per joint in brackets); the paper's MSE is of its one joint.")
+    L.append("")
+    L.append("| backbone | paper | ours: MSE | ours: MAE (rad) | epochs | ms / image | note |")
+    L.append("|---|---|---|---|---|---|---|")
+    for a, r in bb["rows"].items():
+        if r.get("available"):
+            per = ""
+            if len(joints) > 1 and r.get("joints"):
+                per = " (" + ", ".join(f"{j} {_f(r['joints'][j]['mae'])}" for j in joints) + ")"
+            L.append(f"| {a} | {_f(r.get('paper_test_mse'))} | {_f(r['test_mse'])} | {_f(r['test_mae'])}{per} | "
+                     f"{r.get('epochs')} | {_f(r.get('ms_per_image'), 3)} | "
+                     f"{'ImageNet weights' if r.get('pretrained') else 'from random weights'} |")
+        else:
+            msg = str(r.get("error", "not available")).replace("|", "/")
+            L.append(f"| {a} | {_f(r.get('paper_test_mse'))} | not run | – | – | – | {msg} |")
+    L.append("")
+    if "backbones.png" in files:
+        L.append("![backbones](backbones.png)")
+        L.append("")
+    return L
 
 
 def write_report(out: str | Path, summary: dict, sensor, ds, indices: Sequence[int],
