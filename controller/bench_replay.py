@@ -77,7 +77,7 @@ def run_bench(model: str = "sim", targets: int = 20, repeats: int = 3, seed: int
                 runs[k].append(replay(path, **kw).summary())
     out: dict = {"recording": {**info, "recording_s": runs["recorded_readings"][0]["recording_s"],
                                "images": "480x330 JPEG"},
-                 "model_name": str(model), "sensor_run": sensor.compiled, "repeats": max(1, repeats),
+                 "model_name": str(model), "engine": sensor.engine, "repeats": max(1, repeats),
                  "target_speedup": TARGET}
     for k, rs in runs.items():
         med = lambda key: statistics.median(r[key] for r in rs)  # noqa: E731

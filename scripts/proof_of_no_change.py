@@ -63,7 +63,10 @@ def _readings(out: Path, ccr: Path | None) -> dict:
     JS = _sensor_class()
     res = {}
     for model in ("sim", "ccr-real"):
-        s = JS.load(model, fast=False)  # the traced form is kept or not by a timing race at load
+        try:  # the torch engine, the plain network: the reference every engine is compared with
+            s = JS.load(model, engine="torch")
+        except TypeError:  # a tree from before the engines
+            s = JS.load(model, fast=False)
         for name, imgs in frames.items():
             v, sg = s.predict(imgs)
             res[f"{model}/{name}"] = {"values": np.asarray(v).tolist(), "sigma": np.asarray(sg).tolist()}

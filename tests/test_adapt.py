@@ -129,8 +129,8 @@ def test_adaptation_fits_sigma_on_top_of_the_checkpoints_bands(trained, tmp_path
     save_checkpoint(tmp_path / "banded.pt", d)
     adapt_checkpoint(str(tmp_path / "banded.pt"), new, range(12), tmp_path / "ad.pt", AdaptConfig(correction="line"))
     imgs = [new.image(i) for i in range(12)]
-    old, _ = JointSensor.load(res.checkpoint_path, fast=False).predict(imgs)
-    _, sig = JointSensor.load(tmp_path / "ad.pt", fast=False).predict(imgs)
+    old, _ = JointSensor.load(res.checkpoint_path).predict(imgs)
+    _, sig = JointSensor.load(tmp_path / "ad.pt").predict(imgs)
     y = new.labels()[:12]
     for k in range(2):  # the served 2σ holds the share of leave-one-out errors adaptation aims at
         r = np.abs(loo_affine_residuals(old[:, k], y[:, k], AdaptConfig().prior))

@@ -89,8 +89,8 @@ def test_the_shipped_sim_model_serves_its_readings_through_the_maps(tmp_path):
     assert {"a", "b"} <= {j for j, c in d["calibration"].items() if c.get("coupled_map")}
     assert main(["dataset", "simulate", "--out", str(tmp_path / "few"), "--n", "6", "--seed", "7", "--json"]) == 0
     images = list(Dataset(tmp_path / "few").images())
-    with_maps = JointSensor.from_checkpoint(d, fast=False)
-    plain = JointSensor.from_checkpoint(_without_maps(d), fast=False)
+    with_maps = JointSensor.from_checkpoint(d)
+    plain = JointSensor.from_checkpoint(_without_maps(d))
     v1, s1 = with_maps.predict(images)
     v0, s0 = plain.predict(images)
     np.testing.assert_allclose(s1, s0, rtol=0.2)  # σ: the bands of the corrected reading

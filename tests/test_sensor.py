@@ -38,14 +38,12 @@ def test_sensor_on_frames_of_any_size(tmp_path):
     assert set(m.q) == {"a", "b"} and m.sigma["a"] > 0 and m.latency > 0
 
 
-def test_sensor_applies_the_calibration_and_the_fast_path_agrees(tmp_path):
+def test_sensor_applies_the_calibration(tmp_path):
     p, model = _ckpt(tmp_path)
     img = make_image(4, 480, 330)
-    plain = JointSensor.load(p, fast=False)
-    fast = JointSensor.load(p, fast=True)
+    plain = JointSensor.load(p, engine="torch")
+    assert plain.engine == "torch"
     v1, s1 = plain.predict([img])
-    v2, s2 = fast.predict([img])
-    assert np.allclose(v1, v2, atol=1e-4) and np.allclose(s1, s2, rtol=1e-3)
     with torch.inference_mode():
         _, ls = model.eval()(PRE([img]))
     assert np.allclose(s1[0], torch.exp(ls)[0].numpy() * [2.0, 0.5], rtol=1e-4)
@@ -143,7 +141,7 @@ def test_a_damaged_sigma_calibration_is_refused_at_load(tmp_path, cal, msg):
 
 def test_predict_prepared_is_predict_on_frames_prepared_elsewhere(tmp_path):
     p, _ = _ckpt(tmp_path)
-    s = JointSensor.load(p, fast=False)
+    s = JointSensor.load(p)
     ims = [make_image(k, 480, 330) for k in range(3)]
     x = s.preprocess.batch_uint8(ims)  # what a worker thread prepares ahead (i2j replay)
     v, sig = s.predict_prepared(x)

@@ -58,8 +58,8 @@ def bench_sensor(quick: bool = False, threads: int = 2, model: str | None = None
     r_fast = time_sensor(fast, frames, 40 if quick else 400, 5 if quick else 30)
     r_vgg = time_sensor(vgg, frames, 3 if quick else 20, 1 if quick else 3)
     r_fast.update(arch=fast.arch, weights=fast_src, input=[fast.preprocess.width, fast.preprocess.height],
-                  run=fast.compiled)
-    r_vgg.update(arch="vgg16", weights=vgg_src, input=[vgg.preprocess.width, vgg.preprocess.height], run=vgg.compiled)
+                  engine=fast.engine)
+    r_vgg.update(arch="vgg16", weights=vgg_src, input=[vgg.preprocess.width, vgg.preprocess.height], engine=vgg.engine)
     return {"models": {"fast": r_fast, "vgg16": r_vgg},
             "speedup_vs_vgg16": r_vgg["p50_ms"] / r_fast["p50_ms"],
             "frame": [480, 330], "threads": threads, "quick": quick,

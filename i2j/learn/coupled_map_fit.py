@@ -134,7 +134,7 @@ def coupled_map_checkpoint(model: str, ds, indices, out: str, *, pairs: list[str
     # the readings as the sensor serves them, without the maps being (re)fitted
     base = dict(d, calibration={j: {k: v for k, v in (c or {}).items() if not (k == "coupled_map" and j in dict(todo))}
                                 for j, c in (d.get("calibration") or {}).items()})
-    sensor = JointSensor.from_checkpoint(base, fast=False)
+    sensor = JointSensor.from_checkpoint(base)
     V = predict_conditions(sensor, ds, indices, batch=256, progress=progress)["clean"]["pred"]
     n_fit = int(round(len(V) * (1 - holdout)))
     cal = {j: dict(c or {}) for j, c in (d.get("calibration") or {}).items()}
@@ -171,6 +171,6 @@ def coupled_map_checkpoint(model: str, ds, indices, out: str, *, pairs: list[str
     new = {k: v for k, v in d.items() if k not in ("format", "format_version", "saved")}
     new.update(calibration=cal, provenance=prov)
     save_checkpoint(out, new)
-    JointSensor.from_checkpoint(new, fast=False)  # it loads
+    JointSensor.from_checkpoint(new)  # it loads
     return {"checkpoint": str(out), "model": str(path), "frames": len(indices), "truth": truth,
             "seconds": round(time.time() - t0, 2), "joints": report}

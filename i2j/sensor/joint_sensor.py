@@ -6,29 +6,32 @@ of the frame). σ is the network's own σ times the calibration scale fitted on 
 (:func:`i2j.learn.sigma_fit.calibrate`), so it is large where the image cannot tell the joint (tendon
 slack) and honest on average; it never goes below the checkpoint's per-joint ``sigma_floor``.
 
-Fast path: inference mode, channels-last memory, and — only where it measurably helps on this
-machine — a traced and frozen TorchScript form (batch norm folded into the convolutions), timed
-against the plain module at load and kept only when faster and numerically equal; otherwise the
-plain module runs.
+The network runs on an engine (:mod:`i2j.sensor.engine`): ONNX Runtime on the checkpoint's
+exported form (:mod:`i2j.sensor.exported`, made once on this machine and cached) where it is
+installed, torch otherwise; ``sensor.engine`` says which. Preprocessing (:mod:`i2j.sensor.preprocess`)
+and the serving chain after the network (:mod:`i2j.sensor.readout`) are numpy, the same on both;
+nothing is traced or timed at load. Loaded from the cache, the sensor imports no torch.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import time
-import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import torch
 
-from i2j.sensor.checkpoint import load_checkpoint, model_from_checkpoint
 from i2j.errors import CheckpointError, SensorError
-from i2j.sensor.models import JointNet
 from i2j.sensor.preprocess import Preprocess
 from i2j.sensor.readout import ReadOut
+
+log = logging.getLogger(__name__)
+
+#: how far the ONNX engine's served readings may be from torch's on the same frames, rad (values and σ)
+ENGINE_TOLERANCE = 1e-5
 
 #: σ (rad) above which a reading is blind (the camera cannot tell the joint there: tendon slack),
 #: for a checkpoint without its own ``blind_sigma``. The loop's filter counts such a reading as one
@@ -75,10 +78,22 @@ def resolve_model_path(name_or_path: str | os.PathLike) -> Path:
 
 
 class JointSensor:
-    """Image → (value, σ) per joint, with the checkpoint's own preprocessing and calibration."""
+    """Image → (value, σ) per joint, with the checkpoint's own preprocessing and calibration.
 
-    def __init__(self, model: JointNet, checkpoint: dict, path: str | None = None, fast: bool = True) -> None:
-        self.model = model.eval()
+    ``net``: an engine (:mod:`i2j.sensor.engine`) or a torch ``JointNet`` (run by the torch
+    engine); ``checkpoint``: the checkpoint's dict (its weights are not looked at).
+    ``engine`` says which serves (``"onnx"`` or ``"torch"``); ``model`` is the torch module
+    where torch serves, else None.
+    """
+
+    def __init__(self, net, checkpoint: dict, path: str | None = None) -> None:
+        if hasattr(net, "state_dict"):  # a torch module
+            from i2j.sensor.engine import TorchEngine
+
+            net = TorchEngine(net)
+        self.net = net
+        self.engine: str = net.name
+        self.model = getattr(net, "model", None)
         self.path = path
         self.checkpoint = {k: v for k, v in checkpoint.items() if k not in ("state_dict", "train_state")}
         self.joints: list[str] = list(checkpoint["joints"])
@@ -102,64 +117,74 @@ class JointSensor:
             raise CheckpointError(f"{path or 'checkpoint'}: blind_sigma {self.blind_sigma!r} is not a positive number "
                                   "of rad: the file is damaged or not from 'i2j train'")
         self.blind_sigma = float(self.blind_sigma)
-        self.model = self.model.to(memory_format=torch.channels_last)
-        self._run = self.model
-        self.compiled = "plain"
-        if fast:
-            self._try_trace()
 
     # ---------------------------------------------------------------------------------------
 
     @classmethod
-    def load(cls, name_or_path: str | os.PathLike, fast: bool = True, arch: str | None = None) -> "JointSensor":
-        """From a shipped name (``sim``, ``ccr-real``) or a checkpoint path; ``arch`` to insist on one."""
+    def load(cls, name_or_path: str | os.PathLike, arch: str | None = None, engine: str = "auto",
+             threads: int | None = None) -> "JointSensor":
+        """From a shipped name (``sim``, ``ccr-real``) or a checkpoint path; ``arch`` to insist on one.
+
+        ``engine``: ``"auto"`` (ONNX Runtime where it is installed, else torch), ``"onnx"`` or
+        ``"torch"``. The ``onnx`` engine serves the checkpoint's exported form, made on the first
+        load and cached (:mod:`i2j.sensor.exported`); a load from the cache imports no torch.
+        ``threads``: the network's intra-op threads (None: the engine's default, see
+        :mod:`i2j.sensor.engine`); :meth:`set_threads` changes it later.
+        """
+        from i2j.sensor.engine import resolve_engine
+
         p = resolve_model_path(name_or_path)
-        model, d = load_checkpoint(p, arch)
-        return cls(model, d, str(p), fast)
+        if resolve_engine(engine) == "torch":
+            return cls._load_torch(p, arch, threads)
+        return cls._load_onnx(p, arch, 1 if threads is None else threads)
 
     @classmethod
-    def from_checkpoint(cls, d: dict, fast: bool = True) -> "JointSensor":
-        return cls(model_from_checkpoint(d), d, None, fast)
+    def _load_torch(cls, p: Path, arch: str | None, threads: int | None) -> "JointSensor":
+        from i2j.sensor.checkpoint import load_checkpoint
+        from i2j.sensor.engine import TorchEngine
 
-    def _try_trace(self) -> None:
-        """Keep a frozen TorchScript trace only if it is faster here and gives the same numbers."""
-        x = self.preprocess.tensor(np.zeros((1, self.preprocess.height, self.preprocess.width, 3), np.uint8))
-        with torch.inference_mode():
-            t0 = time.perf_counter()
-            ref = self.model(x)
-            if time.perf_counter() - t0 > 0.05:  # a big model: tracing costs more than it can save
-                return
+        model, d = load_checkpoint(p, arch)
+        return cls(TorchEngine(model, threads), d, str(p))
+
+    @classmethod
+    def _load_onnx(cls, p: Path, arch: str | None, threads: int) -> "JointSensor":
+        """From the cached exported form, or export it first (torch imported only then)."""
+        from i2j.sensor import exported
+        from i2j.sensor.engine import OnnxEngine
+
+        digest = exported.sha256(p)
         try:
-            with torch.no_grad(), warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # torch.jit's deprecation notes: the trace is timed, not trusted
-                traced = torch.jit.freeze(torch.jit.trace(self.model, x, check_trace=False))
-                traced = torch.jit.optimize_for_inference(traced)
-        except Exception:
-            return
-        xs = self.preprocess.tensor(np.random.default_rng(0).integers(0, 256, (1, self.preprocess.height,
-                                                                             self.preprocess.width, 3), np.uint8))
+            entry = exported.find(p, digest)
+        except exported.CacheDamaged as e:
+            log.warning("%s: refused, made again from the checkpoint", e)
+            entry = None
+        if entry is not None:
+            _check_arch(entry.checkpoint, arch, p)
+            return cls(OnnxEngine(entry.onnx, threads), entry.checkpoint, str(p))
+        from i2j.sensor.checkpoint import load_checkpoint
 
-        def timeit(f, n=30):
-            with torch.inference_mode():
-                for _ in range(5):
-                    f(xs)
-                ts = []
-                for _ in range(n):
-                    t = time.perf_counter()
-                    f(xs)
-                    ts.append(time.perf_counter() - t)
-            return float(np.median(ts))
+        model, d = load_checkpoint(p, arch)
+        cls(model, d, str(p))  # refuses an unfinished or damaged checkpoint before anything is written
+        entry = exported.export(model, d, p, digest)
+        sensor = cls(OnnxEngine(entry.onnx, threads), entry.checkpoint, str(p))
+        _check_equal(sensor, cls(model, d, str(p)))
+        return sensor
 
-        try:
-            with torch.inference_mode():
-                a, b = self.model(xs), traced(xs)
-            if not all(torch.allclose(u, v, rtol=1e-3, atol=1e-4) for u, v in zip(a, b)):
-                return
-            t_plain, t_trace = timeit(self.model), timeit(traced)
-        except Exception:
-            return
-        if t_trace < 0.95 * t_plain:
-            self._run, self.compiled = traced, "torchscript-frozen"
+    @classmethod
+    def from_checkpoint(cls, d: dict) -> "JointSensor":
+        """From a checkpoint's dict in memory (no file: the torch engine serves)."""
+        from i2j.sensor.checkpoint import model_from_checkpoint
+
+        return cls(model_from_checkpoint(d), d, None)
+
+    @property
+    def threads(self) -> int | None:
+        """The network's intra-op threads (None: torch's own setting)."""
+        return self.net.threads
+
+    def set_threads(self, n: int) -> None:
+        """Run the network on ``n`` intra-op threads from now on (torch: process-wide)."""
+        self.net = self.net.with_threads(n)
 
     # ---------------------------------------------------------------------------------------
 
@@ -187,10 +212,8 @@ class JointSensor:
         if len(b) == 0:
             j = len(self.joints)
             return np.zeros((0, j)), np.zeros((0, j))
-        x = self.preprocess.tensor(b)
-        with torch.inference_mode():
-            v, ls = self._run(x)
-        return self.readout(v.double().numpy(), torch.exp(ls).double().numpy())
+        v, ls = self.net(self.preprocess.array(b))
+        return self.readout(v.astype(np.float64), np.exp(ls).astype(np.float64))
 
     @property
     def blind_zones(self) -> dict[str, list[tuple[float, float]]]:
@@ -213,4 +236,27 @@ class JointSensor:
                            frame_index=int(frame.index), latency=lat)
 
     def __repr__(self) -> str:
-        return f"JointSensor(arch={self.arch!r}, joints={self.joints}, path={self.path!r}, run={self.compiled})"
+        return f"JointSensor(arch={self.arch!r}, joints={self.joints}, path={self.path!r}, engine={self.engine!r})"
+
+
+def _check_arch(ckpt: dict, arch: str | None, path: Path) -> None:
+    """Refuse a cached checkpoint of another architecture than ``arch`` (as a load of the .pt does)."""
+    if arch is None:
+        return
+    from i2j.sensor.architectures import canonical_arch
+
+    if canonical_arch(arch) != canonical_arch(str(ckpt["arch"])):
+        raise CheckpointError(f"{path} holds a {ckpt['arch']!r} model, not {arch!r}: pass the matching --arch "
+                              "or another checkpoint")
+
+
+def _check_equal(onnx: "JointSensor", torch_sensor: "JointSensor") -> None:
+    """The fresh export against the torch model on a few frames: equal within
+    :data:`ENGINE_TOLERANCE` rad (values and σ), or :class:`CheckpointError`."""
+    pre = onnx.preprocess
+    x = np.random.default_rng(0).integers(0, 256, (4, pre.height, pre.width, 3), np.uint8)
+    (v1, s1), (v2, s2) = onnx.predict_prepared(x), torch_sensor.predict_prepared(x)
+    worst = max(float(np.abs(v1 - v2).max()), float(np.abs(s1 - s2).max()))
+    if not worst <= ENGINE_TOLERANCE:
+        raise CheckpointError(f"{onnx.path}: its ONNX export reads {worst:.2e} rad away from torch (more than "
+                              f"{ENGINE_TOLERANCE:g}): use engine='torch', and report it")

@@ -4,6 +4,10 @@ A frame of any size is accepted: an optional crop (fractions of the frame, so it
 region at 480×330 and at 1080×720), then a resize to the model's input size, then ``/ 255`` and
 an optional per-channel mean/std. The paper's setting is the whole frame, 300×300,
 nearest-neighbour, ``/ 255``, RGB.
+
+Two ends to one computation: :meth:`Preprocess.array` (numpy, what the sensor serves on either
+engine, no torch) and :meth:`Preprocess.tensor` (a torch tensor, for training); both float32 and
+equal to the bit.
 """
 
 from __future__ import annotations
@@ -13,7 +17,6 @@ from typing import Sequence
 
 import cv2
 import numpy as np
-import torch
 
 from i2j.errors import SensorError
 
@@ -90,8 +93,21 @@ class Preprocess:
             return np.zeros((0, self.height, self.width, 3), np.uint8)
         return np.stack([self.image(im, f"image {i}") for i, im in enumerate(images)])
 
-    def tensor(self, batch_uint8: np.ndarray | torch.Tensor) -> torch.Tensor:
-        """uint8 [N, H, W, 3] → float32 [N, 3, H, W] (channels-last in memory), normalised."""
+    def array(self, batch_uint8: np.ndarray) -> np.ndarray:
+        """uint8 [N, H, W, 3] → float32 [N, 3, H, W] (C-contiguous), normalised: the engines' input."""
+        x = np.ascontiguousarray(batch_uint8.transpose(0, 3, 1, 2), dtype=np.float32)
+        x *= np.float32(1.0 / 255.0)
+        if self.mean is not None:
+            x -= np.asarray(self.mean, np.float32).reshape(1, 3, 1, 1)
+        if self.std is not None:
+            x /= np.asarray(self.std, np.float32).reshape(1, 3, 1, 1)
+        return x
+
+    def tensor(self, batch_uint8):
+        """uint8 [N, H, W, 3] (numpy or torch) → torch float32 [N, 3, H, W] (channels-last in
+        memory), normalised (training's end; the sensor serves :meth:`array`)."""
+        import torch
+
         x = torch.as_tensor(batch_uint8)
         x = x.permute(0, 3, 1, 2).float().mul_(1.0 / 255.0)
         if self.mean is not None:
@@ -100,7 +116,8 @@ class Preprocess:
             x = x / torch.tensor(self.std).view(1, 3, 1, 1)
         return x.contiguous(memory_format=torch.channels_last)
 
-    def __call__(self, images: Sequence[np.ndarray]) -> torch.Tensor:
+    def __call__(self, images: Sequence[np.ndarray]):
+        """Frames → :meth:`tensor` (torch)."""
         return self.tensor(self.batch_uint8(images))
 
 

@@ -12,25 +12,13 @@ Every model maps ``x [N, 3, H, W]`` (float, after :mod:`i2j.sensor.preprocess`) 
 
 from __future__ import annotations
 
-from i2j.errors import ArchitectureError
-from i2j.sensor.models.backbones import BACKBONES, BackboneJoints
+from i2j.sensor.architectures import ALIASES, ARCHITECTURES, BACKBONES, canonical_arch
+from i2j.sensor.models.backbones import BackboneJoints
 from i2j.sensor.models.base import JointNet
 from i2j.sensor.models.ensemble import EnsembleJoints
 from i2j.sensor.models.fast import FastJoints
 from i2j.sensor.models.vgg16 import VGG16Joints
 from i2j.sensor.preprocess import Preprocess
-
-ARCHITECTURES = ("fast", "fast_ensemble", "vgg16") + tuple(BACKBONES)
-# The paper calls MobileNet what torchvision ships as mobilenet_v2 (v1 is not in torchvision).
-ALIASES = {"mobilenet": "mobilenet_v2", "inceptionv3": "inception_v3", "efficientnetb0": "efficientnet_b0"}
-
-
-def canonical_arch(arch: str) -> str:
-    a = ALIASES.get(arch.lower(), arch.lower())
-    if a not in ARCHITECTURES:
-        raise ArchitectureError(f"unknown architecture {arch!r}: choose one of {', '.join(ARCHITECTURES)}")
-    return a
-
 
 def default_preprocess(arch: str) -> Preprocess:
     """The input settings an architecture is trained with unless told otherwise."""
@@ -57,5 +45,5 @@ def build_model(arch: str, n_joints: int, preprocess: Preprocess | None = None, 
     return BackboneJoints(arch, n_joints, size, **options)
 
 
-__all__ = ["ARCHITECTURES", "build_model", "canonical_arch", "default_preprocess", "JointNet",
+__all__ = ["ALIASES", "ARCHITECTURES", "BACKBONES", "build_model", "canonical_arch", "default_preprocess", "JointNet",
            "FastJoints", "EnsembleJoints", "VGG16Joints", "BackboneJoints"]

@@ -14,16 +14,8 @@ import torch
 from torch import nn
 
 from i2j.errors import ArchitectureError
+from i2j.sensor.architectures import BACKBONES
 from i2j.sensor.models.base import JointNet
-
-# arch name → (torchvision builder, attribute holding the classifier, the paper's input size)
-BACKBONES = {
-    "densenet121": ("densenet121", "classifier", (224, 224)),
-    "densenet201": ("densenet201", "classifier", (224, 224)),
-    "inception_v3": ("inception_v3", "fc", (299, 299)),
-    "efficientnet_b0": ("efficientnet_b0", "classifier", (224, 224)),
-    "mobilenet_v2": ("mobilenet_v2", "classifier", (224, 224)),
-}
 
 
 def torchvision_available() -> bool:

@@ -1,0 +1,117 @@
+"""The network's inference engines: ONNX Runtime where it is installed, torch as the fallback.
+
+An engine runs the network alone: ``engine(x)`` takes the preprocessed batch ``x`` float32
+``[N, 3, H, W]`` (:meth:`i2j.sensor.preprocess.Preprocess.array`) and returns ``(value [N, J] rad,
+log_sigma [N, J])`` as float32 numpy arrays; everything after it is :mod:`i2j.sensor.readout`.
+
+- ``onnx``: :class:`OnnxEngine`, the checkpoint's exported form (:mod:`i2j.sensor.exported`) on
+  ONNX Runtime's CPU provider. Needs neither torch nor its import (≈ 2 s on a 2-core machine).
+- ``torch``: :class:`TorchEngine`, the checkpoint's model in eager mode (inference mode,
+  channels-last memory): no tracing or compiling at load.
+
+``engine="auto"`` (the default of :meth:`i2j.sensor.JointSensor.load`) picks ``onnx`` where
+``onnxruntime`` imports (``pip install -e ".[fast]"``) and ``torch`` otherwise.
+``threads``: intra-op threads of the network. ONNX Runtime's default here is 1, what the live
+loop runs on a small CPU, where a 2-thread region stalls whenever the other core is busy
+(:func:`controller.servo_loop.loop_threads`); torch's default is torch's own setting
+(process-wide), as before.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from i2j.errors import SensorError
+
+ENGINES = ("auto", "onnx", "torch")
+
+
+def onnx_available() -> bool:
+    """Whether ONNX Runtime imports here (installed with the ``fast`` extra)."""
+    try:
+        import onnxruntime  # noqa: F401
+    except Exception:  # absent, or an install that cannot load: the torch engine serves
+        return False
+    return True
+
+
+def check_engine(engine: str) -> str:
+    """``engine`` if it is one of :data:`ENGINES`, else :class:`SensorError` saying what to pass."""
+    if engine not in ENGINES:
+        raise SensorError(f"engine {engine!r}: use one of {', '.join(ENGINES)}")
+    return engine
+
+
+def resolve_engine(engine: str) -> str:
+    """``auto`` → ``onnx`` where ONNX Runtime imports, else ``torch``; ``onnx`` where it does not
+    import → :class:`SensorError` with the install hint."""
+    engine = check_engine(engine)
+    if engine == "torch":
+        return "torch"
+    if onnx_available():
+        return "onnx"
+    if engine == "onnx":
+        raise SensorError("engine 'onnx' needs onnxruntime, which does not import here: "
+                          "pip install -e \".[fast]\" (or onnxruntime), or pass engine='torch'")
+    return "torch"
+
+
+class OnnxEngine:
+    """An exported network (``.onnx``, input ``x``, outputs ``value`` and ``log_sigma``) on ONNX
+    Runtime's CPU provider, ``threads`` intra-op threads, no spinning (a spinning pool takes a
+    core from whatever else runs on a small machine)."""
+
+    name = "onnx"
+
+    def __init__(self, path: str | os.PathLike, threads: int = 1) -> None:
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        self.threads = max(1, int(threads))
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = self.threads
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        so.log_severity_level = 3  # errors only: ORT's notes on unused initialisers are not the user's business
+        self.session = ort.InferenceSession(str(self.path), so, providers=["CPUExecutionProvider"])
+        self._out = ["value", "log_sigma"]
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        v, ls = self.session.run(self._out, {"x": x})
+        return v, ls
+
+    def with_threads(self, threads: int) -> "OnnxEngine":
+        """This engine on ``threads`` threads (a new session where the count differs)."""
+        return self if max(1, int(threads)) == self.threads else OnnxEngine(self.path, threads)
+
+
+class TorchEngine:
+    """A :class:`i2j.sensor.models.JointNet` in eager mode. ``threads`` sets torch's intra-op
+    threads (process-wide: torch has one setting); None leaves torch's setting as it is."""
+
+    name = "torch"
+
+    def __init__(self, model, threads: int | None = None) -> None:
+        import torch
+
+        self._torch = torch
+        self.model = model.eval().to(memory_format=torch.channels_last)
+        self.threads = None if threads is None else max(1, int(threads))
+        if self.threads is not None:
+            torch.set_num_threads(self.threads)
+
+    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        torch = self._torch
+        with torch.inference_mode():
+            v, ls = self.model(torch.from_numpy(x).contiguous(memory_format=torch.channels_last))
+        return v.numpy(), ls.numpy()
+
+    def with_threads(self, threads: int) -> "TorchEngine":
+        self.threads = max(1, int(threads))
+        self._torch.set_num_threads(self.threads)
+        return self
