@@ -38,6 +38,15 @@ def onnx_available() -> bool:
     return True
 
 
+def exporter_available() -> bool:
+    """Whether a checkpoint can be exported here (``torch.onnx.export`` needs the onnx package)."""
+    try:
+        import onnx  # noqa: F401
+    except Exception:
+        return False
+    return True
+
+
 def check_engine(engine: str) -> str:
     """``engine`` if it is one of :data:`ENGINES`, else :class:`SensorError` saying what to pass."""
     if engine not in ENGINES:

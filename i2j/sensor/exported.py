@@ -175,6 +175,15 @@ def _export_onnx(model, ckpt: dict, path: str) -> str:
     return str(torch.__version__)
 
 
+def remove(entry: Entry) -> None:
+    """Delete an entry's files (an export that failed its check against torch)."""
+    for p in (entry.onnx.with_suffix(".json"), entry.onnx):
+        try:
+            p.unlink()
+        except OSError:
+            pass
+
+
 def _prune(d: Path, checkpoint, keep: str) -> None:
     """Remove the entries in ``d`` made from the same checkpoint file with another hash."""
     src = str(Path(checkpoint).resolve())

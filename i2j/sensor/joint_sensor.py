@@ -134,9 +134,11 @@ class JointSensor:
         from i2j.sensor.engine import resolve_engine
 
         p = resolve_model_path(name_or_path)
-        if resolve_engine(engine) == "torch":
-            return cls._load_torch(p, arch, threads)
-        return cls._load_onnx(p, arch, 1 if threads is None else threads)
+        if resolve_engine(engine) == "onnx":
+            sensor = cls._load_onnx(p, arch, 1 if threads is None else threads, strict=engine == "onnx")
+            if sensor is not None:
+                return sensor
+        return cls._load_torch(p, arch, threads)
 
     @classmethod
     def _load_torch(cls, p: Path, arch: str | None, threads: int | None) -> "JointSensor":
@@ -147,10 +149,11 @@ class JointSensor:
         return cls(TorchEngine(model, threads), d, str(p))
 
     @classmethod
-    def _load_onnx(cls, p: Path, arch: str | None, threads: int) -> "JointSensor":
-        """From the cached exported form, or export it first (torch imported only then)."""
+    def _load_onnx(cls, p: Path, arch: str | None, threads: int, strict: bool) -> "JointSensor | None":
+        """From the cached exported form, or export it first (torch imported only then). None
+        where it cannot be exported here (no ``onnx`` package) and not ``strict``."""
         from i2j.sensor import exported
-        from i2j.sensor.engine import OnnxEngine
+        from i2j.sensor.engine import OnnxEngine, exporter_available
 
         digest = exported.sha256(p)
         try:
@@ -161,14 +164,28 @@ class JointSensor:
         if entry is not None:
             _check_arch(entry.checkpoint, arch, p)
             return cls(OnnxEngine(entry.onnx, threads), entry.checkpoint, str(p))
+        if not exporter_available():
+            if strict:
+                raise SensorError(f"{p} has no cached ONNX form here, and making one needs the onnx package: "
+                                  "pip install -e \".[fast]\" (or onnx), or pass engine='torch'")
+            log.info("%s: no cached ONNX form and no onnx package to make one: the torch engine serves", p)
+            return None
         from i2j.sensor.checkpoint import load_checkpoint
 
         model, d = load_checkpoint(p, arch)
-        cls(model, d, str(p))  # refuses an unfinished or damaged checkpoint before anything is written
+        ref = cls(model, d, str(p))  # refuses an unfinished or damaged checkpoint before anything is written
         entry = exported.export(model, d, p, digest)
         sensor = cls(OnnxEngine(entry.onnx, threads), entry.checkpoint, str(p))
-        _check_equal(sensor, cls(model, d, str(p)))
-        return sensor
+        worst = _engine_difference(sensor, ref)
+        if worst <= ENGINE_TOLERANCE:
+            return sensor
+        exported.remove(entry)
+        msg = (f"{p}: its ONNX export reads {worst:.2e} rad away from torch (more than {ENGINE_TOLERANCE:g}); "
+               "pass engine='torch', and report it")
+        if strict:
+            raise CheckpointError(msg)
+        log.warning("%s: the torch engine serves", msg)
+        return ref
 
     @classmethod
     def from_checkpoint(cls, d: dict) -> "JointSensor":
@@ -250,13 +267,11 @@ def _check_arch(ckpt: dict, arch: str | None, path: Path) -> None:
                               "or another checkpoint")
 
 
-def _check_equal(onnx: "JointSensor", torch_sensor: "JointSensor") -> None:
-    """The fresh export against the torch model on a few frames: equal within
-    :data:`ENGINE_TOLERANCE` rad (values and σ), or :class:`CheckpointError`."""
-    pre = onnx.preprocess
+def _engine_difference(a: "JointSensor", b: "JointSensor") -> float:
+    """The largest difference (rad) between two sensors' served values and σ on a few random
+    frames: a fresh export is checked against its torch model before it serves."""
+    pre = a.preprocess
     x = np.random.default_rng(0).integers(0, 256, (4, pre.height, pre.width, 3), np.uint8)
-    (v1, s1), (v2, s2) = onnx.predict_prepared(x), torch_sensor.predict_prepared(x)
+    (v1, s1), (v2, s2) = a.predict_prepared(x), b.predict_prepared(x)
     worst = max(float(np.abs(v1 - v2).max()), float(np.abs(s1 - s2).max()))
-    if not worst <= ENGINE_TOLERANCE:
-        raise CheckpointError(f"{onnx.path}: its ONNX export reads {worst:.2e} rad away from torch (more than "
-                              f"{ENGINE_TOLERANCE:g}): use engine='torch', and report it")
+    return worst if np.isfinite(worst) else float("inf")
