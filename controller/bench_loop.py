@@ -95,7 +95,7 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
               record: str | None = None, sensor=None, hold_frames: int = 10, threads: int = 1,
               rig: str = "sim") -> dict:
     """Both phases (see the module docstring); returns the figures (rad, s, ms). ``threads``:
-    torch threads for the network (``servo_loop.loop_threads``). ``rig``: ``"sim"`` or a rig file
+    the network's intra-op threads (``servo_loop.loop_threads``). ``rig``: ``"sim"`` or a rig file
     whose servos and camera are all simulated (:func:`simulated_rig`)."""
     from controller.perturbed_camera import PerturbedCamera
     from controller.servo_loop import build_loop, loop_threads
@@ -103,11 +103,11 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
     from rig.assembly import open_rig
     from rig.telemetry import Recorder
 
-    loop_threads(threads)
     if sensor is None:
         from i2j.sensor import JointSensor
 
         sensor = JointSensor.load(model)
+    loop_threads(threads, sensor)
     cfg = simulated_rig(rig)
     tmp = None
     if record is None:

@@ -45,8 +45,8 @@ def run_servo(rig: str, model: str, target: str, record: str | None = None, cali
     from controller.servo_loop import build_loop, loop_threads
     from i2j.sensor import JointSensor
 
-    loop_threads(1)
     sensor = JointSensor.load(model)
+    loop_threads(1, sensor)
     t0 = time.perf_counter()
     with opener() as rig:
         rec = _recorder(record, rig.joints)
@@ -85,11 +85,11 @@ def run_demo(model: str = "sim", record: str | None = "demo.rrd", seed: int = 0,
     from controller.servo_loop import build_loop, loop_threads
 
     cfg, opener = _open("sim", seed=seed)
-    loop_threads(1)
     if sensor is None:
         from i2j.sensor import JointSensor
 
         sensor = JointSensor.load(model)
+    loop_threads(1, sensor)
     targets = demo_targets(cfg, n_targets, seed)
     t0 = time.perf_counter()
     runs = []

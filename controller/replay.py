@@ -370,8 +370,8 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
             while the network runs on this one (same readings; False: one after the other; None,
             the default: where a core is free, :func:`free_core`).
         workers: decode threads for ``prefetch``.
-        threads: with ``model``, torch intra-op threads for the network during the replay
-            (default 1, as the live loop runs it; restored afterwards); None: torch's setting as it is.
+        threads: with ``model``, the network's intra-op threads during the replay (default 1, as
+            the live loop runs it; restored afterwards); None: the sensor's setting as it is.
             With the shipped 3-member ensemble on `bench replay`'s recording (2 cores, load 0.6):
             1 thread with prefetch 14.8× real time, 2 threads sequential 13.6×, 1 thread
             sequential 10.4×.
@@ -457,12 +457,11 @@ def _sensor(path, rec, model, old: dict, frames: np.ndarray, t: np.ndarray, join
     sensor, t_load, model_name = None, 0.0, None
     readings: dict[int, _Reading] = {}
     if model is not None:
-        t_load0 = time.perf_counter()  # the load counts importing torch with the sensor (2-3 s once)
+        t_load0 = time.perf_counter()  # the load counts importing the engine with the sensor (once)
         from i2j.sensor import JointSensor
 
         if hasattr(model, "predict_prepared"):
-            # an already loaded sensor: JointSensor.load times a traced form against the plain one and
-            # keeps the faster, so two loads of one model can read ~1e-6 rad apart; one object reads alike
+            # an already loaded sensor (a bench replays one object many times)
             sensor, model_name = model, str(getattr(model, "path", None) or model)
         else:
             sensor, model_name = JointSensor.load(model), str(model)
@@ -531,14 +530,12 @@ def _replay_loop(rec, img, frames, t, joints, cfg, calib, recorded, sensor, tg, 
     threads_before = net_threads = None
     t_warm = 0.0
     if sensor is not None:
-        import torch
-
         # one network thread, as the live loop (servo_loop.loop_threads): a 2-thread intra-op region
         # stalls whenever the other core is busy, and here the decode worker keeps it busy
-        threads_before = torch.get_num_threads()
+        threads_before = sensor.threads
         if threads is not None:
-            torch.set_num_threads(int(threads))
-        net_threads = torch.get_num_threads()
+            sensor.set_threads(int(threads))
+        net_threads = sensor.threads
         t_warm = _warm_up(sensor, batch, len(frames))
     try:
         events, start_frames = _drive(loop, cam, frames, joints, tg)
@@ -546,7 +543,7 @@ def _replay_loop(rec, img, frames, t, joints, cfg, calib, recorded, sensor, tg, 
         quiet.setLevel(level)
         cam.close()
         if threads_before is not None:
-            torch.set_num_threads(threads_before)
+            sensor.set_threads(threads_before)
     t_loop = time.perf_counter() - t0 - cam.sensor_s - t_warm  # the warm-up is the load's
     return {"loop": loop, "servos": rrig.servos, "cam": cam, "mem": mem, "events": events, "t_loop": t_loop,
             "t_build": t_build, "t_warm": t_warm, "start_frames": start_frames, "net_threads": net_threads}

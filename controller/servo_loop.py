@@ -624,15 +624,20 @@ def calibrated_loop_options(calib: dict, joints: list[str], loop_kw: dict) -> tu
     return loop_kw, online
 
 
-def loop_threads(n: int = 1) -> None:
-    """Run the network on ``n`` torch threads (default 1) for a loop on a small CPU.
+def loop_threads(n: int = 1, sensor=None) -> None:
+    """Run the network on ``n`` intra-op threads (default 1) for a loop on a small CPU: the
+    ``sensor``'s engine where one is given (``JointSensor.set_threads``), and torch's wherever
+    torch is loaded already (this imports no torch: the ONNX engine serves without it).
 
     Why: a 2-thread intra-op region stalls whenever the other core is busy (Rerun's encoder and
-    flush threads, the renderer, anything else on the machine). Measured on the 2-core machine,
-    ``bench loop`` at 8 targets, recording on: sensor p50/p99 10.0/389 ms with 2 threads,
-    1.6/10.2 ms with 1; loop compute p99 404 → 16 ms.
+    flush threads, the renderer, anything else on the machine). Measured on the 2-core machine
+    with the torch engine, ``bench loop`` at 8 targets, recording on: sensor p50/p99 10.0/389 ms
+    with 2 threads, 1.6/10.2 ms with 1; loop compute p99 404 → 16 ms.
     """
-    import torch
+    import sys
 
-    torch.set_num_threads(int(n))
+    if sensor is not None and hasattr(sensor, "set_threads"):
+        sensor.set_threads(int(n))
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(int(n))
 

@@ -9,8 +9,8 @@ from rig.assembly import open_rig
 from rig.load import load_rig
 from rig.telemetry import Recorder
 
-loop_threads(1)                                       # one torch thread: no stalls on a small CPU
-sensor = JointSensor.load("sim")                      # the shipped model of the simulated rig
+sensor = JointSensor.load("sim")                      # the shipped model of the simulated rig (ONNX Runtime where installed)
+loop_threads(1, sensor)                               # one network thread: no stalls on a small CPU
 with open_rig(load_rig("sim")) as rig, Recorder("closed_loop.rrd", joints=rig.joints) as rec:
     loop = build_loop(rig, sensor, recorder=rec)      # designs the gains, checks their margins
     for name, d in loop.law.designs().items():

@@ -26,10 +26,11 @@ import numpy as np
 from i2j.errors import EvaluationError
 from i2j.evaluate.metrics import kfold_indices, overall, per_joint
 from i2j.learn.data import CLEAN, predict_conditions, truth_of
-from i2j.learn.train import TrainConfig, train
 from i2j.perturb import parse_names
 from i2j.sensor import JointSensor
-from i2j.sensor.checkpoint import read_checkpoint
+
+# i2j.learn.train and i2j.sensor.checkpoint (torch) are imported where a model is trained or a .pt
+# read: `i2j evaluate` of a model with a cached exported form runs without torch
 
 # ------------------------------------------------------------------------------------------
 # Scores.
@@ -89,6 +90,8 @@ def base_config(sensor=None, arch: str | None = None, epochs: int | None = None,
                 preset: str | None = None):
     """The training recipe to repeat: the sensor's own (from its checkpoint) when known, with
     ``epochs`` / ``seed`` / ``arch`` overridden; otherwise ``preset`` (default ``default``)."""
+    from i2j.learn.train import TrainConfig
+
     stored = None
     ck = checkpoint_dict(sensor) if sensor is not None else None
     if ck and isinstance(ck.get("config"), dict) and preset is None:
@@ -111,6 +114,8 @@ def base_config(sensor=None, arch: str | None = None, epochs: int | None = None,
 
 def train_once(ds, train_idx, val_idx, config, out: Path | None, progress: bool):
     """One model of ``config`` trained on ``train_idx``, validated on ``val_idx`` (a ``TrainResult``)."""
+    from i2j.learn.train import train
+
     return train(ds, list(map(int, train_idx)), list(map(int, val_idx)), config,
                  out=None if out is None else str(out), progress=progress)
 
@@ -189,6 +194,8 @@ def checkpoint_dict(sensor) -> dict | None:
     path = getattr(sensor, "path", None) or getattr(sensor, "checkpoint_path", None)
     if path:
         try:
+            from i2j.sensor.checkpoint import read_checkpoint
+
             return read_checkpoint(path)
         except Exception:
             return None

@@ -110,9 +110,13 @@ class TorchEngine:
 
         self._torch = torch
         self.model = model.eval().to(memory_format=torch.channels_last)
-        self.threads = None if threads is None else max(1, int(threads))
-        if self.threads is not None:
-            torch.set_num_threads(self.threads)
+        if threads is not None:
+            torch.set_num_threads(max(1, int(threads)))
+
+    @property
+    def threads(self) -> int:
+        """torch's intra-op threads now (one setting for the process)."""
+        return self._torch.get_num_threads()
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         torch = self._torch
@@ -121,6 +125,5 @@ class TorchEngine:
         return v.numpy(), ls.numpy()
 
     def with_threads(self, threads: int) -> "TorchEngine":
-        self.threads = max(1, int(threads))
-        self._torch.set_num_threads(self.threads)
+        self._torch.set_num_threads(max(1, int(threads)))
         return self

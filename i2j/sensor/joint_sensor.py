@@ -195,8 +195,8 @@ class JointSensor:
         return cls(model_from_checkpoint(d), d, None)
 
     @property
-    def threads(self) -> int | None:
-        """The network's intra-op threads (None: torch's own setting)."""
+    def threads(self) -> int:
+        """The network's intra-op threads (torch: its process-wide setting)."""
         return self.net.threads
 
     def set_threads(self, n: int) -> None:
