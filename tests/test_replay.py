@@ -167,7 +167,7 @@ def _sim_sensor_or_skip(info):
         pytest.skip("the shipped sim model is not installed: nothing to re-run")
     from i2j.sensor import JointSensor
 
-    return JointSensor.load("sim", fast=False)  # the plain module: no tracing to time at load
+    return JointSensor.load("sim")  # as `i2j replay --model sim` loads it (ONNX Runtime where installed)
 
 
 def _decode_threads():
@@ -183,7 +183,7 @@ def test_prefetch_gives_the_readings_of_the_sequential_path(run_rrd):
     from rig.telemetry import IMAGE_PATH, read_recording
 
     path, info = run_rrd
-    sens = _sim_sensor_or_skip(info)  # one object: a second load may pick the traced form or not
+    sens = _sim_sensor_or_skip(info)
     stream = read_recording(path)[IMAGE_PATH]
     got = {}
     for pf, workers in ((False, 1), (True, 1), (True, 2)):
