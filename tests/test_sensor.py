@@ -102,8 +102,9 @@ def test_calibration_scale_makes_2sigma_hold_its_share():
 
 def test_bench_sensor_reports_both_models():
     r = bench_sensor(quick=True)
-    assert set(r["models"]) == {"fast", "vgg16"}
+    assert set(r["models"]) == {"fast", "fast_threads", "vgg16", "vgg16_torch"}
     f, v = r["models"]["fast"], r["models"]["vgg16"]
+    assert r["engine"] == f["engine"] == v["engine"] and r["models"]["vgg16_torch"]["engine"] == "torch"
     assert 0 < f["p50_ms"] <= f["p99_ms"] and 0 < v["p50_ms"]
     assert r["speedup_vs_vgg16"] == pytest.approx(v["p50_ms"] / f["p50_ms"])
 

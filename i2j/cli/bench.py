@@ -25,6 +25,8 @@ def bench(args: argparse.Namespace) -> dict:
         out: dict[str, Any] = {}
         for name in ("sim", "sensor", "filter", "loop", "replay"):
             out[name] = BENCHES[name](argparse.Namespace(**{**vars(args), "what": name}))
+        # the engine the sensor ran on (sensor and replay benches say it too, beside VGG-16's)
+        out["engine"] = out["sensor"].get("engine")
         return out
     return BENCHES[args.what](args)
 
@@ -67,6 +69,8 @@ def bench_replay(args: argparse.Namespace) -> dict:
     out = run_bench(model=getattr(args, "model", None) or "sim", targets=3 if quick else 20,
                     repeats=1 if quick else 3, seed=int(getattr(args, "seed", 0) or 0))
     out["quick"] = quick
+    if not quick and not out["meets_target"]:
+        out["note"] = "below the target: see load_average (a shared machine) before reading it as the code's"
     return out
 
 
