@@ -51,22 +51,25 @@ def _default(model: str | None, tmp: Path) -> tuple[JointSensor, str]:
     return untrained_sensor("fast", tmp, "auto", 1), "untrained (same architecture and input size)"
 
 
-def time_sensor(sensor: JointSensor, frames: list[np.ndarray], n: int, warmup: int) -> list[float]:
-    """``n`` single-frame ``predict`` calls after ``warmup``: their seconds each."""
+def time_sensor(sensor: JointSensor, frames: list[np.ndarray], n: int, warmup: int) -> list[tuple[float, float]]:
+    """``n`` single-frame ``predict`` calls after ``warmup``: each one's (wall s, this thread's CPU s)."""
     for i in range(warmup):
         sensor.predict([frames[i % len(frames)]])
     ts = []
     for i in range(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         v, s = sensor.predict([frames[i % len(frames)]])
-        ts.append(time.perf_counter() - t0)
+        ts.append((time.perf_counter() - t0, time.thread_time() - c0))
         assert np.isfinite(v).all() and (s > 0).all()
     return ts
 
 
-def _figures(sensor: JointSensor, ts: list[float], src: str) -> dict:
-    ms = np.array(ts) * 1e3
+def _figures(sensor: JointSensor, ts: list[tuple[float, float]], src: str) -> dict:
+    ms, cpu = np.array([t[0] for t in ts]) * 1e3, np.array([t[1] for t in ts]) * 1e3
+    # the calling thread's CPU time: on one network thread (and 1-thread ONNX Runtime does all its
+    # work in the caller), what a frame costs a free core; wall time is what the loop waits
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+            "cpu_p50_ms": float(np.percentile(cpu, 50)), "cpu_p99_ms": float(np.percentile(cpu, 99)),
             "mean_ms": float(ms.mean()), "n": len(ts), "arch": sensor.arch, "weights": src,
             "input": [sensor.preprocess.width, sensor.preprocess.height], "engine": sensor.engine,
             "threads": sensor.threads}
@@ -90,7 +93,7 @@ def bench_sensor(quick: bool = False, threads: int = 2, model: str | None = None
         n = {"fast": 40 if quick else 400, "fast_threads": 20 if quick else 200, "vgg16": 3 if quick else 16,
              "vgg16_torch": 2 if quick else 16}
         rounds = 1 if quick else 4
-        ts: dict[str, list[float]] = {k: [] for k in cases}
+        ts: dict[str, list[tuple[float, float]]] = {k: [] for k in cases}
         for r in range(rounds):
             for k, s in cases.items():
                 if s.engine == "torch":  # torch has one setting for the process: each case sets its own
