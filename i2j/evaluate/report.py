@@ -295,7 +295,8 @@ def first_block_maps(model, x):
 
 def fig_feature_maps(path: Path, sensor, image: np.ndarray, max_maps: int = 32) -> dict:
     plt = _plt()
-    model = getattr(sensor, "model", None)
+    # the network as a torch module (its layers' outputs): loaded from the checkpoint where ONNX Runtime serves
+    model = sensor.torch_model() if hasattr(sensor, "torch_model") else getattr(sensor, "model", None)
     pre = getattr(sensor, "preprocess", None)
     if model is None or pre is None:
         raise ValueError("the sensor exposes no .model / .preprocess to take feature maps from")

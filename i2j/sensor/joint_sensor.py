@@ -194,6 +194,18 @@ class JointSensor:
 
         return cls(model_from_checkpoint(d), d, None)
 
+    def torch_model(self):
+        """The network as a torch ``JointNet`` (eval mode): the one torch serves, or, where ONNX
+        Runtime serves, loaded from the checkpoint (imports torch); None for a sensor without
+        either (for what looks inside the network, e.g. the evaluation report's feature maps)."""
+        if self.model is not None:
+            return self.model
+        if getattr(self, "_torch_model", None) is None and self.path is not None:
+            from i2j.sensor.checkpoint import load_checkpoint
+
+            self._torch_model = load_checkpoint(self.path)[0]
+        return getattr(self, "_torch_model", None)
+
     @property
     def threads(self) -> int:
         """The network's intra-op threads (torch: its process-wide setting)."""
