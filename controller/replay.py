@@ -372,9 +372,9 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         workers: decode threads for ``prefetch``.
         threads: with ``model``, the network's intra-op threads during the replay (default 1, as
             the live loop runs it; restored afterwards); None: the sensor's setting as it is.
-            With the shipped 3-member ensemble on `bench replay`'s recording (2 cores, load 0.6):
-            1 thread with prefetch 14.8× real time, 2 threads sequential 13.6×, 1 thread
-            sequential 10.4×.
+            With the shipped 3-member ensemble on `bench replay`'s recording, torch engine (2
+            cores, load 0.6; docs/journal/replay.md): 1 thread with prefetch 14.8× real time,
+            2 threads sequential 13.6×, 1 thread sequential 10.4×.
             The thread count changes the network's float32 rounding (~1e-7 rad), prefetch does not.
     """
     from controller.calibration import load_calibration
