@@ -88,8 +88,13 @@ class ServoPlant:
         read: the controller must not know them; a calibration finds them."""
         from rig.rigfile import SIM_KEYS
 
-        speed = MODEL_SPEED.get(getattr(joint, "model", "ax-12a"), AX12A_SPEED)
-        ratio = abs(float(getattr(joint, "rad_per_tick", SERVO_STEP))) / SERVO_STEP
+        from rig.rigfile import MODEL_TICKS
+
+        model = getattr(joint, "model", "ax-12a")
+        speed = MODEL_SPEED.get(model, AX12A_SPEED)
+        # the gear/spool ratio against the model's own encoder step (an X-series tick is 2π/4096)
+        native = MODEL_TICKS.get(model, (SERVO_STEP, 0))[0]
+        ratio = abs(float(getattr(joint, "rad_per_tick", native))) / native
         return cls(name=joint.name, tau=SIM_KEYS["tau"][0], dead_time=SIM_KEYS["dead_time"][0],
                    max_speed=speed * ratio, source="nominal")
 

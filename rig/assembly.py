@@ -6,6 +6,13 @@ become :class:`rig.sim.SimServo` on a :class:`rig.sim.SimClock`; Dynamixel joint
 becomes a :class:`rig.sim.SimCamera` filming the simulated arm, any other source an
 ``rig.camera.OpenCVCamera``; a ``[gripper]`` table an ``rig.gripper.Gripper``. A part that fails to
 open closes the parts opened before it.
+
+Hardware in the loop: emulated joints (``servo = "emulated"``, :mod:`rig.sim.hil`) are simulated
+servos behind the Dynamixel emulator on a pseudo-terminal, opened with the rig and closed after
+its servos; they are driven through the real ``DynamixelServo``, the camera ``"sim"`` films their
+true positions, and everything runs on the wall clock. Faults (``rig.faults``) can be injected on
+such a rig while it runs; the rig file's ``on_stop`` says whether closing turns torque off (the
+default) or leaves the servos holding.
 """
 
 from __future__ import annotations
@@ -14,7 +21,7 @@ import logging
 from typing import Any
 
 from rig.camera import Camera
-from rig.errors import RigFileError
+from rig.errors import PortLostError, RigFileError
 from rig.rigfile import RigConfig
 from rig.servo import Servo
 from rig.sim.clock import SimClock
@@ -34,8 +41,10 @@ class Rig:
     """
 
     def __init__(self, cfg: RigConfig, camera: Camera, servos: dict[str, Servo], clock: SimClock,
-                 gripper: Any = None, arm: Any = None) -> None:
+                 gripper: Any = None, arm: Any = None, emulated: Any = None, faults: Any = None) -> None:
         self.cfg, self.camera, self.servos, self.clock, self.gripper, self.arm = cfg, camera, servos, clock, gripper, arm
+        self.emulated = emulated   # rig.sim.hil.EmulatedJoints of a hardware-in-the-loop rig, or None
+        self.faults = faults       # rig.faults.FaultSchedule running on this rig, or None
         self._closed = False
 
     @property
@@ -43,22 +52,29 @@ class Rig:
         return list(self.servos)
 
     def truth(self) -> dict[str, float] | None:
-        """The true joint values now (rad) on a simulated rig; None on real hardware."""
+        """The true joint values now (rad) on a simulated or emulated rig; None on real hardware."""
+        if self.emulated is not None:
+            return self.emulated.truth()
         return self.arm.state() if self.arm is not None else None
 
     def close(self) -> None:
-        """Torque off on every servo, then release servos, camera and gripper (each tried, errors kept)."""
+        """Torque off on every servo (``on_stop = "hold"``: they keep holding), then release servos,
+        camera, gripper and the emulated buses (each tried, errors kept)."""
         if self._closed:
             return
         self._closed = True
+        if self.faults is not None:
+            self.faults.cancel()
+        hold = self.cfg.on_stop == "hold"
         errors: list[BaseException] = []
         for s in self.servos.values():
-            for step in (lambda: s.torque(False), s.close):
-                try:
-                    step()
-                except Exception as e:  # keep releasing the rest
-                    errors.append(e)
-        for part in (self.camera, self.gripper):
+            try:
+                _release(s, hold)
+            except PortLostError:  # the error that lost the port was reported where it happened
+                pass
+            except Exception as e:  # keep releasing the rest
+                errors.append(e)
+        for part in (self.camera, self.gripper, self.emulated):
             if part is not None:
                 try:
                     part.close()
@@ -82,8 +98,22 @@ class Rig:
             log.warning("closing the rig after %s also failed: %s", exc_type.__name__, e)
 
 
+def _release(servo: Servo, hold: bool) -> None:
+    """Close one servo: torque off first, or (``hold``) leave it holding its goal where it can."""
+    if not hold:
+        try:
+            servo.torque(False)
+        finally:
+            servo.close()
+        return
+    try:
+        servo.close(torque_off=False)
+    except TypeError:  # a servo that cannot be left holding (simulated) closes as it does
+        servo.close()
+
+
 def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize: bool = False,
-             camera_kw: dict | None = None, servo_kw: dict | None = None) -> Rig:
+             camera_kw: dict | None = None, servo_kw: dict | None = None, faults: Any = None) -> Rig:
     """Open every part of ``cfg``.
 
     Args:
@@ -93,10 +123,27 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
         randomize: domain randomisation of the simulated camera.
         camera_kw: extra arguments for :class:`rig.sim.SimCamera` (``latency``, ``drop``, ``noise``).
         servo_kw: extra arguments for every :class:`rig.sim.SimServo` (``drop``, ``encoder``).
+        faults: a ``rig.faults.FaultPlan`` to run on this rig (hardware in the loop only; default:
+            the plan the command line made active with ``rig.faults.active``), its times counted from now.
     """
+    from rig import faults as fault_plans
+
+    plan = faults if faults is not None else fault_plans.active_plan()
+    if plan is not None and plan.faults and not cfg.is_hil:
+        raise fault_plans.FaultError(f"--inject needs a hardware-in-the-loop rig (--rig hil, or joints with servo = "
+                                     f"\"emulated\"); {cfg.path} has none")
     sim_joints = [j for j in cfg.joints if j.servo == "sim"]
+    emu_joints = [j for j in cfg.joints if j.servo == "emulated"]
     hw_joints = [j for j in cfg.joints if j.servo == "dynamixel"]
     if cfg.camera.source == "sim":
+        if emu_joints and sim_joints:
+            raise RigFileError(f"{cfg.path}: joints {[j.name for j in sim_joints]} are simulated and "
+                               f"{[j.name for j in emu_joints]} emulated; the camera films one or the other: make "
+                               "them all servo = \"emulated\" (or all \"sim\")")
+        strange = [j.name for j in emu_joints if j.name not in SIM_JOINTS]
+        if strange:
+            raise RigFileError(f"{cfg.path}: the simulated camera draws joints {list(SIM_JOINTS)} only; "
+                               f"rename joint(s) {strange}")
         if hw_joints:
             raise RigFileError(f"{cfg.path}: camera source \"sim\" films the simulated arm, but joints "
                                f"{[j.name for j in hw_joints]} are Dynamixel servos; use a real camera, or servo = \"sim\"")
@@ -104,11 +151,20 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
         if strange:
             raise RigFileError(f"{cfg.path}: the simulated camera draws joints {list(SIM_JOINTS)} only; "
                                f"rename joint(s) {strange}")
-    clock = SimClock(realtime=realtime or bool(hw_joints) or cfg.camera.source != "sim")
+    clock = SimClock(realtime=realtime or bool(hw_joints) or bool(emu_joints) or cfg.camera.source != "sim")
     opened: list[Any] = []
+    emulated = None
     try:
         servos: dict[str, Servo] = {}
         arm = None
+        if emu_joints:
+            from rig.sim.arm import DEFAULT_Q
+            from rig.sim.hil import EmulatedJoints
+
+            emulated = EmulatedJoints(emu_joints, seed=seed, initial={
+                j.name: DEFAULT_Q[j.name] for j in emu_joints if j.name in DEFAULT_Q and j.min <= DEFAULT_Q[j.name] <= j.max})
+            opened.append(emulated)
+            hw_joints = hw_joints + emulated.configs
         if sim_joints:
             from rig.sim.sim_arm import SimArm
 
@@ -126,8 +182,10 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
         if cfg.camera.source == "sim":
             from rig.sim.camera import SimCamera
 
-            camera = SimCamera(arm.state, clock, cfg.camera.width, cfg.camera.height, cfg.camera.fps, seed=seed,
-                               randomize=randomize, **{"params": arm.params, **(camera_kw or {})})
+            state = emulated.truth if emulated is not None else arm.state
+            params = arm.params if arm is not None else None
+            camera = SimCamera(state, clock, cfg.camera.width, cfg.camera.height, cfg.camera.fps, seed=seed,
+                               randomize=randomize, **{"params": params, **(camera_kw or {})})
         else:
             from rig.camera import OpenCVCamera
 
@@ -140,6 +198,10 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
 
             gripper = Gripper.from_config(cfg.gripper)
             opened.append(gripper)
+        schedule = None
+        if plan is not None and plan.faults:
+            schedule = plan.start(emulated)
+            camera = schedule.wrap_camera(camera)
     except BaseException:
         for part in reversed(opened):
             try:
@@ -147,4 +209,5 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
             except Exception:
                 pass
         raise
-    return Rig(cfg, camera, servos, clock, gripper, arm if (arm is not None and not hw_joints) else None)
+    return Rig(cfg, camera, servos, clock, gripper, arm if (arm is not None and not hw_joints) else None,
+               emulated=emulated, faults=schedule)

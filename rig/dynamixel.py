@@ -18,7 +18,9 @@ Errors (all :class:`rig.errors.ServoError`, exit status 1 unless said): :class:`
 :class:`ServoCorruptError` (garbled status packet), :class:`ServoModelError` (wrong model number),
 :class:`ServoMissingError` (handshake: every missing id and wrong model at once),
 :class:`ServoStatusError` (error bits in the status packet), :class:`ServoRangeError` (a goal the
-servo cannot reach in its mode; exit status 2). Each names the port, the id, the register and the
+servo cannot reach in its mode; exit status 2), :class:`rig.errors.PortLostError` (the adapter went
+away in use: the OS's ``termios.error`` / ``SerialException`` never leaves this module; the SDK's
+port state is reset and the port closed, so nothing waits on it). Each names the port, the id, the register and the
 SDK's own text, and says what to do next.
 """
 
@@ -29,6 +31,7 @@ import logging
 import math
 import os
 import select
+import termios
 import threading
 from typing import Iterable
 
@@ -39,7 +42,7 @@ from rig.dynamixel_tables import (
     P1_ERROR_BITS, P2_ALERT, X_HARDWARE_ERROR_BITS, X_TABLE, X_MODE_EXTENDED_POSITION, X_MODE_VELOCITY, ModelSpec,
     decode, encode, model_name, model_spec,
 )
-from rig.errors import RigFileError, ServoError
+from rig.errors import PortLostError, RigFileError, ServoError
 from rig.servo import Servo
 
 log = logging.getLogger(__name__)
@@ -264,15 +267,41 @@ class DynamixelBus:
 
     def _check_open(self, where: str) -> None:
         if not self.is_open:
+            if not os.path.exists(self.port):
+                raise PortLostError(f"{where}: the serial adapter on {self.port} is gone")
             raise PortOpenError(f"{where}: the port is closed")
+
+    def _port_lost(self, where: str, e: BaseException) -> PortLostError:
+        """The adapter is gone: reset the SDK's port state, close the port, name the error."""
+        self._ph.is_using = False
+        try:
+            self._ph.closePort()
+        except Exception:  # closing a port whose device vanished may fail too; it is closed for us
+            pass
+        self.is_open = False
+        return PortLostError(f"{where}: the serial adapter on {self.port} is gone ({type(e).__name__}: {e}); every "
+                             "servo on it is out of reach and may still hold its goal. Plug the adapter back in and "
+                             "check the servos' power")
+
+    def _call(self, where: str, fn):
+        """``fn()`` (one SDK call) with the OS's errors of a lost port turned into PortLostError, and
+        the SDK's port state reset whatever stops the call (a signal, KeyboardInterrupt)."""
+        try:
+            return fn()
+        except (OSError, serial.SerialException, termios.error) as e:
+            raise self._port_lost(where, e) from None
+        except BaseException:
+            self._ph.is_using = False  # the next transaction must not find the port "busy"
+            raise
 
     def _transact(self, id: int, what: str, fn):
         """Run ``fn() -> (value, comm_result, error)`` under the lock, with retries; value or raise."""
-        self._check_open(self._where(id, what))
+        where = self._where(id, what)
+        self._check_open(where)
         last = (None, sdk.COMM_TX_FAIL, 0)
         with self._lock:
             for attempt in range(1, self.retries + 1):
-                value, comm, error = fn()
+                value, comm, error = self._call(where, fn)
                 last = (value, comm, error)
                 if comm == sdk.COMM_SUCCESS and error == 0:
                     return value
@@ -377,7 +406,7 @@ class DynamixelBus:
                 for i in ids:
                     group.addParam(i)
                 for attempt in range(1, self.retries + 1):
-                    comm = group.txRxPacket()
+                    comm = self._call(f"sync read of {register} from ids {ids} on {self.port}", group.txRxPacket)
                     if comm == sdk.COMM_SUCCESS and all(group.isAvailable(i, reg.address, reg.size) for i in ids):
                         return {i: decode(reg, group.getData(i, reg.address, reg.size)) for i in ids}
                     log.debug("sync read %s of %s on %s: try %d/%d: %s", register, ids, self.port, attempt,
@@ -400,7 +429,7 @@ class DynamixelBus:
                 group.addParam(i, list(encode(reg, int(v)).to_bytes(reg.size, "little")))
             last = sdk.COMM_TX_FAIL
             for attempt in range(1, self.retries + 1):
-                last = group.txPacket()
+                last = self._call(f"sync write of {register} to ids {ids} on {self.port}", group.txPacket)
                 if last == sdk.COMM_SUCCESS:
                     return
                 log.debug("sync write %s to %s on %s: try %d/%d: %s", register, ids, self.port, attempt,
@@ -707,7 +736,14 @@ class DynamixelServo(Servo):
         return self.bus.ping(self.id)
 
     def torque(self, on: bool) -> None:
-        self.bus.write(self.id, "torque_enable", 1 if on else 0)
+        """Torque on or off. A servo in alarm (error bits in its status) still executes a torque-off
+        and says so with the same bits: that torque-off is done, not refused."""
+        try:
+            self.bus.write(self.id, "torque_enable", 1 if on else 0)
+        except ServoStatusError as e:
+            if on:
+                raise
+            log.debug("joint %s: torque off acknowledged with error bits 0x%02x", self.name, e.bits)
         self._torque = bool(on)
 
     def close(self, torque_off: bool = True) -> None:

@@ -43,3 +43,16 @@ class CameraError(HardwareError):
 
 class RecordingError(I2JError, ValueError):
     """A telemetry recording cannot be read (missing, truncated beyond use, other version)."""
+
+
+class FrameTimeout(CameraError):
+    """No new frame within the time a reader asked to wait (``read(timeout=)``): the camera may
+    still come back; a loop predicts meanwhile and its watchdog decides (not a lost device)."""
+
+
+class PortLostError(ServoError):
+    """The serial adapter went away while in use (unplugged, hung up): every servo on it is out of reach."""
+
+
+class FaultError(I2JError, ValueError):
+    """A fault to inject (``--inject``) that is malformed or not possible on this rig (exit status 2)."""

@@ -24,7 +24,10 @@ Example (see DESIGN.md)::
     port = "/dev/ttyACM0"
 
 A simulated joint (``servo = "sim"``) takes its hidden imperfections in the same table
-(``SIM_KEYS``). Unknown keys are errors, not ignored. ``load_rig("sim")`` gives the built-in
+(``SIM_KEYS``); so does a hardware-in-the-loop joint (``servo = "emulated"``: the simulated joint
+behind the project's Dynamixel emulator, driven through the real driver and SDK). An optional
+``[rig]`` table holds ``on_stop = "torque_off"`` (default: every servo limp when a command ends or
+is stopped) or ``"hold"`` (the servos keep holding their last goal). Unknown keys are errors, not ignored. ``load_rig("sim")`` gives the built-in
 simulated rig with its documented defaults (``rig.sim.default_rig``); it lives in ``rig.load``,
 so that this module, which ``rig.sim`` builds its rig from, imports nothing of ``rig.sim``.
 """
@@ -43,7 +46,9 @@ from typing import Any
 
 from rig.errors import RigFileError
 
-SERVO_KINDS = ("dynamixel", "sim")
+SERVO_KINDS = ("dynamixel", "sim", "emulated")
+# What a rig does with its servos when a command ends or is stopped (``[rig] on_stop``).
+ON_STOP = ("torque_off", "hold")
 SERVO_MODELS = ("ax-12a", "xl430", "xm430")
 # Per model: servo radians per tick and the centre tick, the defaults of rad_per_tick / zero_tick.
 MODEL_TICKS = {
@@ -114,6 +119,7 @@ class RigConfig:
     joints: list[JointConfig]
     gripper: GripperConfig | None = None
     path: str = "sim"
+    on_stop: str = "torque_off"
 
     @property
     def joint_names(self) -> list[str]:
@@ -128,6 +134,11 @@ class RigConfig:
     @property
     def is_sim(self) -> bool:
         return self.camera.source == "sim" and all(j.servo == "sim" for j in self.joints)
+
+    @property
+    def is_hil(self) -> bool:
+        """Any joint emulated (hardware in the loop): faults can be injected (``--inject``)."""
+        return any(j.servo == "emulated" for j in self.joints)
 
 
 def _check_keys(where: str, table: dict, allowed: set[str]) -> None:
@@ -195,8 +206,9 @@ def _joint(where: str, t: dict, base: Path | None) -> JointConfig:
     if j.servo == "dynamixel" and not j.port:
         raise RigFileError(f"{where}: a Dynamixel joint needs port = \"/dev/ttyUSB0\" (or where the adapter is)")
     sim_given = {k: t[k] for k in SIM_KEYS if k in t}
-    if sim_given and j.servo != "sim":
-        raise RigFileError(f"{where}: {sorted(sim_given)} describe a simulated servo; they need servo = \"sim\"")
+    if sim_given and j.servo == "dynamixel":
+        raise RigFileError(f"{where}: {sorted(sim_given)} describe a simulated servo; they need servo = \"sim\" "
+                           "or \"emulated\"")
     for k, v in sim_given.items():
         v = _typed(where, k, v, float)
         if k in ("backlash", "deadband", "dead_time") and v < 0:
@@ -214,7 +226,14 @@ def _joint(where: str, t: dict, base: Path | None) -> JointConfig:
 def parse_rig(data: dict, path: str = "<rig>") -> RigConfig:
     """Validate a rig file already parsed from TOML."""
     base = Path(path).parent if path not in ("<rig>", "sim") else None
-    _check_keys(path, data, {"camera", "joint", "gripper"})
+    _check_keys(path, data, {"camera", "joint", "gripper", "rig"})
+    rig_t = data.get("rig", {})
+    if not isinstance(rig_t, dict):
+        raise RigFileError(f"{path}: rig must be a table ([rig] with on_stop = \"torque_off\" or \"hold\")")
+    _check_keys(f"{path} [rig]", rig_t, {"on_stop"})
+    on_stop = rig_t.get("on_stop", "torque_off")
+    if on_stop not in ON_STOP:
+        raise RigFileError(f"{path} [rig]: on_stop = {on_stop!r}; choose one of {ON_STOP}")
     cam = _camera(f"{path} [camera]", data.get("camera", {}))
     if isinstance(cam.source, str) and cam.source not in ("sim",) and base is not None and not cam.source.isdigit():
         p = Path(cam.source)
@@ -234,7 +253,7 @@ def parse_rig(data: dict, path: str = "<rig>") -> RigConfig:
             raise RigFileError(f"{path} [gripper]: needs port = \"/dev/ttyACM0\" (or where the Arduino is)")
         grip = GripperConfig(port=_typed(path, "port", g["port"], str),
                              baudrate=_typed(path, "baudrate", g.get("baudrate", 115200), int))
-    return RigConfig(camera=cam, joints=joints, gripper=grip, path=path)
+    return RigConfig(camera=cam, joints=joints, gripper=grip, path=path, on_stop=on_stop)
 
 
 def read_toml(path: str | os.PathLike, what: str, missing_hint: str, error: type[Exception]) -> dict:

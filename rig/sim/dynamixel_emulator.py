@@ -12,6 +12,14 @@ speed), in real time (``time.monotonic``).
 Faults are injected per servo with :meth:`DynamixelEmulator.inject`: ``"no_reply"`` (silent),
 ``"bad_checksum"`` (status packet with a wrong checksum/CRC), ``"error_bits"`` (Protocol 1.0 status
 error bits such as 4 = overheating; Protocol 2.0 alert bit with ``hardware_error_status`` = bits).
+Error bits that the servo's ``shutdown`` register selects (factory default: overheating and
+overload) cut the servo's torque, as a real servo's alarm shutdown does. :meth:`DynamixelEmulator.unplug`
+hangs the pseudo-terminal up and removes it (the adapter pulled out).
+
+Each servo keeps ``torque_log``, ``[(time.monotonic(), 0|1, cause)]``, its own record of when torque
+went on and off; with the environment variable ``I2J_HIL_RECORD`` set to a file path, every emulator
+also appends that record and its faults there as JSON lines (``{"t", "port", "id", "torque",
+"cause"}``; ``time.monotonic`` is the machine's, so a test in another process can compare times).
 
 Optional physics: an :class:`EmulatedServo` may be given ``physics``, any object with
 ``goal(ticks, now)`` and ``position(now) -> ticks``; :class:`SimServoPhysics` wraps a
@@ -21,6 +29,7 @@ simulated joint's imperfections. Without it the servo moves at constant speed.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import os
@@ -107,15 +116,25 @@ class SimServoPhysics:
 
     def __init__(self, sim_servo: Any, rad_per_tick: float, zero_tick: float):
         self.sim, self.rad_per_tick, self.zero_tick = sim_servo, rad_per_tick, zero_tick
+        # the emulator's thread moves the servo, the camera's reader films it: one at a time
+        self._lock = threading.Lock()
 
     def goal(self, ticks: float, now: float) -> None:
-        self.sim.command((ticks - self.zero_tick) * self.rad_per_tick)
+        with self._lock:
+            self.sim.command((ticks - self.zero_tick) * self.rad_per_tick)
+
+    def torque(self, on: bool) -> None:
+        """Torque off: the motor stops where it is (limp); on: it holds where it stands."""
+        with self._lock:
+            self.sim.torque(on)
 
     def position(self, now: float) -> float:
-        return self.zero_tick + float(self.sim.position) / self.rad_per_tick
+        with self._lock:
+            return self.zero_tick + float(self.sim.position) / self.rad_per_tick
 
     def true_q(self) -> float:
-        return float(self.sim.true_q)
+        with self._lock:
+            return float(self.sim.true_q)
 
 
 class EmulatedServo:
@@ -141,8 +160,29 @@ class EmulatedServo:
         self.set("goal_position", int(round(self.pos)))
         self._t = time.monotonic()
         self.writes: list[tuple[str, int]] = []   # (register, value) history, for tests and debugging
+        self.torque_log: list[tuple[float, int, str]] = []  # (time.monotonic(), 0|1, cause): the servo's own record
+        self.on_torque = None                     # callback(servo, value, cause) of the bus (its record file)
         self.status_error = 0                     # Protocol 1.0 persistent error bits (injected)
         self._sync()
+
+    def set_torque(self, on: bool, cause: str) -> None:
+        """Torque on or off (a write, a goal on an AX-12A, an alarm shutdown); logged with its time."""
+        value = 1 if on else 0
+        if self.get("torque_enable") != value:
+            self.set("torque_enable", value)
+            self.torque_log.append((time.monotonic(), value, cause))
+            if self.physics is not None and hasattr(self.physics, "torque"):
+                self.physics.torque(bool(on))
+            if self.on_torque is not None:
+                self.on_torque(self, value, cause)
+        if not on:
+            self.set("goal_position", int(round(self.pos)))
+
+    def alarm(self, bits: int) -> None:
+        """Error ``bits`` raised: where the ``shutdown`` register selects them, torque off (alarm shutdown)."""
+        if bits & self.get("shutdown"):
+            self.step()
+            self.set_torque(False, f"alarm shutdown (error bits 0x{bits:02x})")
 
     # -- the control table
     def _reg(self, name: str) -> Register:
@@ -278,20 +318,21 @@ class EmulatedServo:
         if self.protocol == 1.0 and any(v > 1023 for n, v in values.items()
                                         if n in ("goal_position", "torque_limit", "cw_angle_limit", "ccw_angle_limit")):
             return P1_RANGE
-        if "goal_position" in values and self.physics is not None:
+        if "goal_position" in values and self.physics is not None and (self.protocol == 1.0 or torque):
             try:
                 self.physics.goal(values["goal_position"], time.monotonic())
             except Exception as e:  # the simulated joint refuses (its limits): the servo's limit error
                 log.debug("servo %d: physics refused goal %d: %s", self.id, values["goal_position"], e)
                 return P1_ANGLE if self.protocol == 1.0 else P2_DATA_LIMIT
+        torque_was = self.get("torque_enable")
+        new[self._reg("torque_enable").address] = torque_was  # torque changes go through set_torque
         self.mem[:] = new
         for name, v in values.items():
             self.writes.append((name, v))
-        if "goal_position" in values:
-            if self.protocol == 1.0:
-                self.set("torque_enable", 1)  # an AX-12A enables torque when it gets a goal
-        if "torque_enable" in values and values["torque_enable"] == 0:
-            self.set("goal_position", int(round(self.pos)))
+        if "torque_enable" in values:
+            self.set_torque(bool(values["torque_enable"]), "write")
+        if "goal_position" in values and self.protocol == 1.0:
+            self.set_torque(True, "goal")  # an AX-12A enables torque when it gets a goal
         return 0
 
 
@@ -314,11 +355,37 @@ class DynamixelEmulator(PtyDevice):
         self._lock = threading.RLock()
         self.packets = 0            # instruction packets received
         self.bad_packets = 0        # instruction packets with a wrong checksum
+        self.unplugged_at: float | None = None
+        self._record_path = os.environ.get("I2J_HIL_RECORD") or None
         super().__init__("dxl-emulator")
+        for srv in self.servos.values():
+            srv.on_torque = self._record_torque
+
+    # -- the record file (I2J_HIL_RECORD)
+    def record(self, **entry) -> None:
+        """Append one JSON line to the record file, where there is one (see the module docstring)."""
+        if not self._record_path:
+            return
+        try:
+            with open(self._record_path, "a") as f:
+                f.write(json.dumps({"t": time.monotonic(), "port": self.port, **entry}) + "\n")
+        except OSError as e:  # the record is for tests and post-mortems; never stop the bus for it
+            log.debug("dynamixel emulator: record file %s: %s", self._record_path, e)
+
+    def _record_torque(self, servo: "EmulatedServo", value: int, cause: str) -> None:
+        self.record(id=servo.id, torque=value, cause=cause)
+
+    def unplug(self) -> None:
+        """The adapter pulled out: the pseudo-terminal hangs up (its master end is closed) and is gone."""
+        self.unplugged_at = time.monotonic()
+        self.record(fault="unplug")
+        self.close()
 
     # -- setup and inspection
     def add(self, servo: EmulatedServo) -> EmulatedServo:
         self.servos[servo.id] = servo
+        if hasattr(self, "_record_path"):
+            servo.on_torque = self._record_torque
         return servo
 
     def remove(self, id: int) -> None:
@@ -338,12 +405,14 @@ class DynamixelEmulator(PtyDevice):
             raise ValueError(f"fault kind {kind!r}; choose one of {FAULT_KINDS}")
         with self._lock:
             self._faults.setdefault(id, []).append({"kind": kind, "count": count, "bits": bits})
+            self.record(id=id, fault=kind, count=count, bits=bits if kind == "error_bits" else None)
             if kind == "error_bits" and id in self.servos:
                 s = self.servos[id]
                 if s.protocol == 2.0:
                     s.set("hardware_error_status", bits)
                 else:
                     s.status_error = bits
+                s.alarm(bits)
 
     def clear_faults(self, id: int | None = None) -> None:
         with self._lock:
