@@ -785,7 +785,7 @@ def summary(result: dict, rig_cfg=None) -> dict:
             d["reasons"] = fit.reasons
         if rig_cfg is not None:
             jc = rig_cfg.joint(name)
-            if jc.servo == "sim":
+            if jc.servo in ("sim", "emulated"):
                 inj = {k: jc.sim_value(k) for k in JOINT_KEYS}
                 d["injected"] = inj
                 if ok:

@@ -4,9 +4,11 @@
 [--timeout S]``: one target; exit 0 when reached, 1 when not (or stopped by the watchdog), 2 for a
 bad target (outside the limits, unknown joint) — refused before anything moves.
 
-``i2j demo``: the simulated rig, the shipped ``sim`` model, a sequence of targets across the
-range, a Rerun recording; the summary names the recording and how to open it. Simulated time:
-the loop runs as fast as the computer allows, the servos and the camera as they would at 30 Hz.
+``i2j demo [--rig sim|hil|RIG.toml]``: the simulated rig (default), the shipped ``sim`` model, a
+sequence of targets across the range, a Rerun recording; the summary names the recording and how
+to open it. Simulated time on the simulated rig: the loop runs as fast as the computer allows, the
+servos and the camera as they would at 30 Hz; on ``--rig hil`` (emulated servos behind the real
+driver) everything runs on the wall clock.
 """
 
 from __future__ import annotations
@@ -80,11 +82,11 @@ def demo_targets(cfg, n: int = 6, seed: int = 0) -> list[dict[str, float]]:
 
 
 def run_demo(model: str = "sim", record: str | None = "demo.rrd", seed: int = 0, n_targets: int = 6,
-             timeout: float = 6.0, sensor=None) -> dict:
+             timeout: float = 6.0, sensor=None, rig: str = "sim") -> dict:
     """The demo as a function: returns the summary dict (printed by ``i2j demo``)."""
     from controller.servo_loop import build_loop, loop_threads
 
-    cfg, opener = _open("sim", seed=seed)
+    cfg, opener = _open(rig or "sim", seed=seed)
     loop_threads(1)
     if sensor is None:
         from i2j.sensor import JointSensor
@@ -109,7 +111,8 @@ def run_demo(model: str = "sim", record: str | None = "demo.rrd", seed: int = 0,
     timing = loop.timing()
     return {"reached": all(r["reached"] for r in runs) and len(runs) == len(targets),
             "targets": len(targets), "reached_count": sum(r["reached"] for r in runs),
-            "frames": loop.frames, "simulated_s": rig.clock.now(), "wall_s": wall,
+            "frames": loop.frames, "simulated_s": rig.clock.now(), "wall_s": wall, "rig": cfg.path,
+            "realtime": bool(rig.clock.realtime),
             "recording": record, "open_with": f"rerun {record}" if record else None,
             "compute_p99_ms": timing.get("compute", {}).get("p99_ms", math.nan),
             "telemetry_share": timing.get("telemetry_share", math.nan),

@@ -122,10 +122,40 @@ def _check_sim(cfg: RigConfig) -> dict:
     return out
 
 
+def _check_hil(cfg: RigConfig) -> dict:
+    """A hardware-in-the-loop rig: its emulated buses opened, every emulated servo found through the
+    real driver (ping, model number, position), the simulated camera filming the emulated joints."""
+    from rig.dynamixel_tables import model_spec
+    from rig.sim.camera import SimCamera
+    from rig.sim.clock import SimClock
+    from rig.sim.hil import EmulatedJoints
+
+    emulated = EmulatedJoints([j for j in cfg.joints if j.servo == "emulated"])
+    try:
+        found = _check_dynamixel(emulated.configs)
+        for j in cfg.joints:
+            if j.name in found:
+                spec = model_spec(j.model)
+                found[j.name].update(servo="emulated", protocol=spec.protocol,
+                                     mode="joint (300°)" if spec.protocol == 1.0 else "extended position (multi-turn)")
+        cam = SimCamera(emulated.truth, SimClock(realtime=True), cfg.camera.width, cfg.camera.height, cfg.camera.fps)
+        f = cam.read()
+        camera = {"source": "sim", "ok": True, "width": int(f.image.shape[1]), "height": int(f.image.shape[0])}
+    finally:
+        emulated.close()
+    out = {"joints": {}, "camera": camera}
+    for j in cfg.joints:
+        out["joints"][j.name] = found.get(j.name) or {"servo": j.servo, "model_number": None, "present": True,
+                                                       "position": None}
+    return out
+
+
 def check_rig(cfg: RigConfig) -> dict:
     """Report every part of ``cfg``: ``{"joints": {...}, "camera": {...}, ["gripper": {...}], "missing": [...]}``."""
     if cfg.is_sim:
         out = _check_sim(cfg)
+    elif cfg.is_hil and cfg.camera.source == "sim":
+        out = _check_hil(cfg)
     else:
         out = {"joints": {}, "camera": None}
         hw = [j for j in cfg.joints if j.servo == "dynamixel"]
@@ -164,8 +194,20 @@ def move_joint(cfg: RigConfig, name: str, q: float, *, timeout: float | None = N
     """Send joint ``name`` to ``q`` (rad) open loop and wait for the encoder (rad, s in the result)."""
     j = cfg.joint(name)
     check_target(j, q)
-    speed = j.sim_value("max_speed") if j.servo == "sim" else None
-    if j.servo == "dynamixel":
+    speed = j.sim_value("max_speed") if j.servo in ("sim", "emulated") else None
+    if j.servo == "emulated":
+        import dataclasses
+
+        from rig.assembly import open_rig
+        from rig.dynamixel_tables import model_spec
+
+        tol = tolerance if tolerance is not None else max(0.01, 3 * abs(j.rad_per_tick))
+        # --hold on an emulated rig: the servos are left holding until the emulator goes with the process
+        rig = open_rig(dataclasses.replace(cfg, on_stop="hold") if hold else cfg)
+        servo = rig.servos[name]
+        clock_sleep, now = time.sleep, time.monotonic
+        closer = rig
+    elif j.servo == "dynamixel":
         from rig.dynamixel import DynamixelServo
         from rig.dynamixel_tables import model_spec
 

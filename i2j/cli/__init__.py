@@ -7,6 +7,11 @@ returns a summary dict (or None). The key ``"exit_code"`` of the summary, when p
 exit status (0 done, 1 failed); the rest is printed as one JSON object with ``--json``, or as
 readable lines without it.
 
+Commands that can move a servo (:data:`MOVING`) run under ``i2j.cli.signals.stop_on_signals``:
+SIGTERM, SIGINT and SIGHUP end them as a normal close does (every servo torque-off, the recording
+closed), exit 143 / 130 / 129. ``--inject`` (a hardware-in-the-loop rig only) makes its fault plan
+active for the command (``rig.faults``).
+
 Errors: any exception with an ``exit_code`` attribute (the project's user-facing errors) is one
 line on stderr and that status; ``FileNotFoundError``/``PermissionError`` likewise with 2; a
 usage error is argparse's message and 2. Anything else is a bug, and keeps its traceback.
@@ -15,11 +20,16 @@ usage error is argparse's message and 2. Anything else is a bug, and keeps its t
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 
 from i2j.cli import adapt, bench, calibrate, coupled_map, dataset, evaluate, replay, rig, servo, train
 from i2j.cli.common import finite, print_text
+from i2j.cli.signals import Stopped, stop_on_signals
+
+#: the commands that can move a servo: they run under stop_on_signals
+MOVING = ("servo", "demo", "calibrate", "dataset acquire", "rig move", "bench")
 
 #: the command groups, in the order ``i2j --help`` lists them
 GROUPS = (servo.register_demo, dataset, train, evaluate, adapt, coupled_map, servo.register_servo, calibrate,
@@ -45,6 +55,24 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _faults(args: argparse.Namespace):
+    """The ``--inject`` plan made active for the command (``rig.faults``); refused (exit 2) unless
+    the rig is a hardware-in-the-loop one."""
+    texts = getattr(args, "inject", None)
+    if not texts:
+        return contextlib.nullcontext()
+    from rig import load_rig
+    from rig.errors import FaultError
+    from rig.faults import FaultPlan, active
+
+    plan = FaultPlan.parse(texts)
+    rig = getattr(args, "rig", None) or "sim"
+    if not load_rig(rig).is_hil:
+        raise FaultError(f"--inject needs a hardware-in-the-loop rig (--rig hil, or joints with servo = \"emulated\"); "
+                         f"{rig} has none")
+    return active(plan)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
@@ -53,7 +81,14 @@ def main(argv: list[str] | None = None) -> int:
     command = " ".join(x for x in (args.command, getattr(args, "dataset_command", None),
                                    getattr(args, "rig_command", None), getattr(args, "what", None)) if x)
     try:
-        summary = args.handler(args)
+        with contextlib.ExitStack() as stack:
+            if command in MOVING or command.startswith("bench"):
+                stack.enter_context(stop_on_signals())
+            stack.enter_context(_faults(args))
+            summary = args.handler(args)
+    except Stopped as e:
+        print(f"i2j {command}: {e}; every servo released as on a normal close", file=sys.stderr)
+        return e.exit_code
     except KeyboardInterrupt:
         print(f"i2j {command}: interrupted", file=sys.stderr)
         return 130
@@ -81,7 +116,24 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> None:  # console script
-    sys.exit(main())
+    """Run :func:`main` and exit with its status, promptly.
+
+    Everything the command opened is closed by then (``finally``); the exit hooks (``atexit``) run
+    and the output is flushed, but the interpreter's teardown of its modules is skipped: with torch
+    and rerun loaded it took 1.2-2.5 s on the shared 2-core machine, and a command stopped by a
+    signal or a lost adapter must be gone within 0.5 s."""
+    import atexit
+    import logging
+    import os
+
+    code = main()
+    try:
+        atexit._run_exitfuncs()
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+    finally:
+        os._exit(code)
 
 
 if __name__ == "__main__":

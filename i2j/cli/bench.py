@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from i2j.cli.common import add_command
+from i2j.cli.common import add_command, add_inject
 
 
 def register(sub) -> None:
@@ -17,7 +17,8 @@ def register(sub) -> None:
     a = p.add_argument_group("loop")
     a.add_argument("--calib", help="loop: also run with this CALIB.toml, side by side with the uncalibrated loop")
     a.add_argument("--calibrate", action="store_true", help="loop: first calibrate the simulated rig sensorlessly with the same model (i2j calibrate), then run with and without that calibration side by side")
-    a.add_argument("--rig", help="loop: 'sim' (default) or a rig file whose servos and camera are simulated; its joints' sim keys are the imperfections injected (e.g. examples/rigs/sim_injected.toml)")
+    a.add_argument("--rig", help="loop/soak: 'sim' (default) or a rig file whose servos and camera are simulated (its joints' sim keys are the imperfections injected, e.g. examples/rigs/sim_injected.toml); 'hil' or emulated joints: the wall-clock bench through the real driver, side by side with the simulated-time bench on the same targets")
+    add_inject(a)
 
 
 def bench(args: argparse.Namespace) -> dict:

@@ -6,12 +6,13 @@ import argparse
 import math
 import time
 
-from i2j.cli.common import add_command
+from i2j.cli.common import add_command, add_inject
 
 
 def register(sub) -> None:
     p = add_command(sub, "calibrate", calibrate, "sensorless servo calibration")
-    p.add_argument("--rig", required=True, help="rig file (TOML) or 'sim'")
+    p.add_argument("--rig", required=True, help="rig file (TOML), 'sim' or 'hil'")
+    add_inject(p)
     p.add_argument("--model", required=True, help="checkpoint path or shipped name")
     p.add_argument("--out", required=True, help="CALIB.toml to write")
     p.add_argument("--report", help="folder for plots, the raw records and summary.json")

@@ -17,6 +17,14 @@ def add_command(sub, name: str, handler: Callable | None, help: str, json_flag: 
     return p
 
 
+def add_inject(p: argparse.ArgumentParser) -> None:
+    """``--inject KIND@SECONDS[:ARGS]`` (repeatable; a hardware-in-the-loop rig only): see ``rig.faults``."""
+    p.add_argument("--inject", action="append", metavar="KIND@SECONDS[:ARGS]",
+                   help="inject a fault while the command runs (repeatable; --rig hil or emulated joints only): "
+                        "silent@T:JOINT[,N], error_bits@T:JOINT[,BITS], checksum@T:JOINT[,N], unplug@T, stall@T:S, "
+                        "frozen@T:S, slow@T:S[,D], nan@T[:D]; T s after the rig opens")
+
+
 def finite(obj: Any) -> Any:
     """JSON has no NaN: write non-finite floats as null."""
     if isinstance(obj, float) and not math.isfinite(obj):

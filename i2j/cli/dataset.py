@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from i2j.cli.common import add_command
+from i2j.cli.common import add_command, add_inject
 
 
 def register(sub) -> None:
@@ -20,7 +20,8 @@ def register(sub) -> None:
     p.add_argument("--setpoints", action="store_true",
                    help="hold joint a at the real photographs' five set-points (default: uniform in its limits)")
     p = add_command(dsub, "acquire", acquire, "acquire a data set on a rig (the paper's protocol)")
-    p.add_argument("--rig", required=True, help="rig file (TOML) or 'sim'")
+    p.add_argument("--rig", required=True, help="rig file (TOML), 'sim' or 'hil'")
+    add_inject(p)
     p.add_argument("--out", required=True, help="data-set folder to create or resume")
     p.add_argument("--n", type=int, required=True, help="number of samples")
     p.add_argument("--seed", type=int, default=0)

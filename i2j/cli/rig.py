@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from i2j.cli.common import add_command
+from i2j.cli.common import add_command, add_inject
 
 
 def register(sub) -> None:
@@ -12,9 +12,11 @@ def register(sub) -> None:
     rsub = r.add_subparsers(dest="rig_command", metavar="ACTION")
     rsub.required = True
     p = add_command(rsub, "check", check, "find and report every part of a rig")
-    p.add_argument("--rig", required=True, help="rig file (TOML) or 'sim'")
+    p.add_argument("--rig", required=True, help="rig file (TOML), 'sim' or 'hil'")
+    add_inject(p)
     p = add_command(rsub, "move", move, "move one joint open loop, within its limits")
-    p.add_argument("--rig", required=True, help="rig file (TOML) or 'sim'")
+    p.add_argument("--rig", required=True, help="rig file (TOML), 'sim' or 'hil'")
+    add_inject(p)
     p.add_argument("--joint", required=True)
     p.add_argument("--q", type=float, required=True, help="joint target, rad")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the joint to arrive (default 5)")
@@ -38,6 +40,12 @@ def check(args: argparse.Namespace) -> dict:
 def _print_check(cfg, r: dict) -> None:
     print(f"rig {cfg.path}")
     for name, j in r["joints"].items():
+        if j.get("servo") == "emulated":
+            head = (f"  joint {name}: emulated {j['model']} (Protocol {j['protocol']}, {j['mode']}) id {j['id']} on "
+                    f"{j['port']}, through the real driver")
+            print(f"{head}: present (model number {j['model_number']}), q = {j['position']:+.4f} rad (tick {j['ticks']})"
+                  if j["present"] else f"{head}: MISSING — {j.get('error', 'no answer')}")
+            continue
         if j.get("servo") == "sim":
             pos = "" if j["position"] is None else f", q = {j['position']:+.4f} rad"
             print(f"  joint {name}: simulated{pos}")

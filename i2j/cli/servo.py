@@ -5,11 +5,14 @@ from __future__ import annotations
 import argparse
 import math
 
-from i2j.cli.common import add_command
+from i2j.cli.common import add_command, add_inject
 
 
 def register_demo(sub) -> None:
     p = add_command(sub, "demo", demo, "end-to-end on the simulated rig with the shipped default model")
+    p.add_argument("--rig", default="sim", help="'sim' (default, simulated time), 'hil' (emulated servos behind the "
+                   "real driver, wall clock) or a rig file")
+    add_inject(p)
     p.add_argument("--model", default="sim", help="model path or shipped name (default: sim)")
     p.add_argument("--record", default="demo.rrd", help="Rerun recording to write (default: demo.rrd)")
     p.add_argument("--seed", type=int, default=0)
@@ -17,7 +20,8 @@ def register_demo(sub) -> None:
 
 def register_servo(sub) -> None:
     p = add_command(sub, "servo", servo, "drive joints to a target using only the camera")
-    p.add_argument("--rig", required=True, help="rig file (TOML) or 'sim'")
+    p.add_argument("--rig", required=True, help="rig file (TOML), 'sim' or 'hil'")
+    add_inject(p)
     p.add_argument("--model", required=True, help="checkpoint path or shipped name")
     p.add_argument("--target", required=True, help="NAME=Q[,NAME=Q] in rad")
     p.add_argument("--record", help="Rerun recording to write (.rrd)")
@@ -36,7 +40,7 @@ def demo(args: argparse.Namespace) -> dict:
     from controller.demo import run_demo
 
     out = run_demo(model=getattr(args, "model", "sim") or "sim", record=getattr(args, "record", "demo.rrd"),
-                   seed=int(getattr(args, "seed", 0) or 0))
+                   seed=int(getattr(args, "seed", 0) or 0), rig=getattr(args, "rig", "sim") or "sim")
     out["exit_code"] = 0 if out["reached"] else 1
     if not getattr(args, "json", False):
         _print_demo(out, getattr(args, "model", "sim"))
@@ -45,8 +49,9 @@ def demo(args: argparse.Namespace) -> dict:
 
 
 def _print_demo(out: dict, model: str) -> None:
-    print(f"i2j demo: simulated rig, model {model!r}, {out['targets']} targets, "
-          f"{out['frames']} frames ({out['simulated_s']:.1f} s simulated, {out['wall_s']:.1f} s wall)")
+    clock = "wall clock" if out.get("realtime") else f"{out['simulated_s']:.1f} s simulated"
+    print(f"i2j demo: rig {out.get('rig', 'sim')}, model {model!r}, {out['targets']} targets, "
+          f"{out['frames']} frames ({clock}, {out['wall_s']:.1f} s wall)")
     for k, r in enumerate(out["runs"]):
         figs = ", ".join(f"{n} {j['start']:+.2f}→{j['target']:+.2f} rad: final {j['final']:+.3f}, "
                          + (f"settled {j['settle_s']:.2f} s" if math.isfinite(j["settle_s"]) else "not within ±0.05")

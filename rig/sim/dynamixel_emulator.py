@@ -120,8 +120,18 @@ class SimServoPhysics:
         self._lock = threading.Lock()
 
     def goal(self, ticks: float, now: float) -> None:
+        q = (ticks - self.zero_tick) * self.rad_per_tick
+        joint = getattr(self.sim, "joint", None)
+        if joint is not None:
+            # a goal rounded to whole ticks may land a fraction of a tick past a joint limit: the
+            # servo's own limits are in ticks, so that half tick is inside them
+            step = abs(self.rad_per_tick)
+            if joint.min - step <= q < joint.min:
+                q = joint.min
+            elif joint.max < q <= joint.max + step:
+                q = joint.max
         with self._lock:
-            self.sim.command((ticks - self.zero_tick) * self.rad_per_tick)
+            self.sim.command(q)
 
     def torque(self, on: bool) -> None:
         """Torque off: the motor stops where it is (limp); on: it holds where it stands."""
