@@ -17,9 +17,21 @@ and a **watchdog** that stops the servos when
 - the camera raises ``CameraError`` — the same hold;
 - the law computes a command that is not a number (NaN passes any clip) — the same hold;
 - a servo raises ``ServoError`` — torque off on every servo (a silent servo cannot be trusted
-  to hold, and the others must not pull against it);
+  to hold, and the others must not pull against it); an encoder value is used only from the
+  transaction that just succeeded, never an older one;
+- the frame's compute (sensor + filter + control + telemetry) overruns the frame period
+  ``OVERRUN_STREAK`` (5) frames in a row on the wall clock — the hold; every overrun is counted
+  (``overruns`` in the summary, an event in the recording);
 
-each with an event in the recording and ``stopped`` in the summary. A target outside the limits
+each with an event in the recording and ``stopped`` in the summary. The adapter lost
+(``rig.errors.PortLostError``: nothing can reach a servo on it) ends the run with that error, after
+an event in the recording. **Missing readings**: a frame the camera delivers again (the same
+image time or index: a frozen camera), a reading that is not a number, and no frame at all are
+all missing readings: the filter predicts, and on the wall clock the loop never waits for a frame
+past the watchdog's bound (the camera is asked for a frame with that much time left, whatever its
+own read timeout), so a stalled camera holds the servos within ``stale_after``. Counted in
+``faults()``: ``frozen_frames``, ``nan_readings``, ``frame_timeouts``, ``missed_frames`` (frame
+indices skipped: a missed frame deadline) and ``overruns``. A target outside the limits
 is refused before anything moves (``controller.limits.TargetError``, exit 2).
 
 **Convergence**: every joint's estimate within ``tolerance`` (0.05 rad) of its target for
@@ -60,8 +72,11 @@ __all__ = ["COMPUTE", "COMPUTE_BUDGET", "SECTIONS", "FrameLog", "LoopResult", "L
 
 log = logging.getLogger(__name__)
 
+OVERRUN_STREAK = 5  # frames in a row whose compute overran the frame period: the watchdog holds
+
+
 class LoopStopped(RuntimeError):
-    """The watchdog stopped the loop (``reason``: "stale", "camera", "servo", "command")."""
+    """The watchdog stopped the loop (``reason``: "stale", "camera", "servo", "command", "overrun")."""
 
     def __init__(self, reason: str, text: str) -> None:
         super().__init__(text)
@@ -198,6 +213,12 @@ class ServoLoop:
             if keys != names:
                 raise ValueError(f"ServoLoop: the {what} name joints {sorted(keys)}, the servos {sorted(names)}")
         self.joints = list(self.servos)
+        self.realtime = bool(getattr(self.clock, "realtime", True))
+        self.period = 1.0 / float(getattr(camera, "fps", None) or 30.0)
+        self.counts = {"frozen_frames": 0, "nan_readings": 0, "frame_timeouts": 0, "missed_frames": 0, "overruns": 0}
+        self._streak = 0           # overruns in a row
+        self._last_frame = None    # (t, index) of the last frame read
+        self._read_timeout = _takes_timeout(camera) and self.realtime
         self.timer = SectionTimer()
         self.frames = 0  # frames processed since the loop was built (the recording's frame count)
         self.events: list[dict] = []
@@ -240,12 +261,13 @@ class ServoLoop:
         return self.blind.zones
 
     # ------------------------------------------------------------------ events and safety
-    def event(self, text: str, level: str = "info", t: float | None = None) -> None:
+    def event(self, text: str, level: str = "info", t: float | None = None, echo: bool = True) -> None:
+        """One event: kept, recorded, and (errors, unless ``echo`` is False) on stderr."""
         t = self.clock.now() if t is None else t
         self.events.append({"t": t, "level": level, "text": text})
         # stderr sees errors (the watchdog); warnings (a clipped command, a timeout) and the rest
         # go to the recording and the summary, not to the terminal at every frame
-        getattr(log, "warning" if level in ("error", "critical") else "info")(text)
+        getattr(log, "warning" if level in ("error", "critical") and echo else "info")(text)
         if self.recorder is not None:
             try:
                 self.recorder.event(text, level)
@@ -287,19 +309,65 @@ class ServoLoop:
 
     # ------------------------------------------------------------------ one frame
     def _read_frame(self):
-        from rig.errors import CameraError
+        """The next frame; on the wall clock never waited for past the watchdog's bound (a stall
+        there is a stale estimate, not a wait as long as the camera's own timeout)."""
+        from rig.errors import CameraError, FrameTimeout
 
         t0 = time.perf_counter()
-        try:
-            frame = self.camera.read()
-        except CameraError as e:
-            raise LoopStopped("camera", f"camera lost: {e}") from e
+        while True:
+            try:
+                if self._read_timeout and self._started:
+                    left = self.stale_after - self.filter.staleness(self.clock.now())
+                    frame = self.camera.read(timeout=max(0.001, left))
+                else:
+                    frame = self.camera.read()
+                break
+            except FrameTimeout as e:
+                self.counts["frame_timeouts"] += 1
+                now = self.clock.now()
+                if self.filter.time is None or now > self.filter.time:
+                    self.filter.predict(now)  # no reading: the filter predicts
+                stale = self.filter.staleness(now)
+                if stale > self.stale_after:
+                    raise LoopStopped("stale", f"no camera frame ({e}); estimate stale for {stale:.3f} s "
+                                               f"(bound {self.stale_after} s)") from e
+            except CameraError as e:
+                raise LoopStopped("camera", f"camera lost: {e}") from e
         self.timer.add("camera", time.perf_counter() - t0)
         return frame
 
+    def _repeated(self, frame) -> bool:
+        """A frame delivered again (its image time or index not newer: a frozen camera); also
+        counts the frame indices skipped since the last one (missed frame deadlines)."""
+        last, self._last_frame = self._last_frame, (frame.t, frame.index)
+        if last is None:
+            return False
+        if frame.t <= last[0] or frame.index == last[1]:
+            self.counts["frozen_frames"] += 1
+            self._last_frame = last
+            return True
+        if frame.index > last[1] + 1:
+            self.counts["missed_frames"] += frame.index - last[1] - 1
+        return False
+
+    def _measure(self, frame):
+        """The sensor's reading of ``frame``; a repeated frame and a value that is not a number
+        are missing readings (no joint in the measurement)."""
+        from i2j.sensor.joint_sensor import Measurement
+
+        if self._repeated(frame):
+            return Measurement(frame.t, {}, {}, frame.index, 0.0)
+        m = self.sensor.measure(frame)
+        bad = [n for n, v in m.q.items() if not math.isfinite(v) or math.isnan(m.sigma.get(n, math.inf))]
+        if bad:
+            self.counts["nan_readings"] += len(bad)
+            m = Measurement(m.t, {n: v for n, v in m.q.items() if n not in bad},
+                            {n: v for n, v in m.sigma.items() if n not in bad}, m.frame_index, m.latency)
+        return m
+
     def _estimate(self, frame):
         t0 = time.perf_counter()
-        m = self.sensor.measure(frame)
+        m = self._measure(frame)
         t1 = time.perf_counter()
         charge(self.clock, self.compute_latency, t1 - t0)
         now = self.clock.now()
@@ -311,12 +379,14 @@ class ServoLoop:
         return m, accepted, q, qd, t1 - t0, t2 - t1
 
     def _send(self, cmd: dict[str, float], now: float) -> None:
-        from rig.errors import ServoError
+        from rig.errors import PortLostError, ServoError
 
         t0 = time.perf_counter()
         for n, u in cmd.items():
             try:
                 self.servos[n].command(u)
+            except PortLostError:
+                raise
             except ServoError as e:
                 raise LoopStopped("servo", f"joint {n}: servo failed: {e}") from e
         self.command.update(cmd)
@@ -328,12 +398,14 @@ class ServoLoop:
         self.timer.add("servo", time.perf_counter() - t0)
 
     def _read_servos(self) -> dict[str, float] | None:
-        from rig.errors import ServoError
+        from rig.errors import PortLostError, ServoError
 
         out = {}
         for n, s in self.servos.items():
             try:
                 v = s.read()
+            except PortLostError:
+                raise
             except ServoError as e:
                 raise LoopStopped("servo", f"joint {n}: servo failed: {e}") from e
             if v is not None:
@@ -423,7 +495,26 @@ class ServoLoop:
         t3 = time.perf_counter()
         self.timer.add_frame(dt_sensor, dt_filter, t1 - t0, t3 - t2)
         self.frames += 1
+        self._check_overrun(dt_sensor + dt_filter + (t1 - t0) + (t3 - t2), now)
         return FrameLog(self.frames - 1, now, dict(q), dict(cmd), dict(truth) if truth else None)
+
+    def _check_overrun(self, compute: float, now: float) -> None:
+        """Count a frame whose compute (s) overran the frame period; hold after ``OVERRUN_STREAK``
+        in a row on the wall clock (in simulated time the clock waits for the computer)."""
+        if compute <= self.period:
+            self._streak = 0
+            return
+        self.counts["overruns"] += 1
+        self._streak += 1
+        self.event(f"compute overrun {self.counts['overruns']}: {1e3 * compute:.1f} ms > frame period "
+                   f"{1e3 * self.period:.1f} ms ({self._streak} in a row)", "warn", now)
+        if self.realtime and self._streak >= OVERRUN_STREAK:
+            raise LoopStopped("overrun", f"compute overran the frame period {self._streak} frames in a row "
+                                         f"(bound {OVERRUN_STREAK})")
+
+    def faults(self) -> dict:
+        """The missing readings and overruns counted so far (see the module docstring)."""
+        return dict(self.counts)
 
     def _record(self, frame, m, q, qd, targets, cmd, enc, truth, accepted) -> None:
         kw = {"image": frame.image if (self.log_images and self.frames % self.image_every == 0) else None,
@@ -483,8 +574,14 @@ class ServoLoop:
                 result = LoopResult(False, 0, dict(targets), q0, self.clock.now(), self.clock.now(),
                                     tolerance=self.tolerance)
             result.stopped, result.stop_text = e.reason, str(e)
-        except BaseException:
-            self._hold()  # a bug or Ctrl-C must not leave a move running
+        except BaseException as e:
+            from rig.errors import PortLostError
+
+            if isinstance(e, PortLostError):  # nothing can reach the servos on that port: say so once
+                self.stopped = "port"
+                self.event(f"servo port lost: {e}", "error", echo=False)
+            else:
+                self._hold()  # a bug or a stop signal must not leave a move running
             raise
         result.frames = len(result.history)
         result.t_end = self.clock.now()
@@ -550,6 +647,14 @@ class ServoLoop:
         return self.timer.summary()
 
 
+def _takes_timeout(camera) -> bool:
+    """Whether ``camera.read`` takes a ``timeout`` (s): the loop then bounds its own wait."""
+    try:
+        return "timeout" in inspect.signature(camera.read).parameters
+    except (TypeError, ValueError):
+        return False
+
+
 def _recorder_keywords(recorder) -> set[str]:
     if recorder is None:
         return set()
@@ -585,8 +690,11 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
     ``camera`` replaces the rig's camera (e.g. a perturbing wrapper); the rest of ``loop_kw`` goes
     to :class:`ServoLoop`.
     """
+    from controller.sensor_faults import faulty_sensor
+
     joints = [j.name for j in rig.cfg.joints]
     check_sensor_joints(sensor, joints)
+    sensor = faulty_sensor(sensor, rig)  # an injected fault plan's slow or NaN readings
     online: set[str] = set()  # joints whose static map the loop learns from the camera alone
     if calib is not None:
         from controller.calibration import load_calibration

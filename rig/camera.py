@@ -166,9 +166,15 @@ class OpenCVCamera(Camera):
                     continue
             time.sleep(0.01)  # after a failed read; outside the lock, so read() and close() are not held up
 
-    def read(self) -> Frame:
-        """The newest frame not yet returned; CameraError at the end of a file or on a lost device."""
+    def read(self, timeout: float | None = None) -> Frame:
+        """The newest frame not yet returned; CameraError at the end of a file or on a lost device.
+
+        ``timeout``: s the caller waits at most (a loop's watchdog); past it
+        :class:`rig.errors.FrameTimeout` (the device may come back). Without it, ``self.timeout``
+        s without a frame means the device is lost."""
         import time
+
+        from rig.errors import FrameTimeout
 
         if self._closed:
             raise self._error(f"camera {self.source} is closed")
@@ -180,7 +186,8 @@ class OpenCVCamera(Camera):
             self._index += 1
             self._last = i
             return Frame(img, i / self.fps, i)
-        deadline = time.monotonic() + self.timeout
+        mine = timeout is not None and timeout < self.timeout
+        deadline = time.monotonic() + (float(timeout) if mine else self.timeout)
         with self._cond:
             while self._slot is None or self._slot[2] <= self._last:
                 if self._failure:
@@ -188,6 +195,8 @@ class OpenCVCamera(Camera):
                 if self._ended:
                     raise self._error(f"end of video file {self.source}: {self._index} frames were delivered")
                 left = deadline - time.monotonic()
+                if left <= 0 and mine:
+                    raise FrameTimeout(f"camera {self.source}: no new frame within {timeout:.3f} s")
                 if left <= 0:
                     raise self._error(f"camera {self.source} stopped delivering frames: none for {self.timeout:g} s "
                                       "(check the cable, the USB bandwidth, and that no other program took it)")

@@ -89,6 +89,18 @@ def test_wrong_checkpoints_are_refused(tmp_path):
         JointSensor.load(tmp_path / "absent.pt")
 
 
+def test_nan_weights_are_refused_at_load(tmp_path):
+    p, m = _ckpt(tmp_path)
+    d = torch.load(p, weights_only=True)
+    w = d["state_dict"]["head.weight"].clone()
+    w.view(-1)[3] = float("nan")
+    d["state_dict"]["head.weight"] = w
+    torch.save(d, tmp_path / "nan.pt")
+    with pytest.raises(CheckpointError, match="NaN or infinite values \\(first: head.weight\\)"):
+        JointSensor.load(tmp_path / "nan.pt")
+    JointSensor.load(p)  # the same file without the NaN loads
+
+
 def test_calibration_scale_makes_2sigma_hold_its_share():
     rng = np.random.default_rng(0)
     n = 4000

@@ -93,6 +93,11 @@ def model_from_checkpoint(d: dict, path: str = "checkpoint", arch: str | None = 
         k = wrong[0]
         raise CheckpointError(f"{path}: {k} has shape {tuple(sd[k].shape)}, the {stored!r} model expects "
                               f"{tuple(own[k].shape)}")
+    bad = [k for k in own if sd[k].is_floating_point() and not bool(sd[k].isfinite().all())]
+    if bad:
+        # a NaN weight makes every reading NaN: refuse the file, never run it
+        raise CheckpointError(f"{path}: {len(bad)} weight tensor(s) hold NaN or infinite values (first: {bad[0]}); "
+                              "the file is damaged or its training diverged: train again or use another checkpoint")
     model.load_state_dict(sd)
     return model.eval()
 

@@ -170,6 +170,7 @@ class EmulatedServo:
         self.set("goal_position", int(round(self.pos)))
         self._t = time.monotonic()
         self.writes: list[tuple[str, int]] = []   # (register, value) history, for tests and debugging
+        self.write_times: list[float] = []        # time.monotonic() of each entry of ``writes``
         self.torque_log: list[tuple[float, int, str]] = []  # (time.monotonic(), 0|1, cause): the servo's own record
         self.on_torque = None                     # callback(servo, value, cause) of the bus (its record file)
         self.status_error = 0                     # Protocol 1.0 persistent error bits (injected)
@@ -178,6 +179,8 @@ class EmulatedServo:
     def set_torque(self, on: bool, cause: str) -> None:
         """Torque on or off (a write, a goal on an AX-12A, an alarm shutdown); logged with its time."""
         value = 1 if on else 0
+        if on and self.status_error & self.get("shutdown"):
+            return  # in alarm shutdown: the servo stays limp until it is rebooted (power cycle)
         if self.get("torque_enable") != value:
             self.set("torque_enable", value)
             self.torque_log.append((time.monotonic(), value, cause))
@@ -339,6 +342,7 @@ class EmulatedServo:
         self.mem[:] = new
         for name, v in values.items():
             self.writes.append((name, v))
+            self.write_times.append(time.monotonic())
         if "torque_enable" in values:
             self.set_torque(bool(values["torque_enable"]), "write")
         if "goal_position" in values and self.protocol == 1.0:
@@ -418,10 +422,9 @@ class DynamixelEmulator(PtyDevice):
             self.record(id=id, fault=kind, count=count, bits=bits if kind == "error_bits" else None)
             if kind == "error_bits" and id in self.servos:
                 s = self.servos[id]
+                s.status_error = bits  # both protocols: what the alarm shutdown reads
                 if s.protocol == 2.0:
                     s.set("hardware_error_status", bits)
-                else:
-                    s.status_error = bits
                 s.alarm(bits)
 
     def clear_faults(self, id: int | None = None) -> None:
