@@ -20,7 +20,7 @@ and a **watchdog** that stops the servos when
   to hold, and the others must not pull against it); an encoder value is used only from the
   transaction that just succeeded, never an older one;
 - the frame's compute (sensor + filter + control + telemetry) overruns the frame period
-  ``OVERRUN_STREAK`` (5) frames in a row on the wall clock — the hold; every overrun is counted
+  ``OVERRUN_STREAK`` (10) frames in a row on the wall clock — the hold; every overrun is counted
   (``overruns`` in the summary, an event in the recording);
 
 each with an event in the recording and ``stopped`` in the summary. The adapter lost
@@ -72,7 +72,7 @@ __all__ = ["COMPUTE", "COMPUTE_BUDGET", "SECTIONS", "FrameLog", "LoopResult", "L
 
 log = logging.getLogger(__name__)
 
-OVERRUN_STREAK = 5  # frames in a row whose compute overran the frame period: the watchdog holds
+OVERRUN_STREAK = 10  # frames in a row (1/3 s at 30 fps, the watchdog's bound) whose compute overran the frame period: hold
 
 
 class LoopStopped(RuntimeError):

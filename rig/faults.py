@@ -171,6 +171,7 @@ class FaultSchedule:
         return any(f.kind in kinds for f in self.faults)
 
     def _fire(self, f: Fault) -> None:
+        self.fired.append((time.monotonic(), f))  # the onset: before the fault acts
         try:
             if f.kind == "unplug":
                 for emu in list(self.emulated.emulators.values()):
@@ -183,7 +184,6 @@ class FaultSchedule:
                     emu.inject(id, "bad_checksum", count=f.count)
                 else:
                     emu.inject(id, "error_bits", bits=int(f.bits))
-            self.fired.append((time.monotonic(), f))
             log.info("fault injected: %s", f.text)
         except Exception as e:  # a fault that cannot act is reported, the command goes on
             log.warning("fault %s could not act: %s", f.text, e)
