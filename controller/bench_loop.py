@@ -17,6 +17,12 @@ band, the servo's own overrun at a limit): ``limit_violations`` must be 0.
 
 The calibration hook: ``run_bench(calib=CALIB.toml)`` runs the same targets (same seeds) through
 the calibrated loop; :func:`compare` runs both side by side.
+
+Hardware in the loop (``--rig hil`` or emulated joints): phase 1 only, on the wall clock, through
+the real driver and SDK (20 targets; ``--quick``: 4), side by side with the simulated-time bench on
+the same targets and the same hidden imperfections (:func:`bench_hil`). Its figures add the loop's
+missed frame deadlines (frame indices skipped), compute overruns (compute > the frame period) and
+the machine's load average, which a wall-clock figure depends on.
 """
 
 from __future__ import annotations
@@ -93,7 +99,7 @@ class _LimitWatch:
 
 def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: int = 0, calib=None,
               record: str | None = None, sensor=None, hold_frames: int = 10, threads: int = 1,
-              rig: str = "sim") -> dict:
+              rig: str = "sim", rig_cfg=None) -> dict:
     """Both phases (see the module docstring); returns the figures (rad, s, ms). ``threads``:
     torch threads for the network (``servo_loop.loop_threads``). ``rig``: ``"sim"`` or a rig file
     whose servos and camera are all simulated (:func:`simulated_rig`)."""
@@ -108,7 +114,9 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
         from i2j.sensor import JointSensor
 
         sensor = JointSensor.load(model)
-    cfg = simulated_rig(rig)
+    cfg = rig_cfg if rig_cfg is not None else bench_rig(rig)
+    if cfg.is_hil:
+        perturbed = 0  # the hostile-camera phase is a simulated-time bench
     tmp = None
     if record is None:
         tmp = tempfile.TemporaryDirectory(prefix="i2j-bench-loop-")
@@ -120,6 +128,7 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
         plants = {n: law.plant for n, law in loop.law.joints.items()}
         limits = limits_from_rig(cfg)
         watches = [_LimitWatch(loop, limits)]
+        loops = [loop]
         timer = loop.timer
         for tg in random_targets(cfg, targets, seed + 1):
             t_min = max(abs(tg[n] - (rig.truth() or tg)[n]) / plants[n].max_speed for n in tg)
@@ -129,8 +138,10 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
                 loop = build_loop(rig, sensor, calib=calib, recorder=rec, hold_frames=hold_frames)
                 loop.timer = timer
                 watches.append(_LimitWatch(loop, limits))
+                loops.append(loop)
         frames = rec.frames
         timing = timer.summary()
+        faults = {k: sum(lp.faults()[k] for lp in loops) for k in loops[0].faults()}
         violations = [v for w in watches for v in w.violations]
         max_excess = max(w.max_excess for w in watches)
     ratios = np.array([p["settle_ratio"] for p in per_target], float)
@@ -180,6 +191,9 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
                       "timed_out": sum(h["outcome"] == "timeout" for h in hostile), "per_run": hostile},
         "limit_violations": len(violations), "violations": violations[:10], "max_excess_rad": max_excess,
         "per_target": per_target, "wall_s": time.perf_counter() - t_wall,
+        "clock": "wall" if cfg.is_hil else "simulated", "rig": cfg.path, "faults": faults,
+        "missed_frames": faults["missed_frames"], "overruns": faults["overruns"],
+        "load_average": list(os.getloadavg()),
         "criteria": {"tolerance_rad": TOL, "settle_ratio_max": 1.5, "overshoot_max": 0.1, "p99_ms_max": 15.0},
     }
     if record:
@@ -193,6 +207,39 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
 def compare(calib, **kw) -> dict:
     """The same bench without and with a calibration, side by side: ``{"nominal": …, "calibrated": …}``."""
     return {"nominal": run_bench(calib=None, **kw), "calibrated": run_bench(calib=calib, **kw)}
+
+
+def bench_rig(rig: str = "sim"):
+    """The bench's rig: a hardware-in-the-loop one (emulated joints, ``hil``) as it is, else
+    :func:`simulated_rig`."""
+    from rig.load import load_rig
+
+    cfg = load_rig(rig)
+    return cfg if cfg.is_hil and cfg.camera.source == "sim" else simulated_rig(rig)
+
+
+def as_simulated(cfg):
+    """The rig ``cfg`` with every emulated joint simulated (same hidden imperfections, same limits)."""
+    import dataclasses
+
+    return dataclasses.replace(cfg, joints=[dataclasses.replace(j, servo="sim") if j.servo == "emulated" else j
+                                            for j in cfg.joints], path=f"{cfg.path} (simulated time)")
+
+
+def bench_hil(rig: str = "hil", targets: int = 20, **kw) -> dict:
+    """The wall-clock bench through the real driver on ``rig``, and the simulated-time bench on the
+    same targets, joints and imperfections: ``{..wall-clock figures.., "simulated_time": {...}}``."""
+    cfg = bench_rig(rig)
+    out = run_bench(targets=targets, perturbed=0, rig=rig, **kw)
+    sim = run_bench(targets=targets, perturbed=0, rig_cfg=as_simulated(cfg), **kw)
+    keys = ("targets", "reached", "median_settle_ratio", "median_final_error", "max_overshoot", "max_error", "p99_ms",
+            "p50_ms", "missed_frames", "overruns", "wall_s", "clock")
+    out["simulated_time"] = {k: sim[k] for k in keys}
+    def targets_of(r):
+        return [{n: j["target"] for n, j in p["joints"].items()} for p in r["per_target"]]
+
+    out["same_targets"] = targets_of(out) == targets_of(sim)
+    return out
 
 
 def simulated_rig(rig: str = "sim"):
@@ -238,6 +285,12 @@ def bench(quick: bool = False, model: str = "sim", seed: int = 0, rig: str = "si
           calibrate: bool = False) -> dict:
     """``i2j bench loop`` as a function: the bench (``quick``: fewer targets), with ``calib`` (or,
     with ``calibrate``, a sensorless calibration made first) side by side with the uncalibrated loop."""
+    from rig.load import load_rig
+
+    if rig and load_rig(rig).is_hil:
+        out = bench_hil(rig, targets=4 if quick else 20, model=model or "sim", seed=int(seed or 0), calib=calib)
+        out["quick"] = quick
+        return out
     kw = dict(model=model or "sim", targets=8 if quick else 50, perturbed=3 if quick else 12,
               seed=int(seed or 0), rig=rig or "sim")
     cal_summary = None
