@@ -128,7 +128,10 @@ def _act(signum: int, frame) -> None:
         raise KeyboardInterrupt
     _close_all()
     if callable(prev) and prev not in (signal.SIG_DFL, signal.SIG_IGN):
+        # the program's own handler decides what the signal means (the command line's: one
+        # exception, and a second signal during the shutdown it started is ignored)
         prev(signum, frame)
+        return
     raise SystemExit(128 + signum)
 
 

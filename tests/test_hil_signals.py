@@ -156,8 +156,8 @@ def test_a_rig_may_ask_to_hold_on_stop(tmp_path):
 def test_unplugged_adapter_exits_1_within_half_a_second_with_one_line(tmp_path):
     from rig.telemetry import read_recording
 
-    rc, err, _, t_exit, rec = _run(["servo", "--rig", "hil", "--model", "sim", "--target", "b=-5.0", "--record",
-                                    "run.rrd", "--inject", "unplug@1.2", "--timeout", "8"], tmp_path)
+    # the demo: a run of moves, so the adapter goes while the loop is talking to the servos
+    rc, err, _, t_exit, rec = _run(["demo", "--rig", "hil", "--record", "run.rrd", "--inject", "unplug@3.5"], tmp_path)
     onset = next(r["t"] for r in _records(rec) if r.get("fault") == "unplug")
     assert rc == 1
     _assert_one_line(err, "the serial adapter on")

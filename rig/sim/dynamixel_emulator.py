@@ -393,6 +393,7 @@ class DynamixelEmulator(PtyDevice):
         """The adapter pulled out: the pseudo-terminal hangs up (its master end is closed) and is gone."""
         self.unplugged_at = time.monotonic()
         self.record(fault="unplug")
+        self.hang_up()  # the hang-up first (the driver sees it at once), then the answering thread goes
         self.close()
 
     # -- setup and inspection

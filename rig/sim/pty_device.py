@@ -23,6 +23,7 @@ class PtyDevice:
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         tty.setraw(self._master)
+        self._fds_open = True
         self.port = os.ttyname(self._slave)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"{name} {self.port}", daemon=True)
@@ -31,14 +32,22 @@ class PtyDevice:
     def _run(self) -> None:  # pragma: no cover - every subclass has its own
         raise NotImplementedError
 
-    def close(self) -> None:
+    def hang_up(self) -> None:
+        """Close both ends now (the driver's port sees the hang-up at once); each fd is closed once
+        (a number closed twice may by then be another file's)."""
         self._stop.set()
-        self._thread.join(timeout=1.0)
-        for fd in (self._master, self._slave):
+        fds, self._fds_open = (self._master, self._slave) if self._fds_open else (), False
+        for fd in fds:
             try:
                 os.close(fd)
             except OSError:
                 pass
+
+    def close(self) -> None:
+        self._stop.set()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout=1.0)
+        self.hang_up()
 
     def __enter__(self):
         return self
