@@ -217,6 +217,7 @@ class ServoLoop:
         self.period = 1.0 / float(getattr(camera, "fps", None) or 30.0)
         self.counts = {"frozen_frames": 0, "nan_readings": 0, "frame_timeouts": 0, "missed_frames": 0, "overruns": 0}
         self._streak = 0           # overruns in a row
+        self.max_streak = 0        # the longest run of overruns in a row so far
         self._last_frame = None    # (t, index) of the last frame read
         self._read_timeout = _takes_timeout(camera) and self.realtime
         self.timer = SectionTimer()
@@ -506,6 +507,7 @@ class ServoLoop:
             return
         self.counts["overruns"] += 1
         self._streak += 1
+        self.max_streak = max(self.max_streak, self._streak)
         self.event(f"compute overrun {self.counts['overruns']}: {1e3 * compute:.1f} ms > frame period "
                    f"{1e3 * self.period:.1f} ms ({self._streak} in a row)", "warn", now)
         if self.realtime and self._streak >= OVERRUN_STREAK:

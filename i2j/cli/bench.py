@@ -1,4 +1,4 @@
-"""``i2j bench sim | sensor | filter | loop | replay | all``: the project's benchmarks."""
+"""``i2j bench sim | sensor | filter | loop | replay | soak | all``: the project's benchmarks (``all``: every one but the soak)."""
 
 from __future__ import annotations
 
@@ -9,11 +9,12 @@ from i2j.cli.common import add_command, add_inject
 
 
 def register(sub) -> None:
-    p = add_command(sub, "bench", bench, "benchmarks: sim | sensor | filter | loop | replay | all")
-    p.add_argument("what", choices=["sim", "sensor", "filter", "loop", "replay", "all"])
+    p = add_command(sub, "bench", bench, "benchmarks: sim | sensor | filter | loop | replay | soak | all")
+    p.add_argument("what", choices=["sim", "sensor", "filter", "loop", "replay", "soak", "all"])
     p.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run, not a figure to report)")
     p.add_argument("--model", help="model for sensor/loop/replay benches (default: the shipped sim model)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--minutes", type=float, default=10.0, help="soak: minutes to run (default 10)")
     a = p.add_argument_group("loop")
     a.add_argument("--calib", help="loop: also run with this CALIB.toml, side by side with the uncalibrated loop")
     a.add_argument("--calibrate", action="store_true", help="loop: first calibrate the simulated rig sensorlessly with the same model (i2j calibrate), then run with and without that calibration side by side")
@@ -71,4 +72,11 @@ def bench_replay(args: argparse.Namespace) -> dict:
     return out
 
 
-BENCHES = {"sim": bench_sim, "sensor": bench_sensor, "filter": bench_filter, "loop": bench_loop, "replay": bench_replay}
+def bench_soak(args: argparse.Namespace) -> dict:
+    from controller.bench_soak import soak
+
+    return soak(rig=getattr(args, "rig", None) or "hil", minutes=float(getattr(args, "minutes", 10.0) or 10.0),
+                model=getattr(args, "model", None) or "sim", seed=int(getattr(args, "seed", 0) or 0))
+
+
+BENCHES = {"soak": bench_soak, "sim": bench_sim, "sensor": bench_sensor, "filter": bench_filter, "loop": bench_loop, "replay": bench_replay}
