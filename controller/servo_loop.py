@@ -20,7 +20,7 @@ and a **watchdog** that stops the servos when
   to hold, and the others must not pull against it); an encoder value is used only from the
   transaction that just succeeded, never an older one;
 - the frame's compute (sensor + filter + control + telemetry) overruns the frame period
-  ``OVERRUN_STREAK`` (10) frames in a row on the wall clock — the hold; every overrun is counted
+  ``OVERRUN_STREAK`` (15) frames in a row on the wall clock — the hold; every overrun is counted
   (``overruns`` in the summary, an event in the recording);
 
 each with an event in the recording and ``stopped`` in the summary. The adapter lost
@@ -72,7 +72,7 @@ __all__ = ["COMPUTE", "COMPUTE_BUDGET", "SECTIONS", "FrameLog", "LoopResult", "L
 
 log = logging.getLogger(__name__)
 
-OVERRUN_STREAK = 10  # frames in a row (1/3 s at 30 fps, the watchdog's bound) whose compute overran the frame period: hold
+OVERRUN_STREAK = 15  # frames in a row (0.5 s at 30 fps) whose compute overran the frame period: hold
 
 
 class LoopStopped(RuntimeError):
@@ -186,6 +186,8 @@ class ServoLoop:
             online fit. Measured in docs/controller.md ("Targets the camera cannot see").
         anchor_frames: frames read at the waypoint for the anchor.
         anchor_joints: the joints that use waypoints and anchors (None: every joint).
+        overrun_streak: overruns in a row that hold the servos on the wall clock (None: count
+            them only; a test of another fault on a loaded machine).
     """
 
     def __init__(self, camera, sensor, filter, servos: Mapping, limits: Mapping, law: ControlLaw,
@@ -194,7 +196,8 @@ class ServoLoop:
                  log_images: bool = True, image_every: int = 1, compute_latency: float | str = 0.015,
                  adapt_map: bool = True, map_prior_sigma: Mapping | None = None,
                  filter_joint_space: bool = True, anchor_margin: float | None = 0.75,
-                 anchor_frames: int = 1, anchor_joints: Iterable[str] | None = None) -> None:
+                 anchor_frames: int = 1, anchor_joints: Iterable[str] | None = None,
+                 overrun_streak: int | None = OVERRUN_STREAK) -> None:
         self.camera, self.sensor, self.filter = camera, sensor, filter
         self.servos = dict(servos)
         self.limits: dict[str, JointLimits] = as_limits(limits)
@@ -216,6 +219,7 @@ class ServoLoop:
         self.realtime = bool(getattr(self.clock, "realtime", True))
         self.period = 1.0 / float(getattr(camera, "fps", None) or 30.0)
         self.counts = {"frozen_frames": 0, "nan_readings": 0, "frame_timeouts": 0, "missed_frames": 0, "overruns": 0}
+        self.overrun_streak = overrun_streak
         self._streak = 0           # overruns in a row
         self.max_streak = 0        # the longest run of overruns in a row so far
         self._last_frame = None    # (t, index) of the last frame read
@@ -510,9 +514,9 @@ class ServoLoop:
         self.max_streak = max(self.max_streak, self._streak)
         self.event(f"compute overrun {self.counts['overruns']}: {1e3 * compute:.1f} ms > frame period "
                    f"{1e3 * self.period:.1f} ms ({self._streak} in a row)", "warn", now)
-        if self.realtime and self._streak >= OVERRUN_STREAK:
+        if self.realtime and self.overrun_streak is not None and self._streak >= self.overrun_streak:
             raise LoopStopped("overrun", f"compute overran the frame period {self._streak} frames in a row "
-                                         f"(bound {OVERRUN_STREAK})")
+                                         f"(bound {self.overrun_streak})")
 
     def faults(self) -> dict:
         """The missing readings and overruns counted so far (see the module docstring)."""

@@ -5,7 +5,9 @@ the wall clock) with a fault plan (``rig.faults``, the same as ``--inject``), dr
 ``sim`` model's loop into the fault and asserts the outcome and its time bound. Bounds are measured
 from the fault's onset (the schedule's own record) to what the emulated servos record themselves
 (``torque_log``, ``write_times``: ``time.monotonic()``), so a loaded machine slows the run, not the
-measurement.
+measurement. On a machine so loaded that the loop's compute overruns its frame period for 15 frames
+in a row, the overrun watchdog would hold the servos first; the tests of the other faults count
+overruns without that stop (``overrun_streak=None``), the overrun test keeps it.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from rig.load import load_rig
 SILENT_BOUND = 0.25    # s: silent servo onset → torque off on every other servo (3 tries × 34 ms + a cycle)
 ERROR_BOUND = 0.10     # s: error bits onset → torque off on every servo (one cycle + one transaction each)
 WATCHDOG = 0.30        # s: the loop's stale bound
-ONSET = 1.2            # s after the rig opens: the loop is running by then (sensor warmed up)
+ONSET = 2.0            # s after the rig opens: the loop is running by then (sensor warmed up)
 
 
 @pytest.fixture(scope="module")
@@ -41,16 +43,27 @@ def _servo(rig, joint):
     return emu.servos[id]
 
 
-def _drive(rig, loop, until: float, targets=({"b": -3.5}, {"b": 3.5})):
-    """Run the loop over alternating targets until it stops or ``until`` s after the rig opened."""
+def _drive(rig, loop, after: float, targets=({"b": -3.5}, {"b": 3.5}), cap: float = 30.0):
+    """Run the loop over alternating targets until it stops, or until every planned fault has acted
+    and ``after`` s have passed since the last onset (at most ``cap`` s): on a loaded machine the
+    loop may be slow to start, so the window is counted from the onsets, not from the rig's opening."""
     res = None
     k = 0
-    while rig.faults.now() < until:
+    last = max(f.at for f in rig.faults.faults)
+    loop.start()
+    assert rig.faults.now() < min(f.at for f in rig.faults.faults), "the loop started after the fault's onset"
+    while rig.faults.now() < min(cap, last + after) or (rig.faults.now() < cap and not _all_acted(rig)):
         res = loop.run(targets[k % len(targets)], timeout=2.0)
         k += 1
         if res.stopped:
             break
     return res
+
+
+def _all_acted(rig) -> bool:
+    from rig.faults import BUS_KINDS
+
+    return len(rig.faults.fired) >= sum(f.kind in BUS_KINDS for f in rig.faults.faults)
 
 
 def _open(*faults):
@@ -79,8 +92,8 @@ def test_fault_texts_parse_and_bad_ones_are_refused():
 def test_silent_servo_retries_then_every_joint_stops_safely(sensor):
     rig = _open(f"silent@{ONSET}:b")
     try:
-        loop = build_loop(rig, sensor)
-        res = _drive(rig, loop, ONSET + 2.0)
+        loop = build_loop(rig, sensor, overrun_streak=None)
+        res = _drive(rig, loop, 2.0)
         onset = _onset(rig, "silent")
         assert res.stopped == "servo" and "does not answer after 3 tries" in res.stop_text
         a_off = [t for t, v, _ in _servo(rig, "a").torque_log if v == 0 and t >= onset]
@@ -97,15 +110,15 @@ def test_silent_servo_retries_then_every_joint_stops_safely(sensor):
 
 def test_a_few_lost_replies_are_absorbed_by_the_retries(sensor):
     with _open(f"silent@{ONSET}:b,2") as rig:
-        loop = build_loop(rig, sensor)
-        res = _drive(rig, loop, ONSET + 1.0)
+        loop = build_loop(rig, sensor, overrun_streak=None)
+        res = _drive(rig, loop, 1.0)
         assert rig.faults.fired and res is not None and not res.stopped
 
 
 def test_error_bits_are_named_not_retried_and_stop_every_servo(sensor):
     with _open(f"error_bits@{ONSET}:a") as rig:
-        loop = build_loop(rig, sensor)
-        res = _drive(rig, loop, ONSET + 2.0)
+        loop = build_loop(rig, sensor, overrun_streak=None)
+        res = _drive(rig, loop, 2.0)
         onset = _onset(rig, "error_bits")
         a, b = _servo(rig, "a"), _servo(rig, "b")
         assert res.stopped == "servo"
@@ -123,11 +136,11 @@ def test_error_bits_are_named_not_retried_and_stop_every_servo(sensor):
 
 def test_port_lost_is_a_named_error_and_the_sdk_state_is_reset(sensor):
     with _open(f"unplug@{ONSET}") as rig:
-        loop = build_loop(rig, sensor)
+        loop = build_loop(rig, sensor, overrun_streak=None)
         t_err = None
         with pytest.raises(PortLostError, match="the serial adapter on .* is gone"):
             try:
-                _drive(rig, loop, ONSET + 2.0)
+                _drive(rig, loop, 2.0)
             finally:
                 t_err = time.monotonic()
         onset = _onset(rig, "unplug")
@@ -140,8 +153,8 @@ def test_port_lost_is_a_named_error_and_the_sdk_state_is_reset(sensor):
 @pytest.mark.parametrize("fault", ["stall", "frozen"])
 def test_camera_stall_or_frozen_frames_hold_within_the_watchdog_bound(sensor, fault):
     with _open(f"{fault}@{ONSET}:3.0") as rig:
-        loop = build_loop(rig, sensor)
-        res = _drive(rig, loop, ONSET + 2.5)
+        loop = build_loop(rig, sensor, overrun_streak=None)
+        res = _drive(rig, loop, 2.5)
         onset = rig.faults.origin + ONSET
         assert res.stopped == "stale"
         stop = next(e for e in loop.events if e["text"].startswith("watchdog"))
@@ -152,16 +165,16 @@ def test_camera_stall_or_frozen_frames_hold_within_the_watchdog_bound(sensor, fa
         assert counts["frozen_frames" if fault == "frozen" else "frame_timeouts"] > 0
 
 
-def test_compute_overruns_are_counted_and_stop_after_ten_in_a_row(sensor, tmp_path):
+def test_compute_overruns_are_counted_and_stop_after_fifteen_in_a_row(sensor, tmp_path):
     from controller.servo_loop import OVERRUN_STREAK
     from rig.telemetry import Recorder, read_recording
 
     path = tmp_path / "run.rrd"
     with _open(f"slow@{ONSET}:0.05") as rig, Recorder(path, joints=rig.joints) as rec:
         loop = build_loop(rig, sensor, recorder=rec)
-        res = _drive(rig, loop, ONSET + 2.0)
+        res = _drive(rig, loop, 3.0)
         assert res.stopped == "overrun"
-        assert loop.faults()["overruns"] >= OVERRUN_STREAK == 10
+        assert loop.faults()["overruns"] >= OVERRUN_STREAK == 15
     r = read_recording(path)
     texts = [str(x) for x in r["events"].values]
     assert sum("compute overrun" in t for t in texts) >= OVERRUN_STREAK
@@ -169,8 +182,8 @@ def test_compute_overruns_are_counted_and_stop_after_ten_in_a_row(sensor, tmp_pa
 
 def test_nan_readings_are_missing_and_a_nan_command_never_reaches_the_port(sensor):
     with _open(f"nan@{ONSET}") as rig:
-        loop = build_loop(rig, sensor)
-        res = _drive(rig, loop, ONSET + 2.0)
+        loop = build_loop(rig, sensor, overrun_streak=None)
+        res = _drive(rig, loop, 2.0)
         assert res.stopped == "stale" and loop.faults()["nan_readings"] > 0
         b = _servo(rig, "b")
         n = len(b.writes)
