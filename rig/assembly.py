@@ -112,6 +112,46 @@ def _release(servo: Servo, hold: bool) -> None:
         servo.close()
 
 
+def _check_filmable(cfg: RigConfig, sim_joints, emu_joints, hw_joints) -> None:
+    """The simulated camera films simulated or emulated joints named as it draws them, not both kinds
+    and no real servo: RigFileError otherwise."""
+    if emu_joints and sim_joints:
+        raise RigFileError(f"{cfg.path}: joints {[j.name for j in sim_joints]} are simulated and "
+                           f"{[j.name for j in emu_joints]} emulated; the camera films one or the other: make "
+                           "them all servo = \"emulated\" (or all \"sim\")")
+    if hw_joints:
+        raise RigFileError(f"{cfg.path}: camera source \"sim\" films the simulated arm, but joints "
+                           f"{[j.name for j in hw_joints]} are Dynamixel servos; use a real camera, or servo = \"sim\"")
+    strange = [j.name for j in sim_joints + emu_joints if j.name not in SIM_JOINTS]
+    if strange:
+        raise RigFileError(f"{cfg.path}: the simulated camera draws joints {list(SIM_JOINTS)} only; "
+                           f"rename joint(s) {strange}")
+
+
+def _open_emulated(emu_joints, seed: int):
+    """The emulated buses of a hardware-in-the-loop rig's joints (``rig.sim.hil.EmulatedJoints``),
+    the joints starting where the simulated rig's do."""
+    from rig.sim.arm import DEFAULT_Q
+    from rig.sim.hil import EmulatedJoints
+
+    return EmulatedJoints(emu_joints, seed=seed, initial={
+        j.name: DEFAULT_Q[j.name] for j in emu_joints if j.name in DEFAULT_Q and j.min <= DEFAULT_Q[j.name] <= j.max})
+
+
+def _open_camera(cfg: RigConfig, clock: SimClock, state, params, seed: int, randomize: bool, camera_kw):
+    """The rig's camera: ``"sim"`` films ``state()`` (the true joints), any other source is an
+    ``rig.camera.OpenCVCamera`` whose frame times are on the rig's clock."""
+    if cfg.camera.source == "sim":
+        from rig.sim.camera import SimCamera
+
+        return SimCamera(state, clock, cfg.camera.width, cfg.camera.height, cfg.camera.fps, seed=seed,
+                         randomize=randomize, **{"params": params, **(camera_kw or {})})
+    from rig.camera import OpenCVCamera
+
+    # Frame times on the rig's clock: the loop and calibration compare them with clock.now().
+    return OpenCVCamera.from_config(cfg.camera, time_origin=clock.origin)
+
+
 def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize: bool = False,
              camera_kw: dict | None = None, servo_kw: dict | None = None, faults: Any = None) -> Rig:
     """Open every part of ``cfg``.
@@ -136,21 +176,7 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
     emu_joints = [j for j in cfg.joints if j.servo == "emulated"]
     hw_joints = [j for j in cfg.joints if j.servo == "dynamixel"]
     if cfg.camera.source == "sim":
-        if emu_joints and sim_joints:
-            raise RigFileError(f"{cfg.path}: joints {[j.name for j in sim_joints]} are simulated and "
-                               f"{[j.name for j in emu_joints]} emulated; the camera films one or the other: make "
-                               "them all servo = \"emulated\" (or all \"sim\")")
-        strange = [j.name for j in emu_joints if j.name not in SIM_JOINTS]
-        if strange:
-            raise RigFileError(f"{cfg.path}: the simulated camera draws joints {list(SIM_JOINTS)} only; "
-                               f"rename joint(s) {strange}")
-        if hw_joints:
-            raise RigFileError(f"{cfg.path}: camera source \"sim\" films the simulated arm, but joints "
-                               f"{[j.name for j in hw_joints]} are Dynamixel servos; use a real camera, or servo = \"sim\"")
-        strange = [j.name for j in sim_joints if j.name not in SIM_JOINTS]
-        if strange:
-            raise RigFileError(f"{cfg.path}: the simulated camera draws joints {list(SIM_JOINTS)} only; "
-                               f"rename joint(s) {strange}")
+        _check_filmable(cfg, sim_joints, emu_joints, hw_joints)
     clock = SimClock(realtime=realtime or bool(hw_joints) or bool(emu_joints) or cfg.camera.source != "sim")
     opened: list[Any] = []
     emulated = None
@@ -158,11 +184,7 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
         servos: dict[str, Servo] = {}
         arm = None
         if emu_joints:
-            from rig.sim.arm import DEFAULT_Q
-            from rig.sim.hil import EmulatedJoints
-
-            emulated = EmulatedJoints(emu_joints, seed=seed, initial={
-                j.name: DEFAULT_Q[j.name] for j in emu_joints if j.name in DEFAULT_Q and j.min <= DEFAULT_Q[j.name] <= j.max})
+            emulated = _open_emulated(emu_joints, seed)
             opened.append(emulated)
             hw_joints = hw_joints + emulated.configs
         if sim_joints:
@@ -179,18 +201,8 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
             opened.extend(made)
             servos.update({j.name: s for j, s in zip(hw_joints, made)})
         servos = {j.name: servos[j.name] for j in cfg.joints}
-        if cfg.camera.source == "sim":
-            from rig.sim.camera import SimCamera
-
-            state = emulated.truth if emulated is not None else arm.state
-            params = arm.params if arm is not None else None
-            camera = SimCamera(state, clock, cfg.camera.width, cfg.camera.height, cfg.camera.fps, seed=seed,
-                               randomize=randomize, **{"params": params, **(camera_kw or {})})
-        else:
-            from rig.camera import OpenCVCamera
-
-            # Frame times on the rig's clock: the loop and calibration compare them with clock.now().
-            camera = OpenCVCamera.from_config(cfg.camera, time_origin=clock.origin)
+        state = emulated.truth if emulated is not None else (arm.state if arm is not None else None)
+        camera = _open_camera(cfg, clock, state, arm.params if arm is not None else None, seed, randomize, camera_kw)
         opened.append(camera)
         gripper = None
         if cfg.gripper is not None:
