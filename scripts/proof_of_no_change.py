@@ -77,7 +77,10 @@ def _readings(out: Path, ccr: Path | None) -> dict:
         try:  # the torch engine, the plain network: the reference every engine is compared with
             s = JS.load(model, engine="torch")
         except TypeError:  # a tree from before the engines
-            s = JS.load(model, fast=False)
+            try:
+                s = JS.load(model, engine="torch")  # since issue 17: no trace at load
+            except TypeError:
+                s = JS.load(model, fast=False)
         for name, imgs in frames.items():
             v, sg = s.predict(imgs)
             res[f"{model}/{name}"] = {"values": np.asarray(v).tolist(), "sigma": np.asarray(sg).tolist()}
