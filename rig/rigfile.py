@@ -147,6 +147,13 @@ def _typed(where: str, key: str, value: Any, kind: type | tuple) -> Any:
     return value
 
 
+def _table(where: str, key: str, value: Any, example: str) -> dict:
+    """``value`` if it is a TOML table; else a ``RigFileError`` naming the key and what goes there."""
+    if not isinstance(value, dict):
+        raise RigFileError(f"{where}: {key} = {value!r} must be a table ({example})")
+    return value
+
+
 def _camera(where: str, t: dict) -> CameraConfig:
     spec = {f.name: f for f in fields(CameraConfig)}
     _check_keys(where, t, set(spec))
@@ -215,25 +222,27 @@ def parse_rig(data: dict, path: str = "<rig>") -> RigConfig:
     """Validate a rig file already parsed from TOML."""
     base = Path(path).parent if path not in ("<rig>", "sim") else None
     _check_keys(path, data, {"camera", "joint", "gripper"})
-    cam = _camera(f"{path} [camera]", data.get("camera", {}))
+    cam = _camera(f"{path} [camera]", _table(path, "camera", data.get("camera", {}), '[camera] with source = "sim"'))
     if isinstance(cam.source, str) and cam.source not in ("sim",) and base is not None and not cam.source.isdigit():
         p = Path(cam.source)
         cam.source = str(p if p.is_absolute() else (base / p))
     joints_t = data.get("joint", [])
     if not isinstance(joints_t, list) or not joints_t:
-        raise RigFileError(f"{path}: needs at least one [[joint]] table")
-    joints = [_joint(f"{path} [[joint]] #{i + 1}", t, base) for i, t in enumerate(joints_t)]
+        raise RigFileError(f"{path}: needs at least one [[joint]] table" + ("" if isinstance(joints_t, list) else
+                           f"; joint = {joints_t!r} is not an array of tables"))
+    joints = [_joint(f"{path} [[joint]] #{i + 1}", _table(path, f"joint #{i + 1}", t, '[[joint]] with name = "b"'),
+                     base) for i, t in enumerate(joints_t)]
     names = [j.name for j in joints]
     if len(set(names)) != len(names):
         raise RigFileError(f"{path}: joint names repeat: {names}")
     grip = None
     if "gripper" in data:
-        g = data["gripper"]
+        g = _table(path, "gripper", data["gripper"], '[gripper] with port = "/dev/ttyACM0"')
         _check_keys(f"{path} [gripper]", g, {"port", "baudrate"})
         if "port" not in g:
             raise RigFileError(f"{path} [gripper]: needs port = \"/dev/ttyACM0\" (or where the Arduino is)")
-        grip = GripperConfig(port=_typed(path, "port", g["port"], str),
-                             baudrate=_typed(path, "baudrate", g.get("baudrate", 115200), int))
+        grip = GripperConfig(port=_typed(f"{path} [gripper]", "port", g["port"], str),
+                             baudrate=_typed(f"{path} [gripper]", "baudrate", g.get("baudrate", 115200), int))
     return RigConfig(camera=cam, joints=joints, gripper=grip, path=path)
 
 
