@@ -98,6 +98,7 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
     torch threads for the network (``servo_loop.loop_threads``). ``rig``: ``"sim"`` or a rig file
     whose servos and camera are all simulated (:func:`simulated_rig`)."""
     from controller.perturbed_camera import PerturbedCamera
+    from controller.rig_sensor import check_sensor_joints
     from controller.servo_loop import build_loop, loop_threads
     from i2j.perturb import PERTURBATIONS
     from rig.assembly import open_rig
@@ -109,6 +110,7 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
 
         sensor = JointSensor.load(model)
     cfg = simulated_rig(rig)
+    check_sensor_joints(sensor, cfg.joint_names)  # exit 2 before anything moves
     tmp = None
     if record is None:
         tmp = tempfile.TemporaryDirectory(prefix="i2j-bench-loop-")

@@ -613,6 +613,7 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
     """
     plan = plan or ExcitationPlan(seed=seed)
     say = progress or (lambda s: None)
+    names = _joints_to_calibrate(rig_cfg, sensor, joints)  # refused before anything moves
     own = rig is None
     if own:
         from rig.assembly import open_rig
@@ -620,10 +621,6 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
         rig = open_rig(rig_cfg, realtime=False, seed=seed)
     run = _Run()
     try:
-        names = joints or [j.name for j in rig_cfg.joints if j.name in getattr(sensor, "joints", [j.name])]
-        if not names:
-            raise CalibrationError(f"the sensor's joints {list(getattr(sensor, 'joints', []))} and the rig's "
-                                   f"{rig_cfg.joint_names} have none in common")
         hold = {j.name: 0.5 * sum(_joint_range(j)) for j in rig_cfg.joints}
         for name in names:
             _calibrate_joint(run, rig, rig_cfg, sensor, name, hold, plan, span, sigma_max, n_boot, seed, say)
@@ -641,6 +638,24 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
     if not run.reasons:
         out["calibration"] = _calibration(run.fits, rig_cfg, sensor, latency, out["delivery_p50"])
     return out
+
+
+def _joints_to_calibrate(rig_cfg, sensor, joints: list[str] | None) -> list[str]:
+    """The joints asked (default: every rig joint), each one the rig wires and the sensor reads;
+    else ``CalibrationError`` (exit status 2). The sensor's readings of joints the rig does not
+    wire are ignored."""
+    names = list(joints) if joints else list(rig_cfg.joint_names)
+    read = list(getattr(sensor, "joints", names))
+    unknown = [n for n in names if n not in rig_cfg.joint_names]
+    if unknown:
+        raise CalibrationError(f"rig {rig_cfg.path} has no joint {unknown}; its joints are {rig_cfg.joint_names}")
+    unread = [n for n in names if n not in read]
+    if unread:
+        raise CalibrationError(f"the sensor model measures joints {read}, the rig has {rig_cfg.joint_names}: no "
+                               f"reading for {unread}; calibrate with a model trained on this rig's joints"
+                               + ("" if joints or len(unread) == len(names)
+                                  else f" (or pass --joints {','.join(n for n in names if n in read)})"))
+    return names
 
 
 @dataclass

@@ -42,11 +42,13 @@ def run_servo(rig: str, model: str, target: str, record: str | None = None, cali
     cfg, opener = _open(rig)
     limits = limits_from_rig(cfg)
     targets = check_targets(parse_targets(target), limits)  # exit 2 before anything moves
+    from controller.rig_sensor import check_sensor_joints
     from controller.servo_loop import build_loop, loop_threads
     from i2j.sensor import JointSensor
 
     loop_threads(1)
     sensor = JointSensor.load(model)
+    check_sensor_joints(sensor, cfg.joint_names)  # exit 2 before anything moves
     t0 = time.perf_counter()
     with opener() as rig:
         rec = _recorder(record, rig.joints)
@@ -82,6 +84,7 @@ def demo_targets(cfg, n: int = 6, seed: int = 0) -> list[dict[str, float]]:
 def run_demo(model: str = "sim", record: str | None = "demo.rrd", seed: int = 0, n_targets: int = 6,
              timeout: float = 6.0, sensor=None) -> dict:
     """The demo as a function: returns the summary dict (printed by ``i2j demo``)."""
+    from controller.rig_sensor import check_sensor_joints
     from controller.servo_loop import build_loop, loop_threads
 
     cfg, opener = _open("sim", seed=seed)
@@ -90,6 +93,7 @@ def run_demo(model: str = "sim", record: str | None = "demo.rrd", seed: int = 0,
         from i2j.sensor import JointSensor
 
         sensor = JointSensor.load(model)
+    check_sensor_joints(sensor, cfg.joint_names)  # exit 2 before anything moves
     targets = demo_targets(cfg, n_targets, seed)
     t0 = time.perf_counter()
     runs = []

@@ -10,6 +10,8 @@ calibration (``controller.calibration``) enters only here.
   limits (:func:`loop_limits`).
 - Law: ``ControlLaw.build`` at the camera's frame period with the camera latency plus the compute
   budget as the loop delay (:func:`camera_latency`, :data:`COMPUTE_BUDGET`).
+- Sensor: the model seen through the rig's joints, its other readings ignored and said once in
+  the loop's events; a rig joint it cannot read is refused (``controller.rig_sensor``).
 - Filter: ``estimation.JointFilter`` with its defaults (the loop's tuning), the plants' lag, dead
   time and speed in joint rad and an ideal static map (the loop tells it joint-space goals), and
   the sensor's blind σ (:func:`loop_filter`, :func:`loop_filter_settings`).
@@ -17,12 +19,13 @@ calibration (``controller.calibration``) enters only here.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping
 
 from controller.blind import blind_sigma
 from controller.limits import JointLimits, TargetError, limits_from_rig
 from controller.plant import ServoPlant
+from controller.rig_sensor import ignored_note, sensor_for_rig
 
 COMPUTE_BUDGET = 0.015  # s: the loop's compute bound (sensor + filter + control + telemetry), p99
 
@@ -59,14 +62,6 @@ def loop_filter(joints, plants: Mapping, sensor=None, filter_kw: dict | None = N
     from estimation import JointFilter
 
     return JointFilter(list(joints), loop_filter_params(plants), **loop_filter_settings(sensor, filter_kw))
-
-
-def check_sensor_joints(sensor, joints: list[str]) -> None:
-    """Raise ``TargetError`` where the sensor measures none of some rig joint."""
-    missing = [n for n in joints if n not in getattr(sensor, "joints", joints)]
-    if missing:
-        raise TargetError(f"the sensor model measures joints {list(sensor.joints)}, the rig has {joints}: "
-                          f"no reading for {missing}; use a model trained on this rig's joints")
 
 
 def camera_latency(camera, fps: float, calib: dict | None = None) -> float:
@@ -116,7 +111,9 @@ def loop_limits(cfg, plants: Mapping, calib: dict | None = None) -> dict[str, Jo
 @dataclass
 class LoopParts:
     """What ``build_loop`` ties together: ``servos`` (compensated behind a calibration),
-    ``plants``, ``limits``, ``law``, ``filter`` and the ``camera``."""
+    ``plants``, ``limits``, ``law``, ``filter``, the ``camera``, the ``sensor`` seen through the
+    rig's joints (``controller.rig_sensor``) and ``notes``, the events the loop says once at its
+    start (the model's readings it ignores)."""
 
     servos: dict
     plants: dict
@@ -124,17 +121,22 @@ class LoopParts:
     law: object
     filter: object
     camera: object
+    sensor: object = None
+    notes: list = field(default_factory=list)
 
 
 def loop_parts(rig, sensor, *, calib: dict | None = None, camera=None, filter_kw: dict | None = None,
                law_kw: dict | None = None) -> LoopParts:
     """The parts of a loop for an open ``rig.assembly.Rig`` and a joint sensor (``calib``: a
-    loaded calibration dict or None; ``camera`` replaces the rig's)."""
+    loaded calibration dict or None; ``camera`` replaces the rig's). A sensor that reads more
+    joints than the rig wires is seen through the rig's (``controller.rig_sensor``); one that
+    cannot read a rig joint is refused (``TargetError``)."""
     from controller.law import ControlLaw
 
     cfg = rig.cfg
     joints = [j.name for j in cfg.joints]
-    check_sensor_joints(sensor, joints)
+    notes = [n for n in (ignored_note(sensor, joints),) if n]
+    sensor = sensor_for_rig(sensor, joints)
     servos = dict(rig.servos)
     if calib is not None:
         from controller.calibration import compensated_servos
@@ -147,4 +149,4 @@ def loop_parts(rig, sensor, *, calib: dict | None = None, camera=None, filter_kw
     limits = loop_limits(cfg, plants, calib)
     law = ControlLaw.build(plants, {n: (lim.lo, lim.hi) for n, lim in limits.items()}, dt=1.0 / fps,
                            loop_delay=delay, **(law_kw or {}))
-    return LoopParts(servos, plants, limits, law, loop_filter(joints, plants, sensor, filter_kw), camera)
+    return LoopParts(servos, plants, limits, law, loop_filter(joints, plants, sensor, filter_kw), camera, sensor, notes)

@@ -378,6 +378,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
             The thread count changes the network's float32 rounding (~1e-7 rad), prefetch does not.
     """
     from controller.calibration import load_calibration
+    from controller.rig_sensor import ignored_note
     from rig.load import load_rig
 
     _import_rerun()
@@ -395,6 +396,8 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
                         ("command", "command/q"), ("target", "target/q"), ("truth", "truth/q"))}
     # the sensor: re-run (batched, inside the replay camera) or the recorded readings
     sensor, model_name, joints, readings, t_load = _sensor(path, rec, model, old, frames, t, joints)
+    # the model's readings of joints the recording's rig did not wire are ignored, said once
+    notes = [n for n in ((ignored_note(sensor, joints),) if sensor is not None else ()) if n]
     for k in ("sensor", "estimate", "command", "target"):
         if old[k] is None:
             old[k] = {n: np.full(len(frames), np.nan) for n in joints}
@@ -418,7 +421,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     new = {"sensor": new_sensor, "sigma": new_sigma, "estimate": est, "smoothed": smoothed,
            "smoothed_sigma": smoothed_sigma}
     return ReplayResult(str(path), rec.truncated, joints, frames, t, old, new, loop_commands, model_name, timing,
-                        lr["events"] + [txt for _lvl, txt in lr["mem"].events])
+                        notes + lr["events"] + [txt for _lvl, txt in lr["mem"].events])
 
 
 def _import_rerun() -> None:
@@ -467,7 +470,11 @@ def _sensor(path, rec, model, old: dict, frames: np.ndarray, t: np.ndarray, join
         else:
             sensor, model_name = JointSensor.load(model), str(model)
         t_load = time.perf_counter() - t_load0
-        joints = [n for n in (joints or sensor.joints) if n in sensor.joints]
+        unread = [n for n in joints if n not in sensor.joints]
+        if unread:
+            raise RecordingError(f"recording {path} holds joints {joints}; model {model_name} reads {sensor.joints}: "
+                                 f"no reading for {unread}; replay with a model trained on this rig's joints")
+        joints = list(joints or sensor.joints)
     else:
         if "sensor/q" not in rec:
             raise RecordingError(f"recording {path} has no sensor readings (sensor/q); pass --model to compute them")

@@ -52,7 +52,8 @@ from controller.blind import BlindZones
 from controller.cycle_timer import COMPUTE, SECTIONS, MonotonicClock, SectionTimer, charge, compute_latency_for
 from controller.law import ControlLaw
 from controller.limits import JointLimits, as_limits, check_targets
-from controller.loop_parts import COMPUTE_BUDGET, check_sensor_joints, loop_filter_params, loop_parts
+from controller.loop_parts import COMPUTE_BUDGET, loop_filter_params, loop_parts
+from controller.rig_sensor import check_sensor_joints
 
 # names other modules and tests know from here (their homes: controller.cycle_timer, controller.loop_parts)
 __all__ = ["COMPUTE", "COMPUTE_BUDGET", "SECTIONS", "FrameLog", "LoopResult", "LoopStopped", "SectionTimer",
@@ -595,8 +596,10 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
             calib = load_calibration(calib)
         loop_kw, online = calibrated_loop_options(calib, joints, loop_kw)
     parts = loop_parts(rig, sensor, calib=calib, camera=camera, filter_kw=filter_kw, law_kw=law_kw)
-    loop = ServoLoop(parts.camera, sensor, parts.filter, parts.servos, parts.limits, parts.law, recorder, rig.clock,
-                     truth=rig.truth if rig.truth() is not None else None, **loop_kw)
+    loop = ServoLoop(parts.camera, parts.sensor, parts.filter, parts.servos, parts.limits, parts.law, recorder,
+                     rig.clock, truth=rig.truth if rig.truth() is not None else None, **loop_kw)
+    for note in parts.notes:  # once, at the loop's start: the model's readings this rig ignores
+        loop.event(note)
     for n in sorted(online):
         loop.event(f"joint {n}: the calibration's static map failed its cross-check; the loop learns it "
                    "online from the camera (the calibrated dynamics, dead band and backlash are used)")
