@@ -630,14 +630,20 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
     finally:
         if own:
             rig.close()
-    out = {"trusted": not run.reasons, "reasons": run.reasons, "warnings": run.warnings, "joints": run.fits,
-           "names": names, "sigma_cut": run.cuts,
+    verdicts = {n: not joint_reasons(run.reasons, n) and n in run.fits for n in names}
+    out = {"trusted": all(verdicts.values()), "verdicts": verdicts, "reasons": run.reasons,
+           "warnings": run.warnings, "joints": run.fits, "names": names, "sigma_cut": run.cuts,
            "records": run.records, "probes": run.probes,
            "vision_latency": latency, "delivery_p50": float(np.median(delivery)),
            "compute_p50": float(np.median(compute)), "calibration": None}
-    if not run.reasons:
-        out["calibration"] = _calibration(run.fits, rig_cfg, sensor, latency, out["delivery_p50"])
+    if any(verdicts.values()):  # a refused joint no longer voids the others
+        out["calibration"] = _calibration(run, verdicts, rig_cfg, sensor, latency, out["delivery_p50"])
     return out
+
+
+def joint_reasons(reasons: list[str], name: str) -> list[str]:
+    """The reasons (``"joint NAME: ..."``) against trusting joint ``name``, without the prefix."""
+    return [r.split(": ", 1)[1] for r in reasons if r.startswith(f"joint {name}: ")]
 
 
 def _joints_to_calibrate(rig_cfg, sensor, joints: list[str] | None) -> list[str]:
@@ -756,37 +762,56 @@ def _check_static_map(fit: JointFit, probe: dict, win: tuple[float, float], s_cu
             "the loop learns the map online); the dynamics are trusted")
 
 
-def _calibration(fits: dict, rig_cfg, sensor, latency: float, camera_latency: float) -> dict:
-    """The calibration dict (``controller.calibration.new_calibration``) of trusted ``fits``."""
-    tables = {}
-    for name, fit in fits.items():
-        v = fit.values()
-        v["max_speed"] = fit.params.max_speed * abs(fit.params.gain)  # joint side, as controller.plant has it
-        if not fit.static_trusted:
-            v["static_map_trusted"] = False
-        tables[name] = {**v, "sigma": {k: fit.sigma[k] for k in JOINT_KEYS},
-                        "fit": {"residual_rms": fit.residual_rms, "chi2_dof": fit.chi2_dof, "frames": fit.frames,
-                                "span": list(fit.span)}}
+def _calibration(run: _Run, verdicts: dict[str, bool], rig_cfg, sensor, latency: float, camera_latency: float) -> dict:
+    """The calibration dict (``controller.calibration.new_calibration``): the trusted joints'
+    tables, and each refused joint's reasons and (finite) fitted values."""
+    tables, refused = {}, {}
+    for name, ok in verdicts.items():
+        fit = run.fits.get(name)
+        if ok:
+            tables[name] = _joint_table(fit)
+            continue
+        refused[name] = {"reasons": joint_reasons(run.reasons, name)}
+        fitted = {k: float(v) for k, v in (fit.values() if fit else {}).items() if math.isfinite(v)}
+        if fitted:
+            refused[name]["fitted"] = fitted
     model = getattr(sensor, "name", None) or getattr(sensor, "path", None) or type(sensor).__name__
     return new_calibration(tables, rig=rig_cfg.path, model=str(model), vision_latency=latency,
-                           camera_latency=camera_latency)
+                           camera_latency=camera_latency, untrusted=refused)
+
+
+def _joint_table(fit: JointFit) -> dict:
+    """A trusted joint's table of the calibration file: values, σ and the fit's figures."""
+    v = fit.values()
+    v["max_speed"] = fit.params.max_speed * abs(fit.params.gain)  # joint side, as controller.plant has it
+    if not fit.static_trusted:
+        v["static_map_trusted"] = False
+    return {**v, "sigma": {k: fit.sigma[k] for k in JOINT_KEYS},
+            "fit": {"residual_rms": fit.residual_rms, "chi2_dof": fit.chi2_dof, "frames": fit.frames,
+                    "span": list(fit.span)}}
 
 
 def summary(result: dict, rig_cfg=None) -> dict:
-    """The JSON summary of DESIGN.md: ``{"trusted", "warnings", "joints": {joint: {offset, gain,
-    backlash, deadband, tau, dead_time, "sigma": {...}, "static_map_trusted", ...}}}`` (rad, s). An
-    untrusted joint carries its values as null (no numbers to act on) and the reasons; the fitted
-    values stay in the report. A joint whose static map failed the cross-check carries its values,
-    ``static_map_trusted: false`` and ``static_map_reason``."""
+    """The JSON summary of DESIGN.md: ``{"trusted", "warnings", "joints": {joint: {"trusted",
+    "reasons", offset, gain, backlash, deadband, tau, dead_time, "sigma": {...},
+    "static_map_trusted", ...}}}`` (rad, s). ``trusted``: every joint asked is. Each joint carries
+    its own verdict and reasons: a refused joint carries its values as null (no numbers to act on)
+    and what the fit found, where it ran, under ``fitted``. A joint whose static map failed the
+    cross-check carries its values, ``static_map_trusted: false`` and ``static_map_reason``."""
     joints = {}
+    verdicts = result.get("verdicts", {})
     for name in result.get("names", list(result["joints"])):
         fit = result["joints"].get(name)
+        ok = bool(verdicts.get(name, result["trusted"]))
+        reasons = joint_reasons(result["reasons"], name)
         if fit is None:
-            joints[name] = {**{k: None for k in JOINT_KEYS}, "sigma": None, "frames": 0,
-                            "reasons": [r.split(": ", 1)[1] for r in result["reasons"] if r.startswith(f"joint {name}: ")]}
+            joints[name] = {"trusted": False, "reasons": reasons, **{k: None for k in JOINT_KEYS}, "sigma": None,
+                            "frames": 0}
             continue
-        ok = result["trusted"]
-        d = {k: (float(getattr(fit.params, k)) if ok else None) for k in JOINT_KEYS}
+        d = {"trusted": ok, "reasons": reasons}
+        d.update({k: (float(getattr(fit.params, k)) if ok else None) for k in JOINT_KEYS})
+        if not ok:
+            d["fitted"] = {k: float(getattr(fit.params, k)) for k in JOINT_KEYS}
         d["sigma"] = {k: fit.sigma[k] for k in JOINT_KEYS}
         d["residual_rms"] = fit.residual_rms
         d["frames"] = fit.frames
@@ -796,8 +821,6 @@ def summary(result: dict, rig_cfg=None) -> dict:
         d["static_map_trusted"] = bool(ok and fit.static_trusted)
         if fit.static_reason:
             d["static_map_reason"] = fit.static_reason
-        if not ok:
-            d["reasons"] = fit.reasons
         if rig_cfg is not None:
             jc = rig_cfg.joint(name)
             if jc.servo == "sim":

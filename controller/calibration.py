@@ -13,8 +13,8 @@
 Format (TOML; rad, s)::
 
     [calibration]
-    format = 1                  # this file's version
-    trusted = true              # only trusted calibrations are written
+    format = 2                  # this file's version (format 1, one verdict for the file, still loads)
+    trusted = false             # every joint asked is trusted (here: a is not)
     created = "2026-12-13T06:00:00Z"
     rig = "sim"                 # the rig file it was measured on
     model = "sim"               # the sensor model that measured it
@@ -22,6 +22,7 @@ Format (TOML; rad, s)::
     camera_latency = 0.0        # s, image time → frame in hand (the camera's share; the loop's delay)
 
     [joint.b]
+    trusted = true              # this joint's verdict: the loop uses its values
     offset = 0.1012             # rad: joint value at command 0
     gain = 1.049                # joint rad per commanded rad
     backlash = 0.118            # rad: total width of the slack, in command rad
@@ -37,6 +38,18 @@ Format (TOML; rad, s)::
     residual_rms = 0.021        # rad
     frames = 1410
     span = [-1.2, 1.4]          # command range swept, rad
+
+    [joint.a]
+    trusted = false             # refused: the loop drives a with its nominal plant
+    reasons = ["the sensor sees it over 0.30 rad of command only ..."]
+    [joint.a.fitted]            # the fit's values where there was one (not acted on)
+    offset = 0.4
+    ...
+
+Each joint carries its own verdict: a refused joint no longer voids the others. A file is written
+when at least one joint is trusted. :func:`load_calibration` returns the trusted joints under
+``"joint"`` (what the loop acts on) and the refused ones under ``"untrusted"``; a format-1 file
+(one ``trusted`` flag for the whole file, which had to be true) loads with every joint trusted.
 
 The model behind the numbers is ``controller.servo_response``: joint
 ``q = offset + gain · slack(servo(u(t − dead_time)))``. A move up settles at
@@ -57,7 +70,9 @@ from typing import Any
 
 from rig.rigfile import read_toml
 
-FORMAT = 1
+FORMAT = 2
+#: The formats this version reads: 1 (a verdict for the whole file) and 2 (a verdict per joint).
+READS = (1, 2)
 #: The values each joint table must carry (rad, s).
 JOINT_KEYS = ("offset", "gain", "backlash", "deadband", "tau", "dead_time")
 OPTIONAL_KEYS = ("max_speed",)
@@ -90,13 +105,22 @@ def _quote_key(k: str) -> str:
     return k if k.replace("_", "").replace("-", "").isalnum() else _toml_value(k)
 
 
+def _file_joints(calib: dict) -> dict[str, dict]:
+    """Every joint's table as the file holds it: the trusted (``"joint"``) with ``trusted = true``
+    first, then the refused (``"untrusted"``) with ``trusted = false``."""
+    out = {n: {"trusted": True, **{k: v for k, v in j.items() if k != "trusted"}} for n, j in calib["joint"].items()}
+    for n, j in calib.get("untrusted", {}).items():
+        out[n] = {"trusted": False, **{k: v for k, v in j.items() if k != "trusted"}}
+    return out
+
+
 def dumps(calib: dict) -> str:
     """The TOML text of a calibration dict (as :func:`load_calibration` returns it)."""
     head = calib["calibration"]
     lines = ["# i2j calibration (rad, s); written by `i2j calibrate`; format in controller/calibration.py", "",
              "[calibration]"]
     lines += [f"{k} = {_toml_value(v)}" for k, v in head.items()]
-    for name, j in calib["joint"].items():
+    for name, j in _file_joints(calib).items():
         lines += ["", f"[joint.{_quote_key(name)}]"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in j.items() if not isinstance(v, dict)]
         for sub, table in j.items():
@@ -107,10 +131,11 @@ def dumps(calib: dict) -> str:
 
 
 def save_calibration(calib: dict, path: str | os.PathLike) -> Path:
-    """Write ``calib`` to ``path`` atomically (a crash leaves the old file or the new one)."""
-    validate(calib, str(path))
-    if not calib["calibration"].get("trusted", False):
-        raise CalibrationError(f"refusing to write an untrusted calibration to {path}")
+    """Write ``calib`` to ``path`` atomically (a crash leaves the old file or the new one); refused
+    when it trusts no joint (nothing for a loop to use)."""
+    if not calib.get("joint"):
+        raise CalibrationError(f"refusing to write a calibration that trusts no joint to {path}")
+    validate({"calibration": calib["calibration"], "joint": _file_joints(calib)}, str(path))
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(p.name + ".tmp")
@@ -120,8 +145,10 @@ def save_calibration(calib: dict, path: str | os.PathLike) -> Path:
 
 
 def new_calibration(joints: dict[str, dict], *, rig: str, model: str, vision_latency: float,
-                    camera_latency: float | None = None) -> dict:
-    """A calibration dict from per-joint tables (each with ``JOINT_KEYS``, optional ``sigma``/``fit``).
+                    camera_latency: float | None = None, untrusted: dict[str, dict] | None = None) -> dict:
+    """A calibration dict from per-joint tables of the trusted joints (each with ``JOINT_KEYS``,
+    optional ``sigma``/``fit``) and of the refused ones (``untrusted``: each with ``reasons``, a
+    list of strings, and optional ``fitted`` values).
 
     ``vision_latency`` (s): image time → measurement available, the camera's delivery and the
     network's computation (wall clock); ``camera_latency`` (s): the delivery alone, on the rig's
@@ -129,7 +156,7 @@ def new_calibration(joints: dict[str, dict], *, rig: str, model: str, vision_lat
     (``controller.servo_loop.COMPUTE_BUDGET``)."""
     head = {
         "format": FORMAT,
-        "trusted": True,
+        "trusted": not untrusted,
         "created": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "rig": str(rig),
         "model": str(model),
@@ -137,19 +164,23 @@ def new_calibration(joints: dict[str, dict], *, rig: str, model: str, vision_lat
     }
     if camera_latency is not None:
         head["camera_latency"] = float(camera_latency)
-    return {"calibration": head, "joint": joints}
+    return {"calibration": head, "joint": joints, "untrusted": dict(untrusted or {})}
 
 
 def validate(calib: dict, where: str = "<calibration>") -> dict:
-    """Check a calibration dict; raise :class:`CalibrationError` naming the first problem."""
+    """Check a calibration as its file holds it (every joint under ``"joint"``, each with its
+    ``trusted`` flag; format 1: none, the file's flag for all); raise :class:`CalibrationError`
+    naming the first problem."""
     head = calib.get("calibration")
     if not isinstance(head, dict):
         raise CalibrationError(f"{where}: no [calibration] table; is this a file written by `i2j calibrate`?")
-    if head.get("format") != FORMAT:
-        raise CalibrationError(f"{where}: format = {head.get('format')!r}; this version of i2j reads format {FORMAT}. "
-                               "Run `i2j calibrate` again to write a current file")
-    if head.get("trusted") is not True:
+    if head.get("format") not in READS:
+        raise CalibrationError(f"{where}: format = {head.get('format')!r}; this version of i2j reads formats "
+                               f"{', '.join(map(str, READS))}. Run `i2j calibrate` again to write a current file")
+    if head.get("format") == 1 and head.get("trusted") is not True:
         raise CalibrationError(f"{where}: the calibration is not marked trusted; run `i2j calibrate` again")
+    if not isinstance(head.get("trusted", True), bool):
+        raise CalibrationError(f"{where} [calibration]: trusted = {head['trusted']!r} must be true or false")
     for k in ("vision_latency", "camera_latency"):
         v = head.get(k, 0.0)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
@@ -158,33 +189,53 @@ def validate(calib: dict, where: str = "<calibration>") -> dict:
     if not isinstance(joints, dict) or not joints:
         raise CalibrationError(f"{where}: needs at least one [joint.NAME] table")
     for name, j in joints.items():
-        for k in JOINT_KEYS:
-            v = j.get(k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise CalibrationError(f"{where} [joint.{name}]: {k} = {v!r} must be a finite number")
-        if j["gain"] == 0:
-            raise CalibrationError(f"{where} [joint.{name}]: gain must not be 0")
-        if j["tau"] <= 0:
-            raise CalibrationError(f"{where} [joint.{name}]: tau = {j['tau']} must be > 0 s")
-        for k in ("backlash", "deadband", "dead_time"):
-            if j[k] < 0:
-                raise CalibrationError(f"{where} [joint.{name}]: {k} = {j[k]} must be ≥ 0")
-        if not isinstance(j.get("static_map_trusted", True), bool):
-            raise CalibrationError(f"{where} [joint.{name}]: static_map_trusted = {j['static_map_trusted']!r} must be "
-                                   "true or false")
+        if not isinstance(j, dict):
+            raise CalibrationError(f"{where}: joint.{name} = {j!r} must be a table")
+        trusted = j.get("trusted", True) if head.get("format") != 1 else True
+        if not isinstance(trusted, bool):
+            raise CalibrationError(f"{where} [joint.{name}]: trusted = {trusted!r} must be true or false")
+        if trusted:
+            _validate_values(j, f"{where} [joint.{name}]")
+        elif not isinstance(j.get("reasons"), list) or not all(isinstance(r, str) for r in j["reasons"]):
+            raise CalibrationError(f"{where} [joint.{name}]: an untrusted joint needs reasons = [\"...\"] (strings)")
+    if not any(j.get("trusted", True) or head.get("format") == 1 for j in joints.values()):
+        raise CalibrationError(f"{where}: the calibration is not marked trusted for any joint; run `i2j calibrate` again")
     return calib
+
+
+def _validate_values(j: dict, where: str) -> None:
+    """The values of one trusted joint's table: ``JOINT_KEYS`` finite, in range."""
+    for k in JOINT_KEYS:
+        v = j.get(k)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise CalibrationError(f"{where}: {k} = {v!r} must be a finite number")
+    if j["gain"] == 0:
+        raise CalibrationError(f"{where}: gain must not be 0")
+    if j["tau"] <= 0:
+        raise CalibrationError(f"{where}: tau = {j['tau']} must be > 0 s")
+    for k in ("backlash", "deadband", "dead_time"):
+        if j[k] < 0:
+            raise CalibrationError(f"{where}: {k} = {j[k]} must be ≥ 0")
+    if not isinstance(j.get("static_map_trusted", True), bool):
+        raise CalibrationError(f"{where}: static_map_trusted = {j['static_map_trusted']!r} must be true or false")
 
 
 def load_calibration(path: str | os.PathLike) -> dict:
     """Read and check a ``CALIB.toml``.
 
     Returns ``{"calibration": {...}, "joint": {name: {"offset", "gain", "backlash", "deadband",
-    "tau", "dead_time", ["max_speed"], "sigma": {...}, "fit": {...}}}}`` (rad, s).
+    "tau", "dead_time", ["max_speed"], "sigma": {...}, "fit": {...}}}, "untrusted": {name:
+    {"reasons": [...], ["fitted": {...}]}}}`` (rad, s): the loop acts on ``"joint"`` alone.
     """
     p = Path(path)
     data = read_toml(p, "calibration file", "write one with "
                      "`i2j calibrate --rig RIG --model MODEL --out CALIB.toml`", CalibrationError)
-    return validate(data, str(p))
+    validate(data, str(p))
+    old = data["calibration"]["format"] == 1
+    trusted = {n: {k: v for k, v in j.items() if k != "trusted"} for n, j in data["joint"].items()
+               if old or j.get("trusted", True)}
+    refused = {n: {k: v for k, v in j.items() if k != "trusted"} for n, j in data["joint"].items() if n not in trusted}
+    return {"calibration": data["calibration"], "joint": trusted, "untrusted": refused}
 
 
 class Compensator:

@@ -581,7 +581,8 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
 
     With a calibration, the loop learns online (from the nominal prior, with anchors) only the
     static maps whose cross-check failed, and starts the others from the calibration's own σ
-    (:func:`calibrated_loop_options`).
+    (:func:`calibrated_loop_options`). It uses the calibration's trusted joints only: a joint the
+    calibration refused keeps its nominal plant, and the loop says so in its events.
 
     ``camera`` replaces the rig's camera (e.g. a perturbing wrapper); the rest of ``loop_kw`` goes
     to :class:`ServoLoop`.
@@ -600,6 +601,10 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
                      rig.clock, truth=rig.truth if rig.truth() is not None else None, **loop_kw)
     for note in parts.notes:  # once, at the loop's start: the model's readings this rig ignores
         loop.event(note)
+    for n, c in sorted((calib or {}).get("untrusted", {}).items()):
+        if n in joints:
+            loop.event(f"joint {n}: the calibration did not trust it ({'; '.join(c.get('reasons', [])) or 'no reason given'}); "
+                       "the loop drives it with its nominal plant", "warn")
     for n in sorted(online):
         loop.event(f"joint {n}: the calibration's static map failed its cross-check; the loop learns it "
                    "online from the camera (the calibrated dynamics, dead band and backlash are used)")

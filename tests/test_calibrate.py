@@ -123,7 +123,14 @@ def test_calibration_file_round_trip_and_refusals(tmp_path):
     bad.write_text(path.read_text().replace("tau = 0.08", "tau = -1.0"))
     with pytest.raises(CalibrationError, match="tau"):
         load_calibration(bad)
-    bad.write_text(path.read_text().replace("trusted = true", "trusted = false"))
+    bad.write_text(path.read_text().replace("[joint.b]\ntrusted = true", "[joint.b]\ntrusted = false"))
+    with pytest.raises(CalibrationError, match="untrusted joint needs reasons"):
+        load_calibration(bad)
+    bad.write_text(path.read_text().replace("[joint.b]\ntrusted = true", '[joint.b]\ntrusted = false\nreasons = ["x"]'))
+    with pytest.raises(CalibrationError, match="not marked trusted for any joint"):
+        load_calibration(bad)
+    old = path.read_text().replace("format = 2", "format = 1").replace("[joint.b]\ntrusted = true\n", "[joint.b]\n")
+    bad.write_text(old.replace("trusted = true", "trusted = false"))  # format 1: one verdict for the file
     with pytest.raises(CalibrationError, match="not marked trusted"):
         load_calibration(bad)
     bad.write_text(path.read_text().replace("vision_latency = ", "vision_latency = -"))
@@ -132,10 +139,34 @@ def test_calibration_file_round_trip_and_refusals(tmp_path):
     with pytest.raises(CalibrationError, match="does not exist"):
         load_calibration(tmp_path / "none.toml")
     c = _calib()
-    c["calibration"]["trusted"] = False
-    with pytest.raises(CalibrationError):
+    c["untrusted"], c["joint"] = {"b": {"reasons": ["refused"]}}, {}
+    with pytest.raises(CalibrationError, match="trusts no joint"):
         save_calibration(c, tmp_path / "x.toml")
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_every_joint_carries_its_verdict_and_old_files_still_load(tmp_path):
+    c = _calib()
+    c["untrusted"] = {"a": {"reasons": ["the fit is too uncertain"], "fitted": {"offset": 0.4, "tau": 0.3}}}
+    c["calibration"]["trusted"] = False
+    text = save_calibration(c, tmp_path / "c.toml").read_text()
+    assert "[joint.a]\ntrusted = false" in text and "[joint.b]\ntrusted = true" in text
+    back = load_calibration(tmp_path / "c.toml")
+    assert list(back["joint"]) == ["b"] and back["calibration"]["trusted"] is False  # the loop acts on b alone
+    assert back["untrusted"]["a"]["reasons"] == ["the fit is too uncertain"]
+    assert back["untrusted"]["a"]["fitted"]["tau"] == pytest.approx(0.3)
+    assert Compensator(back).command("a", 0.3) == 0.3  # refused: passes through
+    # a file of format 1 (one trusted flag for the whole file, none per joint) loads, every joint trusted
+    old = text.replace("format = 2", "format = 1").replace("trusted = false\n", "", 1)
+    old = old[:old.index("[joint.a]")]
+    (tmp_path / "old.toml").write_text(old.replace("[joint.b]\ntrusted = true\n", "[joint.b]\n")
+                                       .replace("[calibration]\n", "[calibration]\ntrusted = true\n"))
+    back = load_calibration(tmp_path / "old.toml")
+    assert list(back["joint"]) == ["b"] and back["untrusted"] == {} and back["joint"]["b"]["tau"] == 0.08
+    with pytest.raises(CalibrationError, match="trusts no joint"):
+        save_calibration({"calibration": c["calibration"], "joint": {}, "untrusted": c["untrusted"]},
+                         tmp_path / "none.toml")
+    assert not (tmp_path / "none.toml").exists()
 
 
 def test_compensation_inverts_the_model():
@@ -323,3 +354,35 @@ def test_vision_latency_is_measured_and_kept_out_of_the_dead_time():
     assert s["vision_latency"] == pytest.approx(0.05, abs=0.005)  # frames delivered 50 ms late
     # frames carry their exposure time: the servo's own dead time comes out, not the camera's
     assert abs(s["joints"]["b"]["dead_time"] - INJECTED["dead_time"]) < 0.01
+
+
+def test_a_refused_joint_no_longer_voids_the_others(tmp_path):
+    """Joint a cannot be pinned down (a backlash and dead band wider than every excitation step):
+    a is refused with its reasons, b is trusted and written, and the loop uses b's calibration
+    and a's nominal plant, saying so."""
+    from controller.calibrate import calibrate, summary
+    from controller.servo_loop import build_loop
+    from rig.assembly import open_rig
+    from rig.rigfile import parse_rig
+
+    b = {"name": "b", "servo": "sim", "min": -5.24, "max": 5.24} | INJECTED
+    a = {"name": "a", "servo": "sim", "min": 9.4, "max": 11.2, "backlash": 1.5, "deadband": 0.6}
+    cfg = parse_rig({"camera": {"source": "sim", "width": 96, "height": 66, "fps": 30}, "joint": [a, b]}, "ab.toml")
+    with open_rig(cfg, seed=0) as rig:
+        res = calibrate(cfg, MockSensor(rig.truth), rig=rig, n_boot=12)
+    s = summary(res, cfg)
+    assert s["trusted"] is False  # not every joint asked: `i2j calibrate` exits 1
+    ja, jb = s["joints"]["a"], s["joints"]["b"]
+    assert ja["trusted"] is False and ja["reasons"] and ja["offset"] is None
+    assert jb["trusted"] is True and jb["reasons"] == []
+    for k in ("backlash", "deadband", "tau"):
+        assert abs(jb["error"][k]) < 0.05 * INJECTED[k], (k, jb["error"][k])
+    back = load_calibration(save_calibration(res["calibration"], tmp_path / "c.toml"))
+    assert list(back["joint"]) == ["b"] and back["untrusted"]["a"]["reasons"] == ja["reasons"]
+    with open_rig(cfg, seed=0) as rig:
+        loop = build_loop(rig, MockSensor(rig.truth), calib=str(tmp_path / "c.toml"))
+        assert type(loop.servos["a"]).__name__ == "SimServo"  # nominal
+        assert type(loop.servos["b"]).__name__ == "CompensatedServo"
+        assert loop.law.joints["b"].plant.tau == pytest.approx(back["joint"]["b"]["tau"])
+        said = [e["text"] for e in loop.events if e["text"].startswith("joint a: the calibration did not trust it")]
+        assert len(said) == 1 and "nominal plant" in said[0]

@@ -66,10 +66,9 @@ def calibrate(args: argparse.Namespace) -> dict:
     if getattr(args, "report", None):
         write_report(res, args.report, summ)
         summ["report"] = str(args.report)
-    if res["trusted"]:
+    # the file holds every joint's verdict; it is written when at least one joint is trusted
+    if res["calibration"] is not None:
         save_calibration(res["calibration"], args.out)
-        summ["calibration"] = str(args.out)
-    else:
-        summ["exit_code"] = 1
-        summ["calibration"] = None
+    summ["calibration"] = str(args.out) if res["calibration"] is not None else None
+    summ["exit_code"] = 0 if res["trusted"] else 1  # 0: every joint asked is trusted
     return summ
