@@ -22,7 +22,9 @@ Replay reads it back (``rig.telemetry.read_recording``) and does three things:
 Summary: ``{"frames", "truncated", "joints": {joint: {"rmse_old", "rmse_new", "rmse_smoothed",
 ...}}, "speedup", ...}``: ``rmse_*`` against the recorded truth where there is one (simulated
 runs), else null (and the RMS difference new − old instead). A recording cut short (a killed run)
-is read as far as it goes and says so (``truncated: true``); one from another Rerun version is
+is read as far as it goes and says so (``truncated: true``); one damaged in the middle is read
+around the damage, and ``lost`` gives the time ranges (s) it lost (``lost_frames`` the frame
+ranges, ``damaged_bytes`` the byte ranges that did not decode); one from another Rerun version is
 refused by ``read_recording`` with what to do.
 """
 
@@ -143,6 +145,8 @@ class ReplayResult:
     model: str | None
     timing: dict = field(default_factory=dict)
     events: list = field(default_factory=list)
+    lost: list = field(default_factory=list)     # frame and time ranges the recording lost (rig.telemetry)
+    damaged: list = field(default_factory=list)  # byte ranges of the file that did not decode
 
     def summary(self) -> dict:
         truth = self.old.get("truth")
@@ -169,11 +173,17 @@ class ReplayResult:
                 d["command_rms_diff"] = _rmse(mine, rec_cmd)
             joints[n] = d
         out = {"frames": int(len(self.frames)), "truncated": bool(self.truncated), "joints": joints,
-               "model": self.model or "recorded readings", "recording": self.path}
+               "model": self.model or "recorded readings", "recording": self.path,
+               "lost": [list(g["time"]) for g in self.lost], "lost_frames": [list(g["frames"]) for g in self.lost],
+               "damaged_bytes": [list(d) for d in self.damaged]}
         out.update(self.timing)
         if self.truncated:
             out["note"] = (f"the recording was cut short (no footer: the run was killed); read as far as it goes, "
                            f"{len(self.frames)} frames up to t = {float(self.t[-1]) if len(self.t) else 0.0:.3f} s")
+        if self.lost:
+            out["lost_note"] = "the recording is damaged; lost: " + ", ".join(
+                f"{g['time'][0]:.3f}-{g['time'][1]:.3f} s (frames {g['frames'][0]}-{g['frames'][1]} of "
+                f"{', '.join(g['paths'])})" for g in self.lost)
         return out
 
 
@@ -421,7 +431,8 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     new = {"sensor": new_sensor, "sigma": new_sigma, "estimate": est, "smoothed": smoothed,
            "smoothed_sigma": smoothed_sigma}
     return ReplayResult(str(path), rec.truncated, joints, frames, t, old, new, loop_commands, model_name, timing,
-                        notes + lr["events"] + [txt for _lvl, txt in lr["mem"].events])
+                        notes + lr["events"] + [txt for _lvl, txt in lr["mem"].events], list(rec.lost),
+                        list(rec.damaged))
 
 
 def _import_rerun() -> None:
@@ -748,6 +759,8 @@ def write_report(res: ReplayResult, out) -> list[Path]:
              f"({summ['wall_s']:.2f} s for {summ['recording_s']:.2f} s of recording)."]
     if res.truncated:
         lines += ["", f"**Truncated:** {summ['note']}."]
+    if res.lost:
+        lines += ["", f"**Damaged:** {summ['lost_note']}."]
     lines += ["", "| joint | rmse old | rmse new | rmse smoothed | command rms diff |", "|---|---|---|---|---|"]
     fmt = lambda v: "–" if v is None else f"{v:.4f}"
     for n, js in summ["joints"].items():

@@ -28,7 +28,8 @@ or the exit hook closes the file. ``spawn=True`` opens a live viewer beside the 
 
 :func:`read_recording` reads a file back with ``rerun.chunk.RrdReader(path).stream()``: per entity
 path the frame numbers, times and values; ``truncated`` for a file cut short (a killed run, read as
-far as it goes); :class:`rig.errors.RecordingError` for a file that is not an ``.rrd`` or comes from
+far as it goes); a file damaged in the middle is read around the damage (``rig.rrd_salvage``), with
+the byte ranges that did not decode (``damaged``) and the frame and time ranges lost (``lost``); :class:`rig.errors.RecordingError` for a file that is not an ``.rrd`` or comes from
 another Rerun minor version (``.rrd`` files migrate only one version ahead; use ``rerun rrd migrate``).
 """
 
@@ -39,7 +40,6 @@ import logging
 import math
 import os
 import signal
-import struct
 import sys
 import tempfile
 import threading
@@ -375,6 +375,10 @@ class Recording:
     rerun_version: str
     application_id: str = ""
     recording_id: str = ""
+    #: byte ranges ``[start, end)`` of the file that did not decode (``read_recording``)
+    damaged: list = field(default_factory=list)
+    #: what the streams lost there: ``[{"frames": [a, b], "time": [t0, t1], "paths": [...]}]``
+    lost: list = field(default_factory=list)
 
     def __getitem__(self, path: str) -> Stream:
         try:
@@ -408,8 +412,8 @@ def _installed_version() -> tuple[int, int, int]:
     return int(parts[0]), int(parts[1]), int("".join(c for c in parts[2] if c.isdigit()) or 0)
 
 
-def _scan(path: Path) -> tuple[tuple[int, int, int], bool, int]:
-    """Header version, whether the file ends with a footer, and the byte length of its complete messages."""
+def _scan(path: Path) -> tuple[tuple[int, int, int], bool]:
+    """Header version and whether the file ends with a footer."""
     size = path.stat().st_size
     with open(path, "rb") as f:
         head = f.read(12)
@@ -421,34 +425,25 @@ def _scan(path: Path) -> tuple[tuple[int, int, int], bool, int]:
         version = (head[4], head[5], head[6])
         f.seek(max(0, size - 16))
         footer = b"RRF2FOOT" in f.read(16)
-        # Walk the message frames (kind: u64, length: u64, payload) to find where the last whole one ends.
-        off, good = 12, 12
-        f.seek(off)
-        while off + 16 <= size:
-            hdr = f.read(16)
-            kind, length = struct.unpack("<QQ", hdr)
-            if kind > 64 or off + 16 + length > size:
-                break
-            off += 16 + length
-            good = off
-            f.seek(off)
-            if kind == 0:  # end of stream (its payload is the manifest); the footer frame follows
-                good = size
-                break
-    return version, footer, good
+    return version, footer
 
 
 def read_recording(path: str | os.PathLike) -> Recording:
     """Read a recording written by :class:`Recorder` (or any Rerun 0.41 ``.rrd`` with these paths).
 
     A file cut short (no footer: a run killed by SIGKILL or a power cut) is read as far as its last
-    complete message, with ``truncated=True``. Raises :class:`RecordingError` for a missing file, a
-    file that is not an ``.rrd``, or one from another Rerun minor version.
+    complete message, with ``truncated=True``. A file damaged in the middle (flipped bytes, a lost
+    block) is read around the damage (``rig.rrd_salvage``): every message that decodes is read,
+    ``damaged`` gives the byte ranges that did not and ``lost`` the frame and time ranges missing
+    from the streams. Raises :class:`RecordingError` for a missing file, a file that is not an
+    ``.rrd``, or one from another Rerun minor version.
     """
+    from rig.rrd_salvage import walk
+
     p = Path(path)
     if not p.is_file():
         raise RecordingError(f"recording {p} does not exist" + (" (it is a folder)" if p.is_dir() else ""))
-    version, footer, good = _scan(p)
+    version, footer = _scan(p)
     mine = _installed_version()
     vtext = ".".join(map(str, version))
     if version[:2] != mine[:2]:
@@ -456,47 +451,166 @@ def read_recording(path: str | os.PathLike) -> Recording:
             f"{p} was written by Rerun {vtext}; this installation reads Rerun {mine[0]}.{mine[1]} files. Read it with "
             f"rerun-sdk=={version[0]}.{version[1]}.*, or convert it (rerun rrd migrate, from a Rerun at most one minor "
             "version newer than the file)")
+    data = p.read_bytes()
+    msgs, skipped = walk(data)
     truncated = not footer
-    size = p.stat().st_size
-    tmp = None
-    source = p
-    try:
-        if truncated and good < size:
-            # The last message is incomplete: read a copy of the complete part.
-            fd, tmp = tempfile.mkstemp(suffix=".rrd", prefix="i2j-trunc-")
-            with os.fdopen(fd, "wb") as out, open(p, "rb") as src:
-                out.write(src.read(good))
-            source = Path(tmp)
-        return _read(source, p, truncated, vtext)
-    finally:
-        if tmp is not None:
-            os.unlink(tmp)
+    if truncated and skipped and skipped[-1][1] == len(data):
+        skipped = skipped[:-1]  # the message the run was killed in: cut short, not damaged
+    if not skipped:
+        try:
+            good = msgs[-1].end if truncated and msgs else len(data)
+            return _read_clean(data[:good], p, truncated, vtext)
+        except _Damaged as e:
+            log.warning("%s: a damaged message (%s); reading around it", p, e)
+    return _read_around_damage(data, p, truncated, vtext)
 
 
-def _read(source: Path, shown: Path, truncated: bool, vtext: str) -> Recording:
+class _Damaged(Exception):
+    """A message of the file did not decode."""
+
+
+def _decode(path: str, shown: Path) -> tuple[object, dict, dict]:
+    """Decode the ``.rrd`` at ``path``: ``(store, rows, names)`` of its first recording (see
+    :func:`_collect`); :class:`_Damaged` where a message does not decode."""
     from rerun.chunk import RrdReader
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "no footer/manifest": we report truncated ourselves
         try:
-            reader = RrdReader(str(source))
+            reader = RrdReader(path)
             stores = reader.recordings()
         except (RuntimeError, ValueError, OSError) as e:
             raise RecordingError(f"{shown} cannot be read as a Rerun recording: {e}") from None
-    if not stores:
-        raise RecordingError(f"{shown} holds no recording (only {len(reader.blueprints())} blueprint(s))")
-    store = stores[0]
+        if not stores:
+            raise RecordingError(f"{shown} holds no recording (only {len(reader.blueprints())} blueprint(s))")
+        rows: dict[str, dict[str, list]] = {}
+        names: dict[str, list[str]] = {}
+        try:
+            for chunk in reader.stream(store=stores[0]):
+                _collect(chunk, rows, names)
+        except RuntimeError as e:
+            raise _Damaged(str(e)) from None
+    return stores[0], rows, names
+
+
+def _read_clean(data: bytes, shown: Path, truncated: bool, vtext: str) -> Recording:
+    """The recording of ``data`` whose framing is whole (a copy is read where it was cut short)."""
+    if not truncated:
+        store, rows, names = _decode(str(shown), shown)
+    else:
+        fd, tmp = tempfile.mkstemp(suffix=".rrd", prefix="i2j-trunc-")
+        try:
+            with os.fdopen(fd, "wb") as out:
+                out.write(data)
+            store, rows, names = _decode(tmp, shown)
+        finally:
+            os.unlink(tmp)
+    streams = {path: _stream(path, r, names.get(path, [])) for path, r in rows.items()}
+    # a message can decode and still lose its rows (a flipped byte in a column's name): the gaps say so
+    gaps = lost_ranges(streams)
+    if gaps:
+        log.warning("%s: frames missing: %s", shown, _gap_text(gaps))
+    return Recording(str(shown), truncated, streams, vtext, store.application_id, store.recording_id, lost=gaps)
+
+
+def _gap_text(gaps: list[dict]) -> str:
+    return ", ".join(f"frames {g['frames'][0]}-{g['frames'][1]} ({g['time'][0]:.3f}-{g['time'][1]:.3f} s) of "
+                     f"{', '.join(g['paths'])}" for g in gaps) or "no frame"
+
+
+def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """Byte ranges ``[start, end)`` sorted, touching ones joined."""
+    out: list[tuple[int, int]] = []
+    for a, b in sorted(ranges):
+        if out and a <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], b))
+        else:
+            out.append((a, b))
+    return out
+
+
+def _read_around_damage(data: bytes, shown: Path, truncated: bool, vtext: str) -> Recording:
+    """Every message of ``data`` that decodes (``rig.rrd_salvage.salvage``), the damaged byte
+    ranges and the frame and time ranges the streams lost."""
+    from rig.rrd_salvage import salvage
+
+    def decode(path: str):
+        try:
+            return _decode(path, shown)
+        except RecordingError as e:
+            raise _Damaged(str(e)) from None
+
+    def opens(path: str) -> bool:
+        from rerun.chunk import RrdReader
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return bool(RrdReader(path).recordings() or RrdReader(path).blueprints())
+        except (RuntimeError, ValueError, OSError):
+            return False
+
+    parts, lost, skipped = salvage(data, decode, opens)
+    if truncated and skipped and skipped[-1][1] == len(data):
+        skipped = skipped[:-1]
+    if not parts:
+        raise RecordingError(f"{shown} is damaged beyond use: no message of it decodes")
     rows: dict[str, dict[str, list]] = {}
     names: dict[str, list[str]] = {}
-    try:
-        for chunk in reader.stream(store=store):
-            _collect(chunk, rows, names)
-    except RuntimeError as e:
-        # A file damaged in the middle: keep what came before, and say so.
-        log.warning("%s: stopped reading at a damaged message: %s", shown, e)
-        truncated = True
-    streams = {path: _stream(path, r, names.get(path, [])) for path, r in rows.items()}
-    return Recording(str(shown), truncated, streams, vtext, store.application_id, store.recording_id)
+    for _store, r, n in parts:
+        for path, cols in r.items():
+            mine = rows.setdefault(path, {"frames": [], "times": [], "values": [], "levels": []})
+            for k, v in cols.items():
+                mine[k] += v
+        names.update(n)
+    streams = {path: _stream(path, r, names.get(path, _names_like(r, names))) for path, r in rows.items()}
+    damaged = _merge(lost + skipped)
+    gaps = lost_ranges(streams)
+    log.warning("%s: damaged at bytes %s; lost %s", shown, ", ".join(f"{a}-{b}" for a, b in damaged), _gap_text(gaps))
+    store = parts[0][0]
+    return Recording(str(shown), truncated, streams, vtext, store.application_id, store.recording_id,
+                     damaged=damaged, lost=gaps)
+
+
+def _names_like(r: dict, names: dict) -> list[str]:
+    """Joint names for a path whose static names were lost: another path's of the same width."""
+    width = max((len(v) for v in r["values"] if isinstance(v, list)), default=0)
+    return next((n for n in names.values() if len(n) == width), [])
+
+
+def lost_ranges(streams: Mapping[str, Stream]) -> list[dict]:
+    """The frame ranges missing from the streams of a damaged recording, merged over the paths:
+    ``[{"frames": [first, last], "time": [t_first, t_last] (s), "paths": [...]}]``.
+
+    Every stream but ``events`` is logged at a fixed frame stride (1, or the image stride): a frame
+    of that stride missing between the recording's first and last frame was lost. Times come from
+    the frames other streams kept (interpolated between them where every stream lost a frame)."""
+    regular = [s for s in streams.values() if s.path != EVENTS_PATH and len(s) >= 2]
+    if not regular:
+        return []
+    allf = np.concatenate([s.frames for s in regular])
+    allt = np.concatenate([s.times for s in regular])
+    ok = np.isfinite(allt)
+    kf, idx = np.unique(allf[ok], return_index=True)
+    kt = allt[ok][idx]
+    lo, hi = int(allf.min()), int(allf.max())
+    spans: list[list] = []
+    for s in regular:
+        stride = max(1, int(np.median(np.diff(s.frames))))
+        expect = np.arange(lo + (int(s.frames[0]) - lo) % stride, hi + 1, stride)
+        miss = np.setdiff1d(expect, s.frames)
+        for run in np.split(miss, np.flatnonzero(np.diff(miss) > stride) + 1) if len(miss) else []:
+            spans.append([int(run[0]), int(run[-1]), {s.path}])
+    spans.sort(key=lambda x: x[0])
+    merged: list[list] = []
+    for a, b, ps in spans:
+        if merged and a <= merged[-1][1] + 1:
+            merged[-1][1] = max(merged[-1][1], b)
+            merged[-1][2] |= ps
+        else:
+            merged.append([a, b, set(ps)])
+    return [{"frames": [a, b], "time": [float(np.interp(a, kf, kt)), float(np.interp(b, kf, kt))],
+             "paths": sorted(ps)} for a, b, ps in merged]
 
 
 def _collect(chunk, rows: dict, names: dict) -> None:
