@@ -614,6 +614,11 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
     plan = plan or ExcitationPlan(seed=seed)
     say = progress or (lambda s: None)
     names = _joints_to_calibrate(rig_cfg, sensor, joints)  # refused before anything moves
+    from controller.rig_sensor import ignored_note
+
+    note = ignored_note(sensor, rig_cfg.joint_names)  # the model's readings of joints the rig lacks
+    if note:
+        say(note)
     own = rig is None
     if own:
         from rig.assembly import open_rig
@@ -632,7 +637,7 @@ def calibrate(rig_cfg, sensor, *, joints: list[str] | None = None, plan: Excitat
             rig.close()
     verdicts = {n: not joint_reasons(run.reasons, n) and n in run.fits for n in names}
     out = {"trusted": all(verdicts.values()), "verdicts": verdicts, "reasons": run.reasons,
-           "warnings": run.warnings, "joints": run.fits, "names": names, "sigma_cut": run.cuts,
+           "warnings": run.warnings, "notes": [note] if note else [], "joints": run.fits, "names": names, "sigma_cut": run.cuts,
            "records": run.records, "probes": run.probes,
            "vision_latency": latency, "delivery_p50": float(np.median(delivery)),
            "compute_p50": float(np.median(compute)), "calibration": None}
@@ -830,7 +835,7 @@ def summary(result: dict, rig_cfg=None) -> dict:
                     d["error"] = {k: float(getattr(fit.params, k)) - inj[k] for k in JOINT_KEYS}
         joints[name] = d
     return {"trusted": result["trusted"], "reasons": result["reasons"], "warnings": result.get("warnings", []),
-            "joints": joints, "vision_latency": result["vision_latency"], "compute_p50": result["compute_p50"]}
+            "notes": result.get("notes", []), "joints": joints, "vision_latency": result["vision_latency"], "compute_p50": result["compute_p50"]}
 
 
 # --------------------------------------------------------------------------------------------

@@ -90,3 +90,17 @@ def test_a_rig_joint_the_model_cannot_read_is_refused_before_anything_moves(tmp_
         err = capsys.readouterr().err.strip()
         assert code == 2, (argv, err)
         assert len(err.splitlines()) == 1 and "no reading for ['c']" in err, err
+
+
+def test_calibrate_says_the_readings_it_ignores(sim_sensor):
+    from controller.calibrate import calibrate
+    from rig.rigfile import parse_rig
+
+    import tomllib
+
+    cfg = parse_rig(tomllib.loads(RIG_B), "b.toml")
+    # a window too narrow to excite: refused before anything moves, but the note is made first
+    res = calibrate(cfg, sim_sensor, span=(-1.2, -0.9), n_boot=2)
+    assert res["names"] == ["b"] and res["notes"] == [
+        "the model reads joints ['a', 'b']; this rig wires ['b']: its readings of ['a'] are ignored"]
+
