@@ -38,6 +38,7 @@ from __future__ import annotations
 import atexit
 import logging
 import math
+import mmap
 import os
 import signal
 import sys
@@ -451,27 +452,28 @@ def read_recording(path: str | os.PathLike) -> Recording:
             f"{p} was written by Rerun {vtext}; this installation reads Rerun {mine[0]}.{mine[1]} files. Read it with "
             f"rerun-sdk=={version[0]}.{version[1]}.*, or convert it (rerun rrd migrate, from a Rerun at most one minor "
             "version newer than the file)")
-    data = p.read_bytes()
-    msgs, skipped = walk(data)
     truncated = not footer
-    if truncated and skipped and skipped[-1][1] == len(data):
-        skipped = skipped[:-1]  # the message the run was killed in: cut short, not damaged
-    if not skipped:
-        try:
-            good = msgs[-1].end if truncated and msgs else len(data)
-            return _read_clean(data[:good], p, truncated, vtext)
-        except _Damaged as e:
-            log.warning("%s: a damaged message (%s); reading around it", p, e)
-    return _read_around_damage(data, p, truncated, vtext)
+    with open(p, "rb") as f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as data:
+        msgs, skipped = walk(data)
+        if truncated and skipped and skipped[-1][1] == len(data):
+            skipped = skipped[:-1]  # the message the run was killed in: cut short, not damaged
+        if not skipped:
+            try:
+                # a file cut short: a copy of its complete messages is read
+                return _read_clean(data[:msgs[-1].end] if truncated and msgs else None, p, truncated, vtext)
+            except _Damaged as e:
+                log.warning("%s: a damaged message (%s); reading around it", p, e)
+        return _read_around_damage(data, p, truncated, vtext)
 
 
 class _Damaged(Exception):
     """A message of the file did not decode."""
 
 
-def _decode(path: str, shown: Path) -> tuple[object, dict, dict]:
-    """Decode the ``.rrd`` at ``path``: ``(store, rows, names)`` of its first recording (see
-    :func:`_collect`); :class:`_Damaged` where a message does not decode."""
+def _decode(path: str, shown: Path) -> tuple[object, dict, dict, int]:
+    """Decode the ``.rrd`` at ``path``: ``(store, rows, names, malformed)`` of its first recording
+    (see :func:`_collect`; ``malformed``: chunks that decoded without their rows); :class:`_Damaged`
+    where a message does not decode."""
     from rerun.chunk import RrdReader
 
     with warnings.catch_warnings():
@@ -485,31 +487,33 @@ def _decode(path: str, shown: Path) -> tuple[object, dict, dict]:
             raise RecordingError(f"{shown} holds no recording (only {len(reader.blueprints())} blueprint(s))")
         rows: dict[str, dict[str, list]] = {}
         names: dict[str, list[str]] = {}
+        malformed = 0
         try:
             for chunk in reader.stream(store=stores[0]):
-                _collect(chunk, rows, names)
+                malformed += not _collect(chunk, rows, names)
         except RuntimeError as e:
             raise _Damaged(str(e)) from None
-    return stores[0], rows, names
+    return stores[0], rows, names, malformed
 
 
-def _read_clean(data: bytes, shown: Path, truncated: bool, vtext: str) -> Recording:
-    """The recording of ``data`` whose framing is whole (a copy is read where it was cut short)."""
-    if not truncated:
-        store, rows, names = _decode(str(shown), shown)
+def _read_clean(data: bytes | None, shown: Path, truncated: bool, vtext: str) -> Recording:
+    """The recording at ``shown`` whose framing is whole, or of ``data`` (its complete messages,
+    where it was cut short)."""
+    if data is None:
+        store, rows, names, malformed = _decode(str(shown), shown)
     else:
         fd, tmp = tempfile.mkstemp(suffix=".rrd", prefix="i2j-trunc-")
         try:
             with os.fdopen(fd, "wb") as out:
                 out.write(data)
-            store, rows, names = _decode(tmp, shown)
+            store, rows, names, malformed = _decode(tmp, shown)
         finally:
             os.unlink(tmp)
     streams = {path: _stream(path, r, names.get(path, [])) for path, r in rows.items()}
-    # a message can decode and still lose its rows (a flipped byte in a column's name): the gaps say so
-    gaps = lost_ranges(streams)
-    if gaps:
-        log.warning("%s: frames missing: %s", shown, _gap_text(gaps))
+    gaps = []
+    if malformed:  # a message decoded but lost its rows (a flipped byte in a column's name)
+        gaps = lost_ranges(streams)
+        log.warning("%s: %d damaged chunk(s); lost %s", shown, malformed, _gap_text(gaps))
     return Recording(str(shown), truncated, streams, vtext, store.application_id, store.recording_id, lost=gaps)
 
 
@@ -557,7 +561,7 @@ def _read_around_damage(data: bytes, shown: Path, truncated: bool, vtext: str) -
         raise RecordingError(f"{shown} is damaged beyond use: no message of it decodes")
     rows: dict[str, dict[str, list]] = {}
     names: dict[str, list[str]] = {}
-    for _store, r, n in parts:
+    for _store, r, n, _malformed in parts:
         for path, cols in r.items():
             mine = rows.setdefault(path, {"frames": [], "times": [], "values": [], "levels": []})
             for k, v in cols.items():
@@ -613,12 +617,19 @@ def lost_ranges(streams: Mapping[str, Stream]) -> list[dict]:
              "paths": sorted(ps)} for a, b, ps in merged]
 
 
-def _collect(chunk, rows: dict, names: dict) -> None:
+#: the column each entity path's rows carry (Recorder writes nothing else to them)
+_COLUMN = {IMAGE_PATH: "EncodedImage:blob", EVENTS_PATH: "TextLog:text"}
+
+
+def _collect(chunk, rows: dict, names: dict) -> bool:
+    """File ``chunk``'s rows under its entity path in ``rows`` (static series names in ``names``).
+    False for a chunk of one of our paths without its frame or value column: it decoded, but a
+    damaged byte took its rows with it."""
     import pyarrow as pa
 
     path = chunk.entity_path.lstrip("/")
     if path not in ENTITY_PATHS:
-        return
+        return True
     rb = chunk.to_record_batch()
     cols = set(rb.schema.names)
     if chunk.is_static:
@@ -626,10 +637,11 @@ def _collect(chunk, rows: dict, names: dict) -> None:
             for row in rb.column("SeriesLines:names").to_pylist():
                 if row:
                     names[path] = [n[len(path) + 1:] if n.startswith(path + ":") else n for n in row]
-        return
+        return True
+    if "frame" not in cols or _COLUMN.get(path, "Scalars:scalars") not in cols:
+        return False
     n = rb.num_rows
-    frames = rb.column("frame").cast(pa.int64()).to_numpy(zero_copy_only=False) if "frame" in cols \
-        else np.full(n, -1, np.int64)
+    frames = rb.column("frame").cast(pa.int64()).to_numpy(zero_copy_only=False)
     if "time" in cols:
         t = rb.column("time").cast(pa.int64())
         times = np.array([np.nan if v is None else v * 1e-9 for v in t.to_pylist()], float)
@@ -637,8 +649,6 @@ def _collect(chunk, rows: dict, names: dict) -> None:
         times = np.full(n, np.nan)
     r = rows.setdefault(path, {"frames": [], "times": [], "values": [], "levels": []})
     if path == IMAGE_PATH:
-        if "EncodedImage:blob" not in cols:
-            return
         blobs = rb.column("EncodedImage:blob")
         for i in range(n):  # per row through Arrow: ~10x faster than to_pylist() on the bytes
             sc = blobs[i]
@@ -646,8 +656,6 @@ def _collect(chunk, rows: dict, names: dict) -> None:
                 r["frames"].append(frames[i]); r["times"].append(times[i])
                 r["values"].append(sc.values[0].values.to_numpy(zero_copy_only=False).tobytes())
     elif path == EVENTS_PATH:
-        if "TextLog:text" not in cols:
-            return
         texts = rb.column("TextLog:text").to_pylist()
         levels = rb.column("TextLog:level").to_pylist() if "TextLog:level" in cols else [None] * n
         for i, v in enumerate(texts):
@@ -655,12 +663,11 @@ def _collect(chunk, rows: dict, names: dict) -> None:
                 r["frames"].append(frames[i]); r["times"].append(times[i]); r["values"].append(v[0])
                 r["levels"].append((levels[i] or ["INFO"])[0])
     else:
-        if "Scalars:scalars" not in cols:
-            return
         for i, v in enumerate(rb.column("Scalars:scalars").to_pylist()):
             if v is not None:
                 r["frames"].append(frames[i]); r["times"].append(times[i])
                 r["values"].append([np.nan if x is None else x for x in v])
+    return True
 
 
 def _stream(path: str, r: dict, names: list[str]) -> Stream:
