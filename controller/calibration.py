@@ -95,7 +95,7 @@ def _toml_value(v: Any) -> str:
             raise ValueError(f"TOML has no {v}; refusing to write a non-finite calibration value")
         return repr(float(f"{v:.6g}"))
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from typing import Mapping
 
 from controller.blind import blind_sigma
-from controller.limits import JointLimits, TargetError, limits_from_rig
+from controller.limits import JointLimits, limits_from_rig
 from controller.plant import ServoPlant
 from controller.rig_sensor import ignored_note, sensor_for_rig
 
