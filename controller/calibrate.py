@@ -73,6 +73,11 @@ MIN_FRAMES = 150
 SIGMA_CEILING = SEEN_SIGMA_CEILING
 #: Largest RMS (rad) by which the probe's readings outside the window may miss the fitted model.
 MAX_CROSS_RMS = 0.06
+#: Least motion (rad) the readings must show over the excitation (5th to 95th percentile): half of
+#: ``MIN_SPAN``. Readings that hardly change say nothing of the servo, however well a model fits
+#: them (measured: the shipped ``sim`` model on a joint a with 1.5 rad of backlash and 0.6 rad of
+#: dead band read it constant, and the fit came out with gain 0.001 and a σ of 1e-15).
+MIN_MOTION = 0.25
 
 
 # --------------------------------------------------------------------------------------------
@@ -482,6 +487,11 @@ def fit_joint(rec: ExcitationRecord, *, sigma_max: float = SEEN_SIGMA, sigma_flo
     if rms > MAX_RESIDUAL_RMS:
         reasons.append(f"residual RMS {rms:.3f} rad exceeds {MAX_RESIDUAL_RMS} rad: the sensor is too poor "
                        "or the model does not describe this joint")
+    motion = float(np.subtract(*np.percentile(y, [95, 5])))
+    if motion < MIN_MOTION:
+        reasons.append(f"the readings move over {motion:.3f} rad only while the command spans {span[1] - span[0]:.2f} "
+                       f"rad (need {MIN_MOTION} rad): the joint does not move in the camera's view (a servo that "
+                       "does not answer, or a slack wider than the excitation)")
     for k, tol in TOLERANCE.items():
         if k == "tau":
             tol = max(tol, TAU_REL_TOLERANCE * params.tau)

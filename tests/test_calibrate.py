@@ -78,6 +78,14 @@ def test_too_little_excitation_is_not_trusted():
     assert any("too little excitation" in r for r in fit.reasons)
 
 
+def test_readings_that_do_not_move_are_not_trusted():
+    # a joint that hardly moves for the camera (the shipped model read such a joint constant): the
+    # model fits it with no residual and no uncertainty, and that says nothing of the servo
+    fit = fit_joint(synthetic_record(ServoResponse(offset=10.7, gain=0.001, backlash=0.1, deadband=0.5, tau=0.05),
+                                     noise=0.0), n_boot=4)
+    assert not fit.trusted and any("does not move in the camera's view" in r for r in fit.reasons), fit.reasons
+
+
 def test_a_sensor_too_poor_is_not_trusted():
     rec = synthetic_record(TRUE, noise=0.12)
     fit = fit_joint(rec, n_boot=8)
