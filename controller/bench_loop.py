@@ -102,6 +102,7 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
     """Both phases (see the module docstring); returns the figures (rad, s, ms). ``threads``:
     the network's intra-op threads (``servo_loop.loop_threads``). ``rig``: ``"sim"`` or a rig file
     whose servos and camera are all simulated (:func:`simulated_rig`)."""
+    from controller.rig_sensor import check_sensor_joints
     from controller.servo_loop import loop_threads
 
     if sensor is None:
@@ -112,6 +113,7 @@ def run_bench(model: str = "sim", targets: int = 50, perturbed: int = 12, seed: 
     cfg = rig_cfg if rig_cfg is not None else bench_rig(rig)
     if cfg.is_hil:
         perturbed = 0  # the hostile-camera phase is a simulated-time bench
+    check_sensor_joints(sensor, cfg.joint_names)  # exit 2 before anything moves
     tmp = None
     if record is None:
         tmp = tempfile.TemporaryDirectory(prefix="i2j-bench-loop-")

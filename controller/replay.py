@@ -22,7 +22,9 @@ Replay reads it back (``rig.telemetry.read_recording``) and does three things:
 Summary: ``{"frames", "truncated", "joints": {joint: {"rmse_old", "rmse_new", "rmse_smoothed",
 ...}}, "speedup", ...}``: ``rmse_*`` against the recorded truth where there is one (simulated
 runs), else null (and the RMS difference new − old instead). A recording cut short (a killed run)
-is read as far as it goes and says so (``truncated: true``); one from another Rerun version is
+is read as far as it goes and says so (``truncated: true``); one damaged in the middle is read
+around the damage, and ``lost`` gives the time ranges (s) it lost (``lost_frames`` the frame
+ranges, ``damaged_bytes`` the byte ranges that did not decode); one from another Rerun version is
 refused by ``read_recording`` with what to do.
 """
 
@@ -143,6 +145,8 @@ class ReplayResult:
     model: str | None
     timing: dict = field(default_factory=dict)
     events: list = field(default_factory=list)
+    lost: list = field(default_factory=list)     # frame and time ranges the recording lost (rig.telemetry)
+    damaged: list = field(default_factory=list)  # byte ranges of the file that did not decode
 
     def summary(self) -> dict:
         truth = self.old.get("truth")
@@ -169,11 +173,17 @@ class ReplayResult:
                 d["command_rms_diff"] = _rmse(mine, rec_cmd)
             joints[n] = d
         out = {"frames": int(len(self.frames)), "truncated": bool(self.truncated), "joints": joints,
-               "model": self.model or "recorded readings", "recording": self.path}
+               "model": self.model or "recorded readings", "recording": self.path,
+               "lost": [list(g["time"]) for g in self.lost], "lost_frames": [list(g["frames"]) for g in self.lost],
+               "damaged_bytes": [list(d) for d in self.damaged]}
         out.update(self.timing)
         if self.truncated:
             out["note"] = (f"the recording was cut short (no footer: the run was killed); read as far as it goes, "
                            f"{len(self.frames)} frames up to t = {float(self.t[-1]) if len(self.t) else 0.0:.3f} s")
+        if self.lost:
+            out["lost_note"] = "the recording is damaged; lost: " + ", ".join(
+                f"{g['time'][0]:.3f}-{g['time'][1]:.3f} s (frames {g['frames'][0]}-{g['frames'][1]} of "
+                f"{', '.join(g['paths'])})" for g in self.lost)
         return out
 
 
@@ -378,6 +388,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
             The thread count changes the network's float32 rounding (~1e-7 rad), prefetch does not.
     """
     from controller.calibration import load_calibration
+    from controller.rig_sensor import ignored_note
     from rig.load import load_rig
 
     _import_rerun()
@@ -395,6 +406,8 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
                         ("command", "command/q"), ("target", "target/q"), ("truth", "truth/q"))}
     # the sensor: re-run (batched, inside the replay camera) or the recorded readings
     sensor, model_name, joints, readings, t_load = _sensor(path, rec, model, old, frames, t, joints)
+    # the model's readings of joints the recording's rig did not wire are ignored, said once
+    notes = [n for n in ((ignored_note(sensor, joints),) if sensor is not None else ()) if n]
     for k in ("sensor", "estimate", "command", "target"):
         if old[k] is None:
             old[k] = {n: np.full(len(frames), np.nan) for n in joints}
@@ -418,7 +431,8 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
     new = {"sensor": new_sensor, "sigma": new_sigma, "estimate": est, "smoothed": smoothed,
            "smoothed_sigma": smoothed_sigma}
     return ReplayResult(str(path), rec.truncated, joints, frames, t, old, new, loop_commands, model_name, timing,
-                        lr["events"] + [txt for _lvl, txt in lr["mem"].events])
+                        notes + lr["events"] + [txt for _lvl, txt in lr["mem"].events], list(rec.lost),
+                        list(rec.damaged))
 
 
 def _import_rerun() -> None:
@@ -466,7 +480,11 @@ def _sensor(path, rec, model, old: dict, frames: np.ndarray, t: np.ndarray, join
         else:
             sensor, model_name = JointSensor.load(model), str(model)
         t_load = time.perf_counter() - t_load0
-        joints = [n for n in (joints or sensor.joints) if n in sensor.joints]
+        unread = [n for n in joints if n not in sensor.joints]
+        if unread:
+            raise RecordingError(f"recording {path} holds joints {joints}; model {model_name} reads {sensor.joints}: "
+                                 f"no reading for {unread}; replay with a model trained on this rig's joints")
+        joints = list(joints or sensor.joints)
     else:
         if "sensor/q" not in rec:
             raise RecordingError(f"recording {path} has no sensor readings (sensor/q); pass --model to compute them")
@@ -738,6 +756,8 @@ def write_report(res: ReplayResult, out) -> list[Path]:
              f"({summ['wall_s']:.2f} s for {summ['recording_s']:.2f} s of recording)."]
     if res.truncated:
         lines += ["", f"**Truncated:** {summ['note']}."]
+    if res.lost:
+        lines += ["", f"**Damaged:** {summ['lost_note']}."]
     lines += ["", "| joint | rmse old | rmse new | rmse smoothed | command rms diff |", "|---|---|---|---|---|"]
     fmt = lambda v: "–" if v is None else f"{v:.4f}"
     for n, js in summ["joints"].items():
