@@ -25,15 +25,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from i2j.backtest import (CachedImages, Recipe, backtest, baseline, cnn_recipe, dedrift_recipe, knn_recipe,  # noqa: E402
+from i2j.evaluate.backtest import (CachedImages, Recipe, backtest, baseline, cnn_recipe, dedrift_recipe, knn_recipe,  # noqa: E402
                           level_recipe, mean_recipe, summary_table, table)
-from i2j.knn import KnnFeatures  # noqa: E402
+from i2j.sensor.knn import KnnFeatures  # noqa: E402
 
 
 def shipped_config(**over):
-    """Today's ccr-real flags (scripts/train_shipped.sh), trained on the photos before the origin."""
-    from i2j.preprocess import Preprocess
-    from i2j.train import TrainConfig, default_preprocess
+    """The ccr-real flags shipped with version 0.1.0 (half-life 150 over all, the forward block's
+    side offsets), trained on the photos before the origin."""
+    from i2j.learn.train import TrainConfig
+    from i2j.sensor.models import default_preprocess
+    from i2j.sensor.preprocess import Preprocess
 
     base = default_preprocess("fast").to_dict()
     base.update(width=64, height=48, crop=[0.25, 0.0, 1.0, 0.8])

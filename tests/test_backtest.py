@@ -1,4 +1,5 @@
-"""The nearest-neighbour reader (i2j.knn) and the rolling-origin backtest (i2j.backtest).
+"""The nearest-neighbour reader (i2j.sensor.knn, i2j.learn.knn_fit) and the rolling-origin backtest
+(i2j.evaluate.backtest).
 
 Synthetic photographs: a bright bar whose angle is the joint b, on a noisy background; the
 rig's drift is an offset added to the labels from some sample on. One test reads the real
@@ -11,10 +12,10 @@ import cv2
 import numpy as np
 import pytest
 
-from i2j.backtest import (CachedImages, Recipe, backtest, baseline, check_origins, knn_recipe, meets_targets, ratios,
-                          table)
-from i2j.knn import (KnnFeatures, adapt_knn, dedrift_labels, feature, features, fit_knn, fit_sigma, knn_values,
-                     neighbours, running_mean)
+from i2j.evaluate.backtest import (CachedImages, Recipe, backtest, baseline, check_origins, knn_recipe, meets_targets,
+                                   ratios, table)
+from i2j.learn.knn_fit import adapt_knn, dedrift_labels, fit_knn, fit_sigma, running_mean
+from i2j.sensor.knn import KnnFeatures, feature, features, knn_values, neighbours
 
 
 def bar_image(b: float, seed: int, w: int = 96, h: int = 72) -> np.ndarray:

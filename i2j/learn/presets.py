@@ -9,9 +9,15 @@ architecture's own input settings) and ``slack`` (``"sim"``: the simulated arm's
 - ``paper``: the CRV 2024 paper's recipe — VGG-16, frozen convolutions then fine-tuning, MSE,
   Adam, batch 16, 150 epochs.
 - ``default``: ours — the ``fast`` model, AdamW + cosine, recent samples weighted, photometric jitter.
-- ``ccr-real``: the shipped ``ccr-real`` model (docs/sensor.md) — ``default`` at 64×48 on the
-  arm's part of the frame, no augmentation, 30 epochs, the newest 100 samples' drift fitted as
-  sides (an offset each side of a split), one thread (its weights are reproducible bit for bit).
+- ``ccr-real``: the shipped ``ccr-real`` model (docs/sensor.md), chosen on the rolling-origin
+  backtest (docs/journal/backtest.md) — ``fast`` at 64×48 on the arm's part of the frame, no
+  augmentation, 30 epochs, one thread, trained on the newest 100 samples only with their labels
+  de-drifted (each side of b moved to the rig's state now), σ scaled on forward errors at 4
+  pseudo-origins 50 apart (its weights are reproducible bit for bit).
+- ``knn``: the nearest-neighbour reader (``arch = "knn"``) chosen on the backtest — 3-NN over the
+  newest 100, labels de-drifted over 5 a side, σ on forward errors at 4 pseudo-origins 50 apart.
+- ``baseline``: issue 16's reader, the bar of the backtest — 3-NN over the newest 100, σ on a
+  forward split of 20.
 - ``sim``: the shipped ``sim`` model — three ``fast`` members on the simulated rig's true joint
   values at 144×96, the slack zones collapsed, the paper's perturbations as augmentation, a value
   map of 40 knots and σ per 8 bands of the reading, 40 epochs, two threads.
@@ -30,12 +36,25 @@ PRESETS: dict[str, dict[str, Any]] = {
                   weight_decay=0.0, optimizer="adam", augment=[], jitter=0.0, recency_halflife=None,
                   cosine=False),
     "default": dict(_DEFAULT),
-    "ccr-real": dict(_DEFAULT, input_size=(64, 48), crop=[0.25, 0.0, 1.0, 0.8], recency_halflife=150.0, augment=[],
-                     jitter=0.0, epochs=30, forward_block=100, forward_correction="sides", threads=1, seed=0),
+    "ccr-real": dict(_DEFAULT, input_size=(64, 48), crop=[0.25, 0.0, 1.0, 0.8], recency_halflife=None, augment=[],
+                     jitter=0.0, epochs=30, threads=1, seed=0, window=100, dedrift=5, sigma_calib=50, sigma_history=4),
+    "knn": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=5, calib=50, history=4, adapt="shift")),
+    "baseline": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=0, calib=20, history=1)),
     "sim": dict(_DEFAULT, arch="fast_ensemble", model_options={"members": 3}, labels="true", input_size=(144, 96),
                 recency_halflife=None, augment=None, jitter=0.0, value_map=40, sigma_bins=8, slack="sim",
                 epochs=40, threads=2, seed=0),
 }
 
-#: keys of a preset that are not TrainConfig fields but resolved into them
-RECIPE_KEYS = ("input_size", "crop")
+#: keys of a preset that say which samples train and how σ is fitted (:mod:`i2j.learn.recipe`):
+#: ``window`` (the newest N before the end; 0: all), ``dedrift`` (labels de-drifted over N a side;
+#: 0: off), ``sigma_calib`` and ``sigma_history`` (σ scaled on the forward errors of the same recipe
+#: at ``sigma_history`` pseudo-origins ``sigma_calib`` samples apart; 0: off)
+DATA_KEYS = ("window", "dedrift", "sigma_calib", "sigma_history")
+#: keys of a preset that are not TrainConfig fields but resolved into them (or, DATA_KEYS, read by
+#: the recipe around the training)
+RECIPE_KEYS = ("input_size", "crop") + DATA_KEYS
+
+
+def data_options(preset: str) -> dict[str, int]:
+    """The preset's :data:`DATA_KEYS` that are set (an empty dict: plain training on every sample given)."""
+    return {k: int(v) for k, v in (PRESETS.get(preset) or {}).items() if k in DATA_KEYS and v}

@@ -5,7 +5,8 @@ Contents (a plain dict of tensors, numbers, strings, lists and dicts, so it load
 
     format, format_version      "i2j-checkpoint", 1
     arch, model_options         architecture name and constructor options
-    state_dict                  weights and buffers (out_offset / out_scale: rad per raw unit)
+    state_dict                  weights and buffers (out_offset / out_scale: rad per raw unit; empty for arch "knn")
+    knn                         arch "knn" only: the nearest-neighbour bank (i2j.sensor.knn.KnnReader.to_dict)
     preprocess                  :class:`i2j.sensor.preprocess.Preprocess` as a dict (input size, crop, ...)
     joints                      joint names, in output order
     config                      the training configuration (:class:`i2j.learn.train.TrainConfig` as a dict)
@@ -26,6 +27,7 @@ from typing import Any
 import torch
 
 from i2j.errors import CheckpointError
+from i2j.sensor.knn import KNN_ARCH
 from i2j.sensor.models import JointNet, build_model, canonical_arch
 from i2j.sensor.preprocess import Preprocess
 
@@ -73,11 +75,15 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def model_from_checkpoint(d: dict, path: str = "checkpoint", arch: str | None = None) -> JointNet:
-    """Build the checkpoint's model and load its weights, refusing any mismatch."""
+    """Build the checkpoint's model and load its weights, refusing any mismatch (None for a
+    nearest-neighbour checkpoint, arch ``knn``: no network, the bank is read by the sensor)."""
     stored = str(d["arch"])
-    if arch is not None and canonical_arch(arch) != canonical_arch(stored):
+    if arch is not None and (arch == KNN_ARCH) != (stored == KNN_ARCH) or (
+            arch is not None and stored != KNN_ARCH and canonical_arch(arch) != canonical_arch(stored)):
         raise CheckpointError(f"{path} holds a {stored!r} model, not {arch!r}: pass the matching --arch "
                               "or another checkpoint")
+    if stored == KNN_ARCH:
+        return None
     pre = Preprocess.from_dict(d["preprocess"])
     model = build_model(stored, len(d["joints"]), pre, **dict(d.get("model_options") or {}))
     sd = d["state_dict"]

@@ -26,8 +26,9 @@ import torch
 
 from i2j.sensor.checkpoint import load_checkpoint, model_from_checkpoint
 from i2j.errors import CheckpointError, SensorError
+from i2j.sensor.knn import KNN_ARCH, KnnReader, feature, small_feature
 from i2j.sensor.models import JointNet
-from i2j.sensor.preprocess import Preprocess
+from i2j.sensor.preprocess import Preprocess, check_image
 from i2j.sensor.readout import ReadOut
 
 #: σ (rad) above which a reading is blind (the camera cannot tell the joint there: tendon slack),
@@ -77,8 +78,11 @@ def resolve_model_path(name_or_path: str | os.PathLike) -> Path:
 class JointSensor:
     """Image → (value, σ) per joint, with the checkpoint's own preprocessing and calibration."""
 
-    def __init__(self, model: JointNet, checkpoint: dict, path: str | None = None, fast: bool = True) -> None:
-        self.model = model.eval()
+    def __init__(self, model: JointNet | None, checkpoint: dict, path: str | None = None, fast: bool = True) -> None:
+        # arch "knn": no network; the nearest-neighbour bank reads the prepared frames (i2j.sensor.knn)
+        self.knn = (KnnReader.from_dict(checkpoint.get("knn") or {}, len(checkpoint["joints"]), path or "checkpoint")
+                    if checkpoint["arch"] == KNN_ARCH else None)
+        self.model = model.eval() if model is not None else None
         self.path = path
         self.checkpoint = {k: v for k, v in checkpoint.items() if k not in ("state_dict", "train_state")}
         self.joints: list[str] = list(checkpoint["joints"])
@@ -102,11 +106,12 @@ class JointSensor:
             raise CheckpointError(f"{path or 'checkpoint'}: blind_sigma {self.blind_sigma!r} is not a positive number "
                                   "of rad: the file is damaged or not from 'i2j train'")
         self.blind_sigma = float(self.blind_sigma)
-        self.model = self.model.to(memory_format=torch.channels_last)
         self._run = self.model
-        self.compiled = "plain"
-        if fast:
-            self._try_trace()
+        self.compiled = "plain" if self.knn is None else "numpy"
+        if self.model is not None:
+            self.model = self._run = self.model.to(memory_format=torch.channels_last)
+            if fast:
+                self._try_trace()
 
     # ---------------------------------------------------------------------------------------
 
@@ -170,6 +175,10 @@ class JointSensor:
         if len(images) == 0:
             j = len(self.joints)
             return np.zeros((0, j)), np.zeros((0, j))
+        if self.knn is not None:  # the bank's own features of the whole frame (grey first)
+            for i, im in enumerate(images):
+                check_image(im, f"image {i}")
+            return self.readout(*self.knn.read_base(np.stack([feature(im, self.knn.spec) for im in images])))
         # checks every frame (check_image) on the way
         return self.predict_prepared(self.preprocess.batch_uint8(images))
 
@@ -187,6 +196,9 @@ class JointSensor:
         if len(b) == 0:
             j = len(self.joints)
             return np.zeros((0, j)), np.zeros((0, j))
+        if self.knn is not None:  # prepared frames are resized before grey: see i2j.sensor.knn.small_feature
+            feats = np.stack([small_feature(im, self.knn.spec) for im in b])
+            return self.readout(*self.knn.read_base(feats))
         x = self.preprocess.tensor(b)
         with torch.inference_mode():
             v, ls = self._run(x)

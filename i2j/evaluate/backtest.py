@@ -12,7 +12,10 @@ A *recipe* is a name and a function ``fit(ds, train_idx) -> reader``; a *reader*
 ``predict(images) -> (value, sigma)``, rad ``[N, J]`` in the data set's joint order (as
 :class:`i2j.sensor.JointSensor`); a recipe that adapts has ``adapt(reader, ds, adapt_idx,
 train_idx) -> reader``. ``ds`` is a :class:`rig.dataset.Dataset` (or anything with ``joints``,
-``labels()``, ``image(i)`` and ``len``).
+``labels()``, ``image(i)`` and ``len``). A preset (:mod:`i2j.learn.presets`) is a recipe by
+:func:`preset_recipe`; ``i2j backtest`` (i2j/cli/backtest.py) runs one beside the baseline. With
+``perturb`` the test block is read again under each of the paper's perturbations (:mod:`i2j.perturb`,
+seeded per sample as ``i2j evaluate --perturb`` does).
 """
 
 from __future__ import annotations
@@ -23,8 +26,10 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from i2j.knn import KnnFeatures, adapt_knn, features, fit_knn
-from i2j.metrics import per_joint
+from i2j.evaluate.metrics import per_joint
+from i2j.learn.knn_fit import adapt_knn, dedrift_labels, fit_knn, knn_options
+from i2j.learn.recipe import Relabelled
+from i2j.sensor.knn import KnnFeatures, features
 
 #: The figures the table shows per origin, and their mean over origins.
 KEYS = ("mae", "median", "lt_0.05", "cover_2s")
@@ -82,8 +87,22 @@ def check_origins(origins: Sequence[int], n: int, horizon: int, adapt: int) -> l
     return out
 
 
-def run_origin(ds, recipe: Recipe, origin: int, horizon: int = 100, adapt: int = 0, start: int = 0) -> dict:
-    """One origin: fit on ``start … origin−1``, adapt on the next ``adapt``, score on the rest."""
+def _score(reader, ds, test_idx: list[int], perturb: Sequence[str]) -> dict:
+    """The reader on ``test_idx``, clean and under each perturbation: ``{condition: (value, σ)}``."""
+    from i2j.perturb import PERTURBATIONS, perturb as apply
+
+    images = [ds.image(i) for i in test_idx]
+    out = {"clean": reader.predict(images)}
+    for name in perturb:
+        k = PERTURBATIONS.index(name)
+        out[name] = reader.predict([apply(im, name, np.random.default_rng([0, k, i])) for im, i in zip(images, test_idx)])
+    return out
+
+
+def run_origin(ds, recipe: Recipe, origin: int, horizon: int = 100, adapt: int = 0, start: int = 0,
+               perturb: Sequence[str] = ()) -> dict:
+    """One origin: fit on ``start … origin−1``, adapt on the next ``adapt``, score on the rest
+    (and under each of ``perturb``: ``"perturbed": {name: per-joint figures}``)."""
     train_idx = list(range(start, origin))
     stop = min(len(ds), origin + horizon)
     adapt_idx = list(range(origin, origin + adapt))
@@ -98,23 +117,36 @@ def run_origin(ds, recipe: Recipe, origin: int, horizon: int = 100, adapt: int =
         t1 = time.perf_counter()
         reader = recipe.adapt(reader, ds, adapt_idx, train_idx)
         adapt_s = time.perf_counter() - t1
-    value, sigma = reader.predict([ds.image(i) for i in test_idx])
+    read = _score(reader, ds, test_idx, perturb)
     truth = np.asarray(ds.labels(), np.float64)[test_idx]
-    return {"origin": origin, "train": [start, origin], "adapt": [origin, origin + adapt] if adapt else None,
-            "test": [origin + adapt, stop], "fit_s": fit_s, "adapt_s": adapt_s,
-            "joints": per_joint(value, sigma, truth, list(ds.joints)),
-            "pred": np.asarray(value, np.float64), "sigma": None if sigma is None else np.asarray(sigma, np.float64)}
+    value, sigma = read.pop("clean")
+    out = {"origin": origin, "train": [start, origin], "adapt": [origin, origin + adapt] if adapt else None,
+           "test": [origin + adapt, stop], "fit_s": fit_s, "adapt_s": adapt_s,
+           "joints": per_joint(value, sigma, truth, list(ds.joints)),
+           "pred": np.asarray(value, np.float64), "sigma": None if sigma is None else np.asarray(sigma, np.float64)}
+    if perturb:
+        out["perturbed"] = {c: per_joint(v, s, truth, list(ds.joints)) for c, (v, s) in read.items()}
+    return out
 
 
 def backtest(ds, recipe: Recipe, origins: Sequence[int] = (500, 600, 700), horizon: int = 100,
-             adapt: int = 0, start: int = 0) -> dict:
+             adapt: int = 0, start: int = 0, perturb: Sequence[str] = (), on_origin=None) -> dict:
     """Run ``recipe`` at every origin. Returns ``{"recipe", "adapt", "horizon", "origins": [per
-    origin :func:`run_origin`], "mean": {joint: {key: mean over origins}}}``."""
+    origin :func:`run_origin`], "mean": {joint: {key: mean over origins}}}`` (and with ``perturb``
+    ``"mean_perturbed": {name: {joint: {key: mean}}}``). ``on_origin(result)`` is called after each."""
     origins = check_origins(origins, len(ds), horizon, adapt)
-    per = [run_origin(ds, recipe, o, horizon, adapt, start) for o in origins]
+    per = []
+    for o in origins:
+        per.append(run_origin(ds, recipe, o, horizon, adapt, start, perturb))
+        if on_origin is not None:
+            on_origin(per[-1])
     joints = list(ds.joints)
     mean = {j: {k: float(np.mean([p["joints"][j][k] for p in per])) for k in KEYS} for j in joints}
-    return {"recipe": recipe.name, "adapt": adapt, "horizon": horizon, "origins": per, "mean": mean}
+    out = {"recipe": recipe.name, "adapt": adapt, "horizon": horizon, "origins": per, "mean": mean}
+    if perturb:
+        out["mean_perturbed"] = {c: {j: {k: float(np.mean([p["perturbed"][c][j][k] for p in per])) for k in KEYS}
+                                     for j in joints} for c in perturb}
+    return out
 
 
 def ratios(result: dict, baseline: dict, joint: str = "b") -> list[float]:
@@ -167,7 +199,7 @@ def table(results: Sequence[dict], baseline: dict, joint: str = "b") -> str:
 
 
 class KnnSensor:
-    """A :class:`i2j.knn.KnnReader` behind the reader interface: images in, value and σ out."""
+    """A :class:`i2j.sensor.knn.KnnReader` behind the reader interface: images in, value and σ out."""
 
     def __init__(self, reader, joints: Sequence[str]) -> None:
         self.reader, self.joints = reader, list(joints)
@@ -190,7 +222,7 @@ def knn_recipe(window: int = 100, k: int = 3, spec: KnnFeatures = KnnFeatures(),
                name: str | None = None) -> Recipe:
     """k-NN over the newest ``window`` samples before the origin (0: all of them), each side's
     reading corrected by the level of its newest ``level`` samples, its labels de-drifted over
-    ``dedrift`` samples a side ``iters`` times (:func:`i2j.knn.fit_knn`).
+    ``dedrift`` samples a side ``iters`` times (:func:`i2j.learn.knn_fit.fit_knn`).
     σ is calibrated on the ``calib`` samples after each of ``history`` pseudo-origins before
     the origin, read by the same reader fitted on the ``window`` before them. Its adaptation puts the new frames in the bank (the oldest dropped so the bank keeps its
     size), calibrates σ on them read from the old bank, and takes the level from the newest
@@ -221,10 +253,58 @@ def knn_recipe(window: int = 100, k: int = 3, spec: KnnFeatures = KnnFeatures(),
     return Recipe(label, fit, adapt)
 
 
+def knn_preset_recipe(options: dict, name: str) -> Recipe:
+    """:func:`knn_recipe` with a nearest-neighbour preset's options (:func:`i2j.learn.knn_fit.knn_options`)."""
+    o = knn_options(options)
+    return knn_recipe(window=o["window"], k=o["k"], spec=KnnFeatures.from_dict(o["features"]), weighting=o["weighting"],
+                      calib=o["calib"], level=o["level"], history=o["history"], dedrift=o["dedrift"],
+                      shift=o["adapt"] == "shift", name=name)
+
+
+def preset_recipe(name: str, workdir=None) -> Recipe:
+    """The recipe of the preset ``name`` (:data:`i2j.learn.presets.PRESETS`): a nearest-neighbour
+    preset as :func:`knn_preset_recipe`, any other as :func:`i2j.learn.recipe.train_preset` (its
+    window, de-drifted labels and σ on forward errors) on the samples before the origin, adapted
+    by :func:`i2j.learn.adapt.adapt_checkpoint`; its checkpoints go to ``workdir`` (needed)."""
+    from pathlib import Path
+
+    from i2j.learn.presets import PRESETS, data_options
+
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}: choose one of {', '.join(PRESETS)}")
+    if PRESETS[name].get("arch") == "knn":
+        return knn_preset_recipe(PRESETS[name].get("model_options"), name)
+    if workdir is None:
+        raise ValueError(f"preset {name!r} trains a network: give the backtest a workdir for its checkpoints")
+
+    def fit(ds, train_idx):
+        from i2j.learn.recipe import WindowFit, train_preset
+        from i2j.learn.train import TrainConfig
+
+        out = Path(workdir) / f"{name}-{train_idx[-1] + 1}.pt"
+        res = train_preset(ds, train_idx, None, TrainConfig.from_preset(name, joints=list(ds.joints)),
+                           WindowFit(**data_options(name)), out, progress=False)
+        res.sensor.checkpoint_path = out
+        return res.sensor
+
+    def adapt(sensor, ds, adapt_idx, train_idx):
+        from i2j.learn.adapt import adapt_checkpoint
+        from i2j.sensor import JointSensor
+
+        out = Path(sensor.checkpoint_path).with_name(Path(sensor.checkpoint_path).stem + f"-adapted{len(adapt_idx)}.pt")
+        adapt_checkpoint(str(sensor.checkpoint_path), ds, adapt_idx, out)
+        return JointSensor.load(out)
+
+    return Recipe(name, fit, adapt)
+
+
 def baseline() -> Recipe:
-    """Issue 16's baseline: 3-NN over the newest 100, grey, crop x 0.25–1 y 0–0.8, 32×24 area
-    resize, zero mean, unit norm, the mean b of the 3 nearest (σ on a forward split of 20)."""
-    return knn_recipe(name="3-NN over newest 100 (baseline)")
+    """Issue 16's baseline (the ``baseline`` preset): 3-NN over the newest 100, crop x 0.25–1 y
+    0–0.8, 32×24 area resize, grey, zero mean, unit norm, the mean b of the 3 nearest (σ on a
+    forward split of 20)."""
+    from i2j.learn.presets import PRESETS
+
+    return knn_preset_recipe(PRESETS["baseline"]["model_options"], "baseline (3-NN over newest 100)")
 
 
 # ------------------------------------------------------------------------------------------
@@ -232,17 +312,17 @@ def baseline() -> Recipe:
 
 
 def cnn_recipe(config, window: int = 0, val: int = 0, name: str = "cnn", workdir=None, adapt_config=None) -> Recipe:
-    """``i2j.train.train`` with ``config`` (a :class:`i2j.train.TrainConfig`) on the newest
+    """:func:`i2j.learn.train.train` with ``config`` (a :class:`i2j.learn.train.TrainConfig`) on the newest
     ``window`` samples before the origin (0: all), the newest ``val`` of them held out to
     validate and calibrate σ (0: none; the config's forward block or the training residuals
     calibrate it). With ``workdir`` each origin's checkpoint is written there; adaptation is
-    :func:`i2j.adapt.adapt_checkpoint` with ``adapt_config`` (needs ``workdir``)."""
+    :func:`i2j.learn.adapt.adapt_checkpoint` with ``adapt_config`` (needs ``workdir``)."""
     from pathlib import Path
 
     trained: dict[tuple[int, int, int], Any] = {}  # one training per sample range, shared by wrappers
 
     def fit(ds, train_idx):
-        from i2j.train import train
+        from i2j.learn.train import train
 
         key = (train_idx[0], train_idx[-1], len(train_idx))
         if key in trained:
@@ -256,7 +336,7 @@ def cnn_recipe(config, window: int = 0, val: int = 0, name: str = "cnn", workdir
         return res.sensor
 
     def adapt(sensor, ds, adapt_idx, train_idx):
-        from i2j.adapt import adapt_checkpoint
+        from i2j.learn.adapt import adapt_checkpoint
         from i2j.sensor import JointSensor
 
         src = getattr(sensor, "checkpoint_path", None)
@@ -348,35 +428,15 @@ def mean_recipe(recipes: Sequence[Recipe], weights: Sequence[float] | None = Non
 
 
 # ------------------------------------------------------------------------------------------
-# Training on de-drifted labels: the bank's labels moved to the rig's state now (i2j.knn).
-
-
-class Relabelled:
-    """A data set whose labels of some samples are replaced (the images are the same)."""
-
-    def __init__(self, ds, indices: Sequence[int], labels: np.ndarray) -> None:
-        self.ds, self.joints, self.root = ds, list(ds.joints), getattr(ds, "root", None)
-        self._labels = np.asarray(ds.labels(), np.float64).copy()
-        self._labels[list(indices)] = labels
-
-    def __len__(self) -> int:
-        return len(self.ds)
-
-    def labels(self, true: bool = False) -> np.ndarray:
-        return self.ds.labels(true) if true else self._labels.copy()
-
-    def image(self, i: int) -> np.ndarray:
-        return self.ds.image(i)
+# Training on de-drifted labels: the bank's labels moved to the rig's state now (i2j.learn.knn_fit).
 
 
 def dedrift_recipe(base: Recipe, window: int = 300, dedrift: int = 5, k: int = 3, spec: KnnFeatures = KnnFeatures(),
                    iters: int = 1, name: str | None = None) -> Recipe:
     """``base`` fitted on the newest ``window`` samples before the origin with their labels
-    de-drifted to the rig's state at the origin (:func:`i2j.knn.dedrift_labels`, nearest
+    de-drifted to the rig's state at the origin (:func:`i2j.learn.knn_fit.dedrift_labels`, nearest
     neighbours in ``spec``'s features). Its adaptation fits ``base`` afresh on those samples
-    and the new frames, the old labels moved to the new frames' state (:func:`i2j.knn.adapt_knn`)."""
-    from i2j.knn import dedrift_labels
-
+    and the new frames, the old labels moved to the new frames' state (:func:`i2j.learn.knn_fit.adapt_knn`)."""
     cache: dict[int, np.ndarray] = {}
 
     def window_of(train_idx):

@@ -1,129 +1,18 @@
-"""The nearest-neighbour reader: a joint value from the labelled photographs that look most alike.
+"""The nearest-neighbour reader's fits: σ on forward errors, de-drifted labels, adaptation, the checkpoint.
 
-The simplest reader of the real photographs, and the baseline every recipe is judged against
-(docs/journal/backtest.md): each image becomes a short vector (grey, cropped, area-resized,
-zero mean, unit norm), and a query reads the mean label of its ``k`` nearest vectors (Euclidean).
-Its σ comes from the neighbours' spread, scaled by a factor fitted so that 2σ holds the errors of
-a forward split (the newest samples of the window read from the older ones: what the next block
-will see, drift included).
-
-Pure numpy and OpenCV; images are BGR uint8 ``[H, W, 3]`` (or grey ``[H, W]``), labels rad
+The reader itself (features, the neighbour lookup, σ from the spread) is applied by
+:mod:`i2j.sensor.knn`; here it is fitted. The research behind each fit is in
+docs/journal/backtest.md. Features ``[N, D]`` float32 in time order (oldest first), labels rad
 ``[N, J]``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import Sequence
+from dataclasses import replace
 
-import cv2
 import numpy as np
 
-#: The baseline's look: crop x 0.25–1, y 0–0.8 of the frame, 32×24 area resize, grey.
-BASELINE_CROP = (0.25, 0.0, 1.0, 0.8)
-BASELINE_SIZE = (32, 24)
-KINDS = ("pixel", "grad", "pixel+grad")
-
-
-@dataclass(frozen=True)
-class KnnFeatures:
-    """How an image becomes a vector.
-
-    Attributes:
-        crop: ``(x0, y0, x1, y1)`` fractions of the frame's width and height.
-        size: ``(width, height)`` of the area resize, pixels.
-        kind: ``pixel`` (grey values), ``grad`` (Sobel x and y of the resized grey image) or
-            ``pixel+grad`` (both, each unit norm, concatenated).
-        blur: Gaussian σ in pixels of the resized image before the features (0: none).
-    """
-
-    crop: tuple[float, float, float, float] = BASELINE_CROP
-    size: tuple[int, int] = BASELINE_SIZE
-    kind: str = "pixel"
-    blur: float = 0.0
-
-    def __post_init__(self) -> None:
-        x0, y0, x1, y1 = self.crop
-        if not (0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1):
-            raise ValueError(f"crop {self.crop}: need 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1")
-        if self.size[0] < 2 or self.size[1] < 2:
-            raise ValueError(f"size {self.size}: at least 2x2 pixels")
-        if self.kind not in KINDS:
-            raise ValueError(f"kind {self.kind!r}: use one of {', '.join(KINDS)}")
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    v = v - v.mean()
-    n = float(np.linalg.norm(v))
-    return v / n if n > 0 else v
-
-
-def feature(image: np.ndarray, spec: KnnFeatures = KnnFeatures()) -> np.ndarray:
-    """One image → its feature vector, float32 ``[D]`` (each part zero mean, unit norm)."""
-    img = np.asarray(image)
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-    if img.ndim != 2 or img.size == 0:
-        raise ValueError(f"image of shape {np.shape(image)}: need [H, W, 3] BGR or [H, W] grey")
-    h, w = img.shape
-    x0, y0, x1, y1 = spec.crop
-    img = img[int(round(y0 * h)): max(int(round(y1 * h)), int(round(y0 * h)) + 1),
-              int(round(x0 * w)): max(int(round(x1 * w)), int(round(x0 * w)) + 1)]
-    small = cv2.resize(img, spec.size, interpolation=cv2.INTER_AREA).astype(np.float32)
-    if spec.blur > 0:
-        small = cv2.GaussianBlur(small, (0, 0), spec.blur)
-    parts = []
-    if spec.kind in ("pixel", "pixel+grad"):
-        parts.append(_unit(small.ravel()))
-    if spec.kind in ("grad", "pixel+grad"):
-        gx = cv2.Sobel(small, cv2.CV_32F, 1, 0, ksize=3)
-        gy = cv2.Sobel(small, cv2.CV_32F, 0, 1, ksize=3)
-        parts.append(_unit(np.concatenate([gx.ravel(), gy.ravel()])))
-    return np.concatenate(parts).astype(np.float32)
-
-
-def features(images: Sequence[np.ndarray], spec: KnnFeatures = KnnFeatures()) -> np.ndarray:
-    """Images → float32 ``[N, D]``."""
-    return np.stack([feature(im, spec) for im in images]) if len(images) else np.zeros((0, 0), np.float32)
-
-
-def neighbours(train: np.ndarray, query: np.ndarray, k: int, exclude_self: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Indices ``[M, k]`` into ``train`` of each query's k nearest, and their distances ``[M, k]``.
-
-    ``exclude_self``: ``query`` is ``train`` itself and each sample may not be its own neighbour
-    (leave-one-out).
-    """
-    d2 = (query * query).sum(1)[:, None] + (train * train).sum(1)[None, :] - 2.0 * query @ train.T
-    d2 = np.maximum(d2, 0.0)
-    if exclude_self:
-        np.fill_diagonal(d2, np.inf)
-    k = min(k, train.shape[0] - int(exclude_self))
-    if k < 1:
-        raise ValueError("nearest neighbours need at least one other training sample")
-    idx = np.argpartition(d2, k - 1, axis=1)[:, :k]
-    dist = np.take_along_axis(d2, idx, 1)
-    order = np.argsort(dist, axis=1)
-    idx, dist = np.take_along_axis(idx, order, 1), np.sqrt(np.take_along_axis(dist, order, 1))
-    return idx, dist
-
-
-def knn_values(labels: np.ndarray, idx: np.ndarray, dist: np.ndarray, weighting: str = "uniform") -> tuple[np.ndarray, np.ndarray]:
-    """The neighbours' labels → value ``[M, J]`` (their (weighted) mean) and spread ``[M, J]``.
-
-    ``weighting``: ``uniform`` or ``inverse`` (weights 1 / distance). The spread is the
-    (weighted) standard deviation of the neighbours' labels about the value, rad.
-    """
-    lab = labels[idx]  # [M, k, J]
-    if weighting == "uniform":
-        w = np.ones(idx.shape, np.float64)
-    elif weighting == "inverse":
-        w = 1.0 / np.maximum(dist, 1e-6)
-    else:
-        raise ValueError(f"weighting {weighting!r}: use 'uniform' or 'inverse'")
-    w = w / w.sum(1, keepdims=True)
-    value = (w[:, :, None] * lab).sum(1)
-    spread = np.sqrt((w[:, :, None] * (lab - value[:, None, :]) ** 2).sum(1))
-    return value, spread
+from i2j.sensor.knn import KnnFeatures, KnnReader, knn_values, neighbours
 
 
 def fit_sigma(err: np.ndarray, spread: np.ndarray, target: float = 0.95) -> tuple[float, float]:
@@ -137,51 +26,6 @@ def fit_sigma(err: np.ndarray, spread: np.ndarray, target: float = 0.95) -> tupl
     base = np.sqrt(np.asarray(spread, np.float64) ** 2 + floor ** 2)
     scale = float(np.quantile(a / (2.0 * base), target))
     return max(scale, 1e-3), floor
-
-
-@dataclass
-class KnnReader:
-    """A fitted nearest-neighbour reader of one or more joints.
-
-    Attributes:
-        spec: the feature settings.
-        k: neighbours per reading.
-        weighting: ``uniform`` or ``inverse``.
-        bank: feature vectors of the labelled images, ``[N, D]``.
-        labels: their labels, rad ``[N, J]``.
-        split: per joint, the reading that divides its two sides (each tendon of a joint drifts
-            on its own), rad ``[J]``.
-        offset: per side and joint, subtracted from the reading: the bank's newest samples'
-            mean leave-one-out residual (where the rig is now against the bank's average), rad
-            ``[2, J]`` (zeros: no level correction).
-        scale, floor: per joint, σ = scale·√(spread² + floor²) (rad; :func:`fit_sigma`).
-    """
-
-    spec: KnnFeatures
-    k: int
-    weighting: str
-    bank: np.ndarray
-    labels: np.ndarray
-    split: np.ndarray
-    offset: np.ndarray
-    scale: np.ndarray
-    floor: np.ndarray
-
-    def read_raw(self, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Feature vectors ``[M, D]`` → the level-corrected value and the neighbours' spread, rad ``[M, J]``."""
-        idx, dist = neighbours(self.bank, feats, self.k)
-        v, spread = knn_values(self.labels, idx, dist, self.weighting)
-        side = (v >= self.split[None, :]).astype(int)
-        return v - np.take_along_axis(self.offset, side, 0), spread
-
-    def read(self, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Feature vectors ``[M, D]`` → value and σ, rad ``[M, J]``."""
-        v, spread = self.read_raw(feats)
-        return v, self.scale * np.sqrt(spread ** 2 + self.floor ** 2)
-
-    def predict(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """Images → value and σ, rad ``[M, J]``."""
-        return self.read(features(images, self.spec))
 
 
 def level_offsets(bank: np.ndarray, labels: np.ndarray, k: int, weighting: str, newest: int,
@@ -340,3 +184,90 @@ def adapt_knn(reader: KnnReader, feats: np.ndarray, labels: np.ndarray, target: 
     floor = np.maximum([f[1] for f in fits], reader.floor)
     return replace(reader, bank=np.concatenate([reader.bank, feats]), labels=np.concatenate([moved, labels]),
                    offset=np.zeros_like(reader.offset), scale=scale, floor=floor)
+
+
+# ------------------------------------------------------------------------------------------
+# The reader as a sensor: a checkpoint of arch "knn" (i2j.sensor.JointSensor serves it).
+
+#: The options of a nearest-neighbour recipe (``model_options`` of an ``arch = "knn"`` preset) and
+#: their defaults: issue 16's baseline.
+#: ``adapt``: how a backtest adapts it to new frames — ``bank`` (the new frames replace the oldest)
+#: or ``shift`` (:func:`adapt_knn`: the bank's labels moved to the new frames' state, the frames added).
+KNN_OPTIONS = dict(window=100, k=3, dedrift=0, calib=20, history=1, weighting="uniform", level=0,
+                   features=KnnFeatures().to_dict(), adapt="bank")
+
+
+def knn_options(options: dict | None) -> dict:
+    """``options`` on top of :data:`KNN_OPTIONS`; refuses unknown keys."""
+    from i2j.errors import TrainError
+
+    out = dict(KNN_OPTIONS, **(options or {}))
+    bad = [k for k in out if k not in KNN_OPTIONS]
+    if bad:
+        raise TrainError(f"unknown nearest-neighbour options {bad}: use {', '.join(KNN_OPTIONS)}")
+    return out
+
+
+def fit_knn_options(feats: np.ndarray, labels: np.ndarray, options: dict) -> KnnReader:
+    """:func:`fit_knn` on the newest ``window + calib·history`` samples, with ``options``
+    (:func:`knn_options`)."""
+    o = knn_options(options)
+    n = o["window"] + o["calib"] * o["history"] if o["window"] else len(feats)
+    return fit_knn(feats[-n:], labels[-n:], KnnFeatures.from_dict(o["features"]), o["k"], o["weighting"], o["calib"],
+                   level=o["level"], window=o["window"], history=o["history"], dedrift=o["dedrift"])
+
+
+def knn_checkpoint(reader: KnnReader, joints: list[str], options: dict, provenance: dict | None = None) -> dict:
+    """The checkpoint dict of a fitted reader (arrays as tensors; σ's scale per joint in
+    ``calibration``, as a network's)."""
+    import torch
+
+    from i2j.sensor.knn import KNN_ARCH
+    from i2j.sensor.readout import SIGMA_FLOOR_RAD
+
+    spec = reader.spec
+    knn = reader.to_dict()
+    knn["bank"] = torch.from_numpy(np.ascontiguousarray(knn["bank"]))
+    knn["labels"] = torch.from_numpy(np.ascontiguousarray(knn["labels"]))
+    pre = {"width": spec.size[0], "height": spec.size[1], "interpolation": "area", "crop": list(spec.crop),
+           "color": "bgr", "mean": None, "std": None}
+    o = knn_options(options)
+    on = (f"forward errors at {o['history']} pseudo-origins {o['calib']} apart" if o["calib"]
+          else "leave-one-out residuals (optimistic)")
+    cal = {j: {"sigma_scale": float(reader.scale[i]), "sigma_floor": SIGMA_FLOOR_RAD, "on": on,
+               "knn_floor": float(reader.floor[i])} for i, j in enumerate(joints)}
+    return {"arch": KNN_ARCH, "model_options": {}, "state_dict": {}, "preprocess": pre, "joints": list(joints),
+            "knn": knn, "calibration": cal, "config": {"arch": KNN_ARCH, "knn": o}, "history": [],
+            "provenance": dict(provenance or {})}
+
+
+def train_knn(ds, train_idx, options: dict | None, out=None, progress: bool = False) -> tuple[dict, KnnReader]:
+    """Fit a reader on samples ``train_idx`` of ``ds`` (time order) and, with ``out``, write its
+    checkpoint. Returns ``(checkpoint dict, reader)``."""
+    from i2j.errors import TrainError
+    from i2j.sensor.checkpoint import save_checkpoint
+    from i2j.sensor.knn import features
+
+    o = knn_options(options)
+    idx = list(train_idx)
+    n = o["window"] + o["calib"] * o["history"] if o["window"] else len(idx)
+    idx = idx[-n:]
+    if len(idx) < o["k"] + 2:
+        raise TrainError(f"a {o['k']}-NN reader needs at least {o['k'] + 2} training samples, got {len(idx)}")
+    spec = KnnFeatures.from_dict(o["features"])
+    images = ds.images(idx) if hasattr(ds, "images") else (ds.image(i) for i in idx)
+    if progress:
+        import sys
+
+        from tqdm import tqdm
+
+        images = tqdm(images, total=len(idx), desc="features", unit="img", file=sys.stderr, leave=False)
+    feats = features(list(images), spec)
+    labels = np.asarray(ds.labels(), np.float64)[idx]
+    reader = fit_knn_options(feats, labels, o)
+    prov = {"dataset_name": str(getattr(ds, "root", "") or "").rstrip("/").split("/")[-1],
+            "train_range": [int(idx[0]), int(idx[-1]) + 1], "bank": [int(idx[-len(reader.bank)]), int(idx[-1]) + 1]}
+    d = knn_checkpoint(reader, list(ds.joints), o, prov)
+    if out is not None:
+        save_checkpoint(out, d)
+    return d, reader

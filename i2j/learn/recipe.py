@@ -1,0 +1,139 @@
+"""A preset's data side around a training: which samples train, their labels, and σ on forward errors.
+
+A preset (:mod:`i2j.learn.presets`) may carry :data:`i2j.learn.presets.DATA_KEYS`: ``window`` (train
+on the newest N samples given), ``dedrift`` (their labels moved to the rig's state at the newest,
+:func:`i2j.learn.knn_fit.dedrift_labels` in the nearest-neighbour features), and ``sigma_calib`` /
+``sigma_history`` (σ's scale fitted so that 2σ holds 95 % of the errors the same recipe makes on
+the next ``sigma_calib`` samples after each of ``sigma_history`` pseudo-origins inside the data —
+what the next block will suffer, drift included; the model's own validation or training
+residuals ignore the drift). The research behind it: docs/journal/backtest.md. Arch ``knn``
+presets are fitted by :func:`i2j.learn.knn_fit.train_knn`; :func:`train_preset` dispatches.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from i2j.learn.knn_fit import dedrift_labels, train_knn
+from i2j.learn.train import TrainConfig, TrainResult, train
+from i2j.sensor.checkpoint import read_checkpoint, save_checkpoint
+from i2j.sensor.knn import KNN_ARCH, KnnFeatures, features
+
+#: The share of forward errors 2σ is fitted to hold.
+SIGMA_COVER = 0.95
+
+
+class Relabelled:
+    """A data set whose labels of some samples are replaced (the images are the same)."""
+
+    def __init__(self, ds, indices: Sequence[int], labels: np.ndarray) -> None:
+        self.ds, self.joints, self.root = ds, list(ds.joints), getattr(ds, "root", None)
+        self.meta = getattr(ds, "meta", {})
+        self._labels = np.asarray(ds.labels(), np.float64).copy()
+        self._labels[list(indices)] = labels
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def labels(self, true: bool = False) -> np.ndarray:
+        return self.ds.labels(true) if true else self._labels.copy()
+
+    def image(self, i: int) -> np.ndarray:
+        return self.ds.image(i)
+
+
+@dataclass
+class WindowFit:
+    """How a recipe's samples are chosen and labelled (:data:`i2j.learn.presets.DATA_KEYS`)."""
+
+    window: int = 0
+    dedrift: int = 0
+    sigma_calib: int = 0
+    sigma_history: int = 0
+
+    def samples(self, train_idx: Sequence[int]) -> list[int]:
+        return list(train_idx[-self.window:]) if self.window else list(train_idx)
+
+
+def dedrifted(ds, idx: Sequence[int], m: int, cache: dict | None = None):
+    """``ds`` with the labels of ``idx`` de-drifted over ``m`` samples a side (3-NN in the baseline's
+    features); ``cache`` keeps features by sample index across calls."""
+    cache = {} if cache is None else cache
+    missing = [i for i in idx if i not in cache]
+    for i, f in zip(missing, features([ds.image(i) for i in missing], KnnFeatures())):
+        cache[i] = f
+    y = np.asarray(ds.labels(), np.float64)[list(idx)]
+    moved = dedrift_labels(np.stack([cache[i] for i in idx]), y, 3, "uniform", m, np.median(y, 0))
+    return Relabelled(ds, idx, moved)
+
+
+def fit_window(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit, out, progress: bool = False,
+               cache: dict | None = None) -> TrainResult:
+    """One training of ``config`` on ``how``'s window of ``train_idx`` (labels de-drifted), σ
+    as :func:`i2j.learn.train.train` fits it (training residuals: no validation set)."""
+    idx = how.samples(train_idx)
+    data = dedrifted(ds, idx, how.dedrift, cache) if how.dedrift else ds
+    return train(data, idx, None, config, out=out, progress=progress)
+
+
+def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit, cache: dict | None = None,
+                   progress: bool = False) -> tuple[np.ndarray, int]:
+    """Per joint, the factor on the served σ that makes 2σ hold :data:`SIGMA_COVER` of the
+    forward errors: at pseudo-origins ``n − sigma_calib·i`` (i = 1 … ``sigma_history``) the recipe
+    is fitted on the samples before and reads the next ``sigma_calib``. Returns ``(factor [J],
+    errors used)``."""
+    n, z = len(train_idx), []
+    for i in range(1, how.sigma_history + 1):
+        p = n - how.sigma_calib * i
+        if len(how.samples(train_idx[:p])) < 2 * how.sigma_calib:
+            break
+        res = fit_window(ds, train_idx[:p], config, how, None, progress, cache)
+        nxt = list(train_idx[p:p + how.sigma_calib])
+        v, s = res.sensor.predict([ds.image(j) for j in nxt])
+        z.append(np.abs(v - np.asarray(ds.labels(), np.float64)[nxt]) / np.maximum(s, 1e-9))
+    if not z:
+        return np.ones(len(ds.joints)), 0
+    z = np.concatenate(z)
+    return np.maximum(np.quantile(z, SIGMA_COVER, axis=0) / 2.0, 1e-3), len(z)
+
+
+def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: TrainConfig, how: WindowFit,
+                 out: str | os.PathLike | None, progress: bool = True, resume: bool = False,
+                 knn_options: dict | None = None) -> TrainResult:
+    """The whole recipe: a nearest-neighbour reader (``config.arch == "knn"``), a plain
+    :func:`i2j.learn.train.train` (no data keys), or the window, de-drifted labels and σ on
+    forward errors. The checkpoint records the data keys under ``provenance.recipe``."""
+    import time
+
+    from i2j.sensor import JointSensor
+
+    t0 = time.time()
+    if config.arch == KNN_ARCH:
+        d, _ = train_knn(ds, train_idx, knn_options if knn_options is not None else config.model_options, out, progress)
+        return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), [], d["calibration"],
+                           time.time() - t0)
+    if not (how.window or how.dedrift or how.sigma_history):
+        return train(ds, train_idx, val_idx, config, out=out, progress=progress, resume=resume)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(out) if out else Path(tmp) / "model.pt"
+        cache: dict = {}
+        res = fit_window(ds, train_idx, config, how, path, progress, cache)
+        d = read_checkpoint(path)
+        if how.sigma_history and how.sigma_calib:
+            factor, n = forward_factor(ds, train_idx, config, how, cache, progress=False)
+            for j, name in enumerate(ds.joints):
+                c = d["calibration"][name]
+                c.update(sigma_scale=float(c["sigma_scale"] * factor[j]), forward_factor=float(factor[j]),
+                         on=f"forward errors at {how.sigma_history} pseudo-origins {how.sigma_calib} apart ({n} errors)")
+        d["provenance"]["recipe"] = {"window": how.window, "dedrift": how.dedrift, "sigma_calib": how.sigma_calib,
+                                     "sigma_history": how.sigma_history}
+        if out:
+            save_checkpoint(path, d)
+        return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), res.history, d["calibration"],
+                           time.time() - t0)
