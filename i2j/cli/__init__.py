@@ -18,12 +18,12 @@ import argparse
 import json
 import sys
 
-from i2j.cli import adapt, bench, calibrate, coupled_map, dataset, evaluate, replay, rig, servo, train
+from i2j.cli import adapt, backtest, bench, calibrate, coupled_map, dataset, evaluate, replay, rig, servo, train
 from i2j.cli.common import finite, print_text
 
 #: the command groups, in the order ``i2j --help`` lists them
 GROUPS = (servo.register_demo, dataset, train, evaluate, adapt, coupled_map, servo.register_servo, calibrate,
-          replay, rig, bench)
+          replay, rig, backtest, bench)
 
 
 def _version() -> str:

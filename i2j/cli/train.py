@@ -18,7 +18,9 @@ def register(sub) -> None:
     p.add_argument("--preset", default="default", choices=list(PRESETS),
                    help="the recipe: default (ours) | paper (VGG-16, the paper's) | ccr-real | sim (the shipped "
                         "models'); the options below override it")
-    p.add_argument("--arch", help="fast | vgg16 | fast_ensemble | a comparison backbone (default: the preset's)")
+    p.add_argument("--arch", help="fast | vgg16 | fast_ensemble | a comparison backbone | knn (nearest neighbours; "
+                                  "the knn preset's options unless --preset names another knn preset) "
+                                  "(default: the preset's)")
     p.add_argument("--weights", help="local VGG-16 ImageNet weights file (torchvision layout) for --arch vgg16")
     p.add_argument("--epochs", type=int, help="epochs, both stages together (default: the preset's)")
     p.add_argument("--seed", type=int, help="seed (default: the preset's, 0)")
@@ -65,7 +67,7 @@ def _overrides(args: argparse.Namespace, joints: list[str], preset_options: dict
 
     over: dict[str, Any] = {}
     if args.arch:
-        over["arch"] = canonical_arch(args.arch)
+        over["arch"] = "knn" if args.arch.lower() == "knn" else canonical_arch(args.arch)
     for k in ("epochs", "seed", "weights", "batch_size", "lr", "threads", "labels", "forward_block", "forward_sigma",
               "forward_correction", "jitter", "sigma_bins", "value_loss", "value_map"):
         if getattr(args, k, None) is not None:
@@ -115,7 +117,8 @@ def train_config(args: argparse.Namespace, joints: list[str]):
 
 def train(args: argparse.Namespace) -> dict:
     from i2j.learn.data import index_ranges, parse_range
-    from i2j.learn.train import train as run_training
+    from i2j.learn.presets import PRESETS, data_options
+    from i2j.learn.recipe import WindowFit, train_preset
     from rig.dataset import Dataset
 
     ds = Dataset(args.data)
@@ -126,8 +129,11 @@ def train(args: argparse.Namespace) -> dict:
         held = set(va or [])
         tr = [i for i in range(n) if i not in held]
     cfg = train_config(args, list(ds.joints))
-    res = run_training(ds, tr, va, cfg, args.out, progress=not getattr(args, "no_progress", False), resume=args.resume)
+    preset = PRESETS.get(cfg.preset) or {}
+    knn = (preset.get("model_options") if preset.get("arch") == "knn" else PRESETS["knn"]["model_options"])
+    res = train_preset(ds, tr, va, cfg, WindowFit(**data_options(cfg.preset)), args.out,
+                       progress=not getattr(args, "no_progress", False), resume=args.resume, knn_options=knn)
     return {"checkpoint": str(res.checkpoint_path), "arch": cfg.arch, "preset": cfg.preset, "epochs": len(res.history),
             "train_range": index_ranges(tr), "val_range": index_ranges(va or []), "seconds": round(res.seconds, 1),
-            "joints": {j: {"val_mae": c["mae"], "sigma_scale": c["sigma_scale"], "cover_2s": c["cover_2s"]}
-                       for j, c in res.calibration.items()}}
+            "joints": {j: {"val_mae": c.get("mae"), "sigma_scale": c["sigma_scale"], "cover_2s": c.get("cover_2s"),
+                           "sigma_on": c.get("on")} for j, c in res.calibration.items()}}

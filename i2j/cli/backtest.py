@@ -1,0 +1,89 @@
+"""``i2j backtest``: a recipe (preset) on the rolling-origin backtest, beside the 3-NN baseline."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from i2j.cli.common import add_command
+
+
+def register(sub) -> None:
+    from i2j.learn.presets import PRESETS  # the table alone: no torch
+
+    p = add_command(sub, "backtest", backtest, "a recipe on the rolling-origin backtest, beside the 3-NN baseline")
+    p.add_argument("--data", required=True, help="data-set folder, samples in time order (e.g. the real photographs)")
+    p.add_argument("--origins", default="500,600,700", help="comma list of origins (0-based sample indices)")
+    p.add_argument("--preset", "--recipe", dest="preset", default="knn", choices=list(PRESETS),
+                   help="the recipe: a preset of 'i2j train' (default knn; baseline is the 3-NN bar itself)")
+    p.add_argument("--adapt", type=int, default=0, help="adapt on the first N frames after each origin, score the rest")
+    p.add_argument("--horizon", type=int, default=100, help="frames after each origin (default 100)")
+    p.add_argument("--perturb", help="also read the test blocks under the paper's perturbations: 'all' or a comma list")
+    p.add_argument("--report", help="folder for backtest.md, backtest.json and backtest.png")
+    p.add_argument("--workdir", help="where a network recipe's checkpoints go (default: a temporary folder)")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads of a network recipe (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def _origins(text: str) -> list[int]:
+    from i2j.errors import EvaluationError
+
+    try:
+        return [int(o) for o in text.split(",") if o.strip()]
+    except ValueError:
+        raise EvaluationError(f"--origins {text!r} is not a comma list of sample indices (e.g. 500,600,700)") from None
+
+
+def _run(args, ds, origins, perturb, workdir):
+    from tqdm import tqdm
+
+    from i2j.evaluate.backtest import backtest as run, baseline, preset_recipe
+
+    recipe = preset_recipe(args.preset, workdir)
+    bar = tqdm(total=2 * len(origins), desc="backtest", unit="origin", file=sys.stderr, disable=args.no_progress)
+
+    def tick(p):
+        bar.set_postfix_str(f"origin {p['origin']}: b {p['joints'].get('b', next(iter(p['joints'].values())))['mae']:.3f}")
+        bar.update(1)
+
+    try:
+        base = run(ds, baseline(), origins, args.horizon, args.adapt, on_origin=tick)
+        res = base if args.preset == "baseline" and not perturb else run(
+            ds, recipe, origins, args.horizon, args.adapt, perturb=perturb, on_origin=tick)
+        if res is base:
+            bar.update(len(origins))
+    finally:
+        bar.close()
+    return res, base
+
+
+def backtest(args: argparse.Namespace) -> dict:
+    """``i2j backtest --data DIR --origins 500,600,700 [--preset NAME] [--adapt 20] [--perturb all]``."""
+    import tempfile
+
+    from i2j.errors import EvaluationError
+    from i2j.evaluate.backtest import CachedImages, check_origins
+    from i2j.evaluate.backtest_report import markdown, summary, write_report
+    from i2j.perturb import parse_names
+    from rig.dataset import Dataset
+
+    ds = CachedImages(Dataset(args.data))
+    origins = _origins(args.origins)
+    try:
+        check_origins(origins, len(ds), args.horizon, args.adapt)
+    except ValueError as e:
+        raise EvaluationError(f"--origins: {e}") from None
+    perturb = parse_names(args.perturb) if args.perturb else []
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+    with tempfile.TemporaryDirectory() as tmp:
+        res, base = _run(args, ds, origins, perturb, args.workdir or tmp)
+    joints = [j for j in ("b", "a") if j in ds.joints] or list(ds.joints)
+    command = ("i2j backtest --data DATA --origins " + ",".join(map(str, origins)) + f" --preset {args.preset}"
+               + (f" --adapt {args.adapt}" if args.adapt else "") + (f" --perturb {args.perturb}" if perturb else ""))
+    s = write_report(args.report, res, base, joints, command) if args.report else summary(res, base, joints)
+    if not args.json:
+        print(markdown(res, base, joints, command))
+        s["_printed"] = True
+    return s

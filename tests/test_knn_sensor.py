@@ -1,0 +1,85 @@
+"""The nearest-neighbour reader as a sensor: ``i2j train --arch knn``, a checkpoint JointSensor
+loads (no network), readings and σ on frames, the loop, evaluate and the benchmark with it."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from i2j.cli import main
+
+
+@pytest.fixture(scope="module")
+def sim_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("knn") / "sim"
+    assert main(["dataset", "simulate", "--out", str(out), "--n", "260", "--seed", "3"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def knn_model(sim_data, tmp_path_factory):
+    path = tmp_path_factory.mktemp("knn-model") / "knn.pt"
+    assert main(["train", "--arch", "knn", "--data", str(sim_data), "--out", str(path), "--train-range", "0:220",
+                 "--no-progress", "--json"]) == 0
+    return path
+
+
+def test_a_knn_checkpoint_loads_without_a_network_and_reads_frames(knn_model, sim_data):
+    from i2j.sensor import JointSensor
+    from i2j.sensor.checkpoint import read_checkpoint
+    from rig.dataset import Dataset
+
+    d = read_checkpoint(knn_model)
+    assert d["arch"] == "knn" and d["state_dict"] == {} and d["knn"]["bank"].shape[0] == 100
+    assert "forward errors" in d["calibration"]["b"]["on"]
+    s = JointSensor.load(knn_model)
+    assert s.model is None and s.arch == "knn" and s.joints == ["a", "b"]
+    ds = Dataset(sim_data)
+    test = list(range(220, 260))
+    v, sig = s.predict([ds.image(i) for i in test])
+    y = ds.labels()[test]
+    assert v.shape == sig.shape == (40, 2) and (sig > 0).all()
+    # it reads the joints far better than their mean over the bank would
+    for j in range(2):
+        err = np.abs(v[:, j] - y[:, j]).mean()
+        assert err < 0.5 * np.abs(y[:, j] - ds.labels()[120:220, j].mean()).mean()
+    # the value is the mean of the 3 nearest labels in the bank, σ from their spread, calibrated
+    bank_labels = np.asarray(d["knn"]["labels"])
+    assert all(bank_labels[:, 1].min() - 1e-9 <= x <= bank_labels[:, 1].max() + 1e-9 for x in v[:, 1])
+    # frames prepared elsewhere (replay's path) read the same, but for a grey level's rounding
+    vp, _ = s.predict_prepared(s.preprocess.batch_uint8([ds.image(i) for i in test]))
+    assert np.median(np.abs(vp - v)) == 0.0
+    m = s.measure(type("F", (), {"image": ds.image(230), "t": 1.5, "index": 7})())
+    assert m.t == 1.5 and set(m.q) == {"a", "b"} and m.sigma["b"] > 0
+
+
+def test_a_damaged_knn_bank_is_refused(knn_model, tmp_path):
+    import torch
+
+    from i2j.errors import CheckpointError
+    from i2j.sensor import JointSensor
+    from i2j.sensor.checkpoint import read_checkpoint, save_checkpoint
+
+    d = read_checkpoint(knn_model)
+    d["knn"]["labels"] = d["knn"]["labels"][:, :1]
+    save_checkpoint(tmp_path / "bad.pt", d)
+    with pytest.raises(CheckpointError, match="nearest-neighbour bank does not fit"):
+        JointSensor.load(tmp_path / "bad.pt")
+    d["knn"] = {"bank": torch.zeros(3)}
+    save_checkpoint(tmp_path / "bad2.pt", d)
+    assert main(["evaluate", "--model", str(tmp_path / "bad2.pt"), "--data", str(tmp_path)]) == 2
+
+
+def test_evaluate_bench_and_servo_take_a_knn_model(knn_model, sim_data, capsys):
+    assert main(["evaluate", "--model", str(knn_model), "--data", str(sim_data), "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert ev["count"] == 260 and ev["joints"]["b"]["mae"] < 1.0
+    assert main(["bench", "sensor", "--quick", "--model", str(knn_model), "--json"]) in (0, 1)
+    b = json.loads(capsys.readouterr().out)
+    assert b["models"]["fast"]["arch"] == "knn" and b["models"]["fast"]["p50_ms"] > 0
+    code = main(["servo", "--rig", "sim", "--model", str(knn_model), "--target", "b=-1.0", "--timeout", "4", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code in (0, 1) and out["frames"] > 10
+    assert np.isfinite(out["joints"]["b"]["final"])
