@@ -91,6 +91,22 @@ def test_neighbours_are_the_nearest_and_leave_one_out_skips_self():
     assert v[0, 0] == pytest.approx(1.0) and spread[0, 0] == pytest.approx(1.0)
 
 
+def test_a_trimmed_distance_ignores_an_occluded_part():
+    rng = np.random.default_rng(2)
+    train = rng.normal(0, 1, (20, 100)).astype(np.float32)
+    query = train[[7]] + rng.normal(0, 0.05, (1, 100)).astype(np.float32)
+    query[0, :8] = 30.0  # an occluder over 8 % of the features
+    plain, _ = neighbours(train, query, 1)
+    trimmed, dist = neighbours(train, query, 1, trim=0.1)
+    assert plain[0, 0] != 7  # the occluder picks the plain distance's neighbour; the trimmed one is not fooled
+    assert trimmed[0, 0] == 7 and dist[0, 0] < 1.0
+    # trimming leaves the ranking of an unoccluded query alone
+    clean = train[[3]] + rng.normal(0, 0.05, (1, 100)).astype(np.float32)
+    assert neighbours(train, clean, 3, trim=0.1)[0][0, 0] == neighbours(train, clean, 3)[0][0, 0] == 3
+    with pytest.raises(ValueError, match="trim"):
+        neighbours(train, query, 1, trim=1.0)
+
+
 def test_fit_sigma_holds_its_target_share():
     rng = np.random.default_rng(1)
     spread = rng.uniform(0.05, 0.5, 400)

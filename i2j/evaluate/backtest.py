@@ -219,7 +219,7 @@ def _feature_bank(ds, idx: Sequence[int], spec: KnnFeatures, cache: dict) -> np.
 def knn_recipe(window: int = 100, k: int = 3, spec: KnnFeatures = KnnFeatures(), weighting: str = "uniform",
                calib: int = 20, level: int = 0, shrink: float = 1.0, adapt_level: int | None = None,
                history: int = 1, dedrift: int = 0, iters: int = 1, shift: bool = False,
-               name: str | None = None) -> Recipe:
+               name: str | None = None, trim: float = 0.0) -> Recipe:
     """k-NN over the newest ``window`` samples before the origin (0: all of them), each side's
     reading corrected by the level of its newest ``level`` samples, its labels de-drifted over
     ``dedrift`` samples a side ``iters`` times (:func:`i2j.learn.knn_fit.fit_knn`).
@@ -234,7 +234,7 @@ def knn_recipe(window: int = 100, k: int = 3, spec: KnnFeatures = KnnFeatures(),
         labels = np.asarray(ds.labels(), np.float64)[idx]
         bank = _feature_bank(ds, idx, spec, cache)
         return KnnSensor(fit_knn(bank, labels, spec, k, weighting, calib, level=level, shrink=shrink,
-                                 window=window, history=history, dedrift=dedrift, iters=iters), ds.joints)
+                                 window=window, history=history, dedrift=dedrift, iters=iters, trim=trim), ds.joints)
 
     def adapt(reader, ds, adapt_idx, train_idx):
         if shift:
@@ -246,7 +246,8 @@ def knn_recipe(window: int = 100, k: int = 3, spec: KnnFeatures = KnnFeatures(),
         labels = np.asarray(ds.labels(), np.float64)[all_idx]
         lv = level if adapt_level is None else adapt_level
         return KnnSensor(fit_knn(_feature_bank(ds, all_idx, spec, cache), labels, spec, k, weighting,
-                                 calib=len(adapt_idx), level=lv, shrink=shrink, dedrift=dedrift, iters=iters), ds.joints)
+                                 calib=len(adapt_idx), level=lv, shrink=shrink, dedrift=dedrift, iters=iters,
+                                 trim=trim), ds.joints)
 
     label = name or (f"{k}-NN over newest {window or 'all'}" + (f", level of newest {level} a side" if level else "")
                      + (f", de-drifted over {dedrift} a side" if dedrift else ""))
@@ -258,7 +259,7 @@ def knn_preset_recipe(options: dict, name: str) -> Recipe:
     o = knn_options(options)
     return knn_recipe(window=o["window"], k=o["k"], spec=KnnFeatures.from_dict(o["features"]), weighting=o["weighting"],
                       calib=o["calib"], level=o["level"], history=o["history"], dedrift=o["dedrift"],
-                      shift=o["adapt"] == "shift", name=name)
+                      shift=o["adapt"] == "shift", name=name, trim=o["trim"])
 
 
 def preset_recipe(name: str, workdir=None) -> Recipe:

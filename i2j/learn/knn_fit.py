@@ -86,17 +86,17 @@ def dedrift_labels(bank: np.ndarray, labels: np.ndarray, k: int, weighting: str,
     return y
 
 
-def _core(feats, labels, spec, k, weighting, level, shrink, dedrift=0, iters=1) -> KnnReader:
+def _core(feats, labels, spec, k, weighting, level, shrink, dedrift=0, iters=1, trim=0.0) -> KnnReader:
     split = np.median(labels, axis=0)
     labels = dedrift_labels(feats, labels, k, weighting, dedrift, split, iters)
     off = shrink * level_offsets(feats, labels, k, weighting, level, split)
     j = labels.shape[1]
-    return KnnReader(spec, k, weighting, feats, labels, split, off, np.ones(j), np.zeros(j))
+    return KnnReader(spec, k, weighting, feats, labels, split, off, np.ones(j), np.zeros(j), trim)
 
 
 def forward_residuals(feats: np.ndarray, labels: np.ndarray, spec: KnnFeatures, k: int, weighting: str,
                       level: int, shrink: float, window: int, horizon: int, origins: int,
-                      dedrift: int = 0, iters: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                      dedrift: int = 0, iters: int = 1, trim: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Errors and spreads ``[M, J]`` of the reader on the samples after pseudo-origins inside the
     data: at ``n − horizon·i`` for i = 1 … ``origins``, a reader fitted on the ``window`` samples
     before reads the next ``horizon``: what the next block will suffer, drift included."""
@@ -107,7 +107,7 @@ def forward_residuals(feats: np.ndarray, labels: np.ndarray, spec: KnnFeatures, 
         lo = max(0, p - window)
         if p - lo <= k + level + 1:
             break
-        early = _core(feats[lo:p], labels[lo:p], spec, k, weighting, level, shrink, dedrift, iters)
+        early = _core(feats[lo:p], labels[lo:p], spec, k, weighting, level, shrink, dedrift, iters, trim)
         v, spread = early.read_raw(feats[p:p + horizon])
         errs.append(v - labels[p:p + horizon])
         spreads.append(spread)
@@ -118,7 +118,8 @@ def forward_residuals(feats: np.ndarray, labels: np.ndarray, spec: KnnFeatures, 
 
 def fit_knn(feats: np.ndarray, labels: np.ndarray, spec: KnnFeatures = KnnFeatures(), k: int = 3,
             weighting: str = "uniform", calib: int = 20, target: float = 0.95, level: int = 0,
-            shrink: float = 1.0, window: int = 0, history: int = 1, dedrift: int = 0, iters: int = 1) -> KnnReader:
+            shrink: float = 1.0, window: int = 0, history: int = 1, dedrift: int = 0, iters: int = 1,
+            trim: float = 0.0) -> KnnReader:
     """A reader over the newest ``window`` (0: all) of ``feats`` ``[N, D]`` (time order, oldest
     first) with labels rad ``[N, J]``.
 
@@ -139,13 +140,13 @@ def fit_knn(feats: np.ndarray, labels: np.ndarray, spec: KnnFeatures = KnnFeatur
     err = np.zeros((0, labels.shape[1]))
     if calib:
         err, spread = forward_residuals(feats, labels, spec, k, weighting, level, shrink, w, calib, history,
-                                        dedrift, iters)
+                                        dedrift, iters, trim)
     if not len(err):
         idx, dist = neighbours(feats[n - w:], feats[n - w:], k, exclude_self=True)
         v, spread = knn_values(labels[n - w:], idx, dist, weighting)
         err = v - labels[n - w:]
     fits = [fit_sigma(err[:, j], spread[:, j], target) for j in range(labels.shape[1])]
-    reader = _core(feats[n - w:], labels[n - w:], spec, k, weighting, level, shrink, dedrift, iters)
+    reader = _core(feats[n - w:], labels[n - w:], spec, k, weighting, level, shrink, dedrift, iters, trim)
     return replace(reader, scale=np.array([f[0] for f in fits]), floor=np.array([f[1] for f in fits]))
 
 
@@ -194,7 +195,7 @@ def adapt_knn(reader: KnnReader, feats: np.ndarray, labels: np.ndarray, target: 
 #: ``adapt``: how a backtest adapts it to new frames — ``bank`` (the new frames replace the oldest)
 #: or ``shift`` (:func:`adapt_knn`: the bank's labels moved to the new frames' state, the frames added).
 KNN_OPTIONS = dict(window=100, k=3, dedrift=0, calib=20, history=1, weighting="uniform", level=0,
-                   features=KnnFeatures().to_dict(), adapt="bank")
+                   features=KnnFeatures().to_dict(), adapt="bank", trim=0.0)
 
 
 def knn_options(options: dict | None) -> dict:
@@ -214,7 +215,7 @@ def fit_knn_options(feats: np.ndarray, labels: np.ndarray, options: dict) -> Knn
     o = knn_options(options)
     n = o["window"] + o["calib"] * o["history"] if o["window"] else len(feats)
     return fit_knn(feats[-n:], labels[-n:], KnnFeatures.from_dict(o["features"]), o["k"], o["weighting"], o["calib"],
-                   level=o["level"], window=o["window"], history=o["history"], dedrift=o["dedrift"])
+                   level=o["level"], window=o["window"], history=o["history"], dedrift=o["dedrift"], trim=o["trim"])
 
 
 def knn_checkpoint(reader: KnnReader, joints: list[str], options: dict, provenance: dict | None = None) -> dict:

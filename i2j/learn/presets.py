@@ -15,7 +15,12 @@ architecture's own input settings) and ``slack`` (``"sim"``: the simulated arm's
   de-drifted (each side of b moved to the rig's state now), σ scaled on forward errors at 4
   pseudo-origins 50 apart (its weights are reproducible bit for bit).
 - ``knn``: the nearest-neighbour reader (``arch = "knn"``) chosen on the backtest — 3-NN over the
-  newest 100, labels de-drifted over 5 a side, σ on forward errors at 4 pseudo-origins 50 apart.
+  newest 100, labels de-drifted over 5 a side, σ on forward errors at 4 pseudo-origins 50 apart;
+  adapted by moving the bank to the new frames' state.
+- ``knn-trim``: ``knn`` with distances that leave out each pair's largest 10 % of squared
+  differences, so an occlusion does not pick the neighbours (the real photographs, where the arm
+  fills the crop; on the simulated rig, where it is a small part of the frame, the trim drops
+  the arm itself and the reading is far worse).
 - ``baseline``: issue 16's reader, the bar of the backtest — 3-NN over the newest 100, σ on a
   forward split of 20.
 - ``sim``: the shipped ``sim`` model — three ``fast`` members on the simulated rig's true joint
@@ -39,6 +44,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "ccr-real": dict(_DEFAULT, input_size=(64, 48), crop=[0.25, 0.0, 1.0, 0.8], recency_halflife=None, augment=[],
                      jitter=0.0, epochs=30, threads=1, seed=0, window=100, dedrift=5, sigma_calib=50, sigma_history=4),
     "knn": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=5, calib=50, history=4, adapt="shift")),
+    "knn-trim": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=5, calib=50, history=4, adapt="shift",
+                                                    trim=0.1)),
     "baseline": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=0, calib=20, history=1)),
     "sim": dict(_DEFAULT, arch="fast_ensemble", model_options={"members": 3}, labels="true", input_size=(144, 96),
                 recency_halflife=None, augment=None, jitter=0.0, value_map=40, sigma_bins=8, slack="sim",

@@ -82,12 +82,16 @@ def fit_window(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit
     return train(data, idx, None, config, out=out, progress=progress)
 
 
+#: Shares at which the forward errors' |error| / σ is recorded in the calibration (``forward_z``).
+Z_SHARES = (0.5, 0.8, 0.9, 0.95, 0.98, 0.99, 1.0)
+
+
 def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit, cache: dict | None = None,
-                   progress: bool = False) -> tuple[np.ndarray, int]:
+                   progress: bool = False) -> tuple[np.ndarray, int, np.ndarray]:
     """Per joint, the factor on the served σ that makes 2σ hold :data:`SIGMA_COVER` of the
     forward errors: at pseudo-origins ``n − sigma_calib·i`` (i = 1 … ``sigma_history``) the recipe
     is fitted on the samples before and reads the next ``sigma_calib``. Returns ``(factor [J],
-    errors used)``."""
+    errors used, |error| / σ at :data:`Z_SHARES` [S, J])``."""
     n, z = len(train_idx), []
     for i in range(1, how.sigma_history + 1):
         p = n - how.sigma_calib * i
@@ -98,9 +102,9 @@ def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: Windo
         v, s = res.sensor.predict([ds.image(j) for j in nxt])
         z.append(np.abs(v - np.asarray(ds.labels(), np.float64)[nxt]) / np.maximum(s, 1e-9))
     if not z:
-        return np.ones(len(ds.joints)), 0
+        return np.ones(len(ds.joints)), 0, np.full((len(Z_SHARES), len(ds.joints)), np.nan)
     z = np.concatenate(z)
-    return np.maximum(np.quantile(z, SIGMA_COVER, axis=0) / 2.0, 1e-3), len(z)
+    return np.maximum(np.quantile(z, SIGMA_COVER, axis=0) / 2.0, 1e-3), len(z), np.quantile(z, Z_SHARES, axis=0)
 
 
 def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: TrainConfig, how: WindowFit,
@@ -126,10 +130,11 @@ def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, co
         res = fit_window(ds, train_idx, config, how, path, progress, cache)
         d = read_checkpoint(path)
         if how.sigma_history and how.sigma_calib:
-            factor, n = forward_factor(ds, train_idx, config, how, cache, progress=False)
+            factor, n, zq = forward_factor(ds, train_idx, config, how, cache, progress=False)
             for j, name in enumerate(ds.joints):
                 c = d["calibration"][name]
                 c.update(sigma_scale=float(c["sigma_scale"] * factor[j]), forward_factor=float(factor[j]),
+                         forward_z={str(q): float(x) for q, x in zip(Z_SHARES, zq[:, j])},
                          on=f"forward errors at {how.sigma_history} pseudo-origins {how.sigma_calib} apart ({n} errors)")
         d["provenance"]["recipe"] = {"window": how.window, "dedrift": how.dedrift, "sigma_calib": how.sigma_calib,
                                      "sigma_history": how.sigma_history}

@@ -118,12 +118,17 @@ def features(images: Sequence[np.ndarray], spec: KnnFeatures = KnnFeatures()) ->
     return np.stack([feature(im, spec) for im in images]) if len(images) else np.zeros((0, 0), np.float32)
 
 
-def neighbours(train: np.ndarray, query: np.ndarray, k: int, exclude_self: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def neighbours(train: np.ndarray, query: np.ndarray, k: int, exclude_self: bool = False,
+               trim: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Indices ``[M, k]`` into ``train`` of each query's k nearest, and their distances ``[M, k]``.
 
     ``exclude_self``: ``query`` is ``train`` itself and each sample may not be its own neighbour
-    (leave-one-out).
+    (leave-one-out; never trimmed). ``trim``: the share of the largest squared element
+    differences each pair leaves out of its distance (0: plain Euclidean), so a part of the frame
+    that changed (an occlusion) does not pick the neighbours.
     """
+    if trim > 0 and not exclude_self:
+        return _trimmed_neighbours(train, query, k, trim)
     d2 = (query * query).sum(1)[:, None] + (train * train).sum(1)[None, :] - 2.0 * query @ train.T
     d2 = np.maximum(d2, 0.0)
     if exclude_self:
@@ -136,6 +141,21 @@ def neighbours(train: np.ndarray, query: np.ndarray, k: int, exclude_self: bool 
     order = np.argsort(dist, axis=1)
     idx, dist = np.take_along_axis(idx, order, 1), np.sqrt(np.take_along_axis(dist, order, 1))
     return idx, dist
+
+
+def _trimmed_neighbours(train: np.ndarray, query: np.ndarray, k: int, trim: float, chunk: int = 32):
+    if not 0 < trim < 1:
+        raise ValueError(f"trim {trim}: a share in [0, 1)")
+    k = min(k, train.shape[0])
+    if k < 1:
+        raise ValueError("nearest neighbours need at least one training sample")
+    keep = max(1, int(round((1.0 - trim) * train.shape[1])))
+    d2 = np.empty((len(query), len(train)))
+    for a in range(0, len(query), chunk):
+        sq = (query[a:a + chunk, None, :] - train[None, :, :]) ** 2  # [m, N, D]
+        d2[a:a + chunk] = np.partition(sq, keep - 1, axis=2)[:, :, :keep].sum(2)
+    idx = np.argsort(d2, axis=1, kind="stable")[:, :k]
+    return idx, np.sqrt(np.take_along_axis(d2, idx, 1))
 
 
 def knn_values(labels: np.ndarray, idx: np.ndarray, dist: np.ndarray, weighting: str = "uniform") -> tuple[np.ndarray, np.ndarray]:
@@ -172,7 +192,9 @@ class KnnReader:
         offset: per side and joint, subtracted from the reading: the bank's newest samples'
             mean leave-one-out residual (where the rig is now against the bank's average), rad
             ``[2, J]`` (zeros: no level correction).
-        scale, floor: per joint, σ = scale·√(spread² + floor²) (rad; :func:`fit_sigma`).
+        scale, floor: per joint, σ = scale·√(spread² + floor²) (rad; :func:`i2j.learn.knn_fit.fit_sigma`).
+        trim: share of the largest squared feature differences a query's distance leaves out
+            (:func:`neighbours`; 0: Euclidean).
     """
 
     spec: KnnFeatures
@@ -184,10 +206,11 @@ class KnnReader:
     offset: np.ndarray
     scale: np.ndarray
     floor: np.ndarray
+    trim: float = 0.0
 
     def read_raw(self, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Feature vectors ``[M, D]`` → the level-corrected value and the neighbours' spread, rad ``[M, J]``."""
-        idx, dist = neighbours(self.bank, feats, self.k)
+        idx, dist = neighbours(self.bank, feats, self.k, trim=self.trim)
         v, spread = knn_values(self.labels, idx, dist, self.weighting)
         side = (v >= self.split[None, :]).astype(int)
         return v - np.take_along_axis(self.offset, side, 0), spread
@@ -213,7 +236,7 @@ class KnnReader:
         return {"features": self.spec.to_dict(), "k": int(self.k), "weighting": self.weighting,
                 "bank": np.asarray(self.bank, np.float32), "labels": np.asarray(self.labels, np.float64),
                 "split": [float(v) for v in self.split], "offset": np.asarray(self.offset, np.float64).tolist(),
-                "floor": [float(v) for v in self.floor]}
+                "floor": [float(v) for v in self.floor], "trim": float(self.trim)}
 
     @classmethod
     def from_dict(cls, d: dict, n_joints: int, where: str = "checkpoint") -> "KnnReader":
@@ -224,16 +247,17 @@ class KnnReader:
             bank = np.asarray(d["bank"], np.float32)
             labels = np.asarray(d["labels"], np.float64)
             split, offset, floor = (np.asarray(d[k], np.float64) for k in ("split", "offset", "floor"))
-            k, weighting = int(d["k"]), str(d["weighting"])
+            k, weighting, trim = int(d["k"]), str(d["weighting"]), float(d.get("trim", 0.0))
         except (KeyError, TypeError, ValueError) as e:
             raise CheckpointError(f"{where}: its nearest-neighbour bank is damaged ({type(e).__name__}: {e}): "
                                   "train it again with 'i2j train --arch knn'") from None
         d_feat = spec.size[0] * spec.size[1] * {"pixel": 1, "grad": 2, "pixel+grad": 3}[spec.kind]
         ok = (bank.ndim == 2 and bank.shape[1] == d_feat and len(bank) >= 1 and labels.shape == (len(bank), n_joints)
               and split.shape == (n_joints,) and offset.shape == (2, n_joints) and floor.shape == (n_joints,)
-              and k >= 1 and weighting in ("uniform", "inverse") and np.isfinite(bank).all() and np.isfinite(labels).all())
+              and k >= 1 and weighting in ("uniform", "inverse") and 0 <= trim < 1 and np.isfinite(bank).all()
+              and np.isfinite(labels).all())
         if not ok:
             raise CheckpointError(f"{where}: its nearest-neighbour bank does not fit (bank {bank.shape}, labels "
                                   f"{labels.shape}, {n_joints} joints, {d_feat} features): the file is damaged or "
                                   "not from 'i2j train --arch knn'")
-        return cls(spec, k, weighting, bank, labels, split, offset, np.ones(n_joints), floor)
+        return cls(spec, k, weighting, bank, labels, split, offset, np.ones(n_joints), floor, trim)
