@@ -440,11 +440,12 @@ def test_value_map_undoes_a_compressed_reading_and_the_sensor_serves_it(bars, tm
         JointSensor.load(tmp_path / "bad.pt")
 
 
-# The shipped recipes as presets: each resolves to exactly the configuration the flags of
-# scripts/train_shipped.sh resolved to before the presets existed (only the preset's name differs).
+# The shipped recipes as presets: each resolves to exactly the configuration these flags resolve to
+# (only the preset's name differs). ccr-real's window, de-drifted labels and σ on forward errors
+# are data keys around the training (i2j.learn.recipe), not TrainConfig fields: no flag sets them.
 SHIPPED_FLAGS = {
-    "ccr-real": "--input 64x48 --crop 0.25,0,1,0.8 --halflife 150 --augment none --jitter 0 --epochs 30 "
-                "--forward-block 100 --forward-correction sides --threads 1 --seed 0",
+    "ccr-real": "--input 64x48 --crop 0.25,0,1,0.8 --halflife 0 --augment none --jitter 0 --epochs 30 "
+                "--threads 1 --seed 0",
     "sim": "--arch fast_ensemble --members 3 --labels true --input 144x96 --halflife 0 --augment all --jitter 0 "
            "--value-map 40 --sigma-bins 8 --slack sim --epochs 40 --threads 2 --seed 0",
 }

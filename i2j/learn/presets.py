@@ -12,8 +12,8 @@ architecture's own input settings) and ``slack`` (``"sim"``: the simulated arm's
 - ``ccr-real``: the shipped ``ccr-real`` model (docs/sensor.md), chosen on the rolling-origin
   backtest (docs/journal/backtest.md) — ``fast`` at 64×48 on the arm's part of the frame, no
   augmentation, 30 epochs, one thread, trained on the newest 100 samples only with their labels
-  de-drifted (each side of b moved to the rig's state now), σ scaled on forward errors at 4
-  pseudo-origins 50 apart (its weights are reproducible bit for bit).
+  de-drifted (each side of b moved to the rig's state now), σ scaled so that 2σ holds 97 % of
+  the forward errors at 4 pseudo-origins 50 apart (its weights are reproducible bit for bit).
 - ``knn``: the nearest-neighbour reader (``arch = "knn"``) chosen on the backtest — 3-NN over the
   newest 100, labels de-drifted over 5 a side, σ on forward errors at 4 pseudo-origins 50 apart;
   adapted by moving the bank to the new frames' state.
@@ -42,7 +42,8 @@ PRESETS: dict[str, dict[str, Any]] = {
                   cosine=False),
     "default": dict(_DEFAULT),
     "ccr-real": dict(_DEFAULT, input_size=(64, 48), crop=[0.25, 0.0, 1.0, 0.8], recency_halflife=None, augment=[],
-                     jitter=0.0, epochs=30, threads=1, seed=0, window=100, dedrift=5, sigma_calib=50, sigma_history=4),
+                     jitter=0.0, epochs=30, threads=1, seed=0, window=100, dedrift=5, sigma_calib=50, sigma_history=4,
+                     sigma_cover=0.97),
     "knn": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=5, calib=50, history=4, adapt="shift")),
     "knn-trim": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=5, calib=50, history=4, adapt="shift",
                                                     trim=0.1)),
@@ -55,13 +56,15 @@ PRESETS: dict[str, dict[str, Any]] = {
 #: keys of a preset that say which samples train and how σ is fitted (:mod:`i2j.learn.recipe`):
 #: ``window`` (the newest N before the end; 0: all), ``dedrift`` (labels de-drifted over N a side;
 #: 0: off), ``sigma_calib`` and ``sigma_history`` (σ scaled on the forward errors of the same recipe
-#: at ``sigma_history`` pseudo-origins ``sigma_calib`` samples apart; 0: off)
-DATA_KEYS = ("window", "dedrift", "sigma_calib", "sigma_history")
+#: at ``sigma_history`` pseudo-origins ``sigma_calib`` samples apart, 2σ holding ``sigma_cover`` of
+#: them, default 0.95; 0: off)
+DATA_KEYS = ("window", "dedrift", "sigma_calib", "sigma_history", "sigma_cover")
 #: keys of a preset that are not TrainConfig fields but resolved into them (or, DATA_KEYS, read by
 #: the recipe around the training)
 RECIPE_KEYS = ("input_size", "crop") + DATA_KEYS
 
 
-def data_options(preset: str) -> dict[str, int]:
+def data_options(preset: str) -> dict[str, float]:
     """The preset's :data:`DATA_KEYS` that are set (an empty dict: plain training on every sample given)."""
-    return {k: int(v) for k, v in (PRESETS.get(preset) or {}).items() if k in DATA_KEYS and v}
+    return {k: (float(v) if k == "sigma_cover" else int(v)) for k, v in (PRESETS.get(preset) or {}).items()
+            if k in DATA_KEYS and v}

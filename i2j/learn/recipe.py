@@ -3,7 +3,7 @@
 A preset (:mod:`i2j.learn.presets`) may carry :data:`i2j.learn.presets.DATA_KEYS`: ``window`` (train
 on the newest N samples given), ``dedrift`` (their labels moved to the rig's state at the newest,
 :func:`i2j.learn.knn_fit.dedrift_labels` in the nearest-neighbour features), and ``sigma_calib`` /
-``sigma_history`` (σ's scale fitted so that 2σ holds 95 % of the errors the same recipe makes on
+``sigma_history`` (σ's scale fitted so that 2σ holds ``sigma_cover``, default 95 %, of the errors the same recipe makes on
 the next ``sigma_calib`` samples after each of ``sigma_history`` pseudo-origins inside the data —
 what the next block will suffer, drift included; the model's own validation or training
 residuals ignore the drift). The research behind it: docs/journal/backtest.md. Arch ``knn``
@@ -25,7 +25,7 @@ from i2j.learn.train import TrainConfig, TrainResult, train
 from i2j.sensor.checkpoint import read_checkpoint, save_checkpoint
 from i2j.sensor.knn import KNN_ARCH, KnnFeatures, features
 
-#: The share of forward errors 2σ is fitted to hold.
+#: The share of forward errors 2σ is fitted to hold, unless a preset says (``sigma_cover``).
 SIGMA_COVER = 0.95
 
 
@@ -56,6 +56,7 @@ class WindowFit:
     dedrift: int = 0
     sigma_calib: int = 0
     sigma_history: int = 0
+    sigma_cover: float = SIGMA_COVER
 
     def samples(self, train_idx: Sequence[int]) -> list[int]:
         return list(train_idx[-self.window:]) if self.window else list(train_idx)
@@ -83,12 +84,12 @@ def fit_window(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit
 
 
 #: Shares at which the forward errors' |error| / σ is recorded in the calibration (``forward_z``).
-Z_SHARES = (0.5, 0.8, 0.9, 0.95, 0.98, 0.99, 1.0)
+Z_SHARES = (0.5, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99, 1.0)
 
 
 def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit, cache: dict | None = None,
                    progress: bool = False) -> tuple[np.ndarray, int, np.ndarray]:
-    """Per joint, the factor on the served σ that makes 2σ hold :data:`SIGMA_COVER` of the
+    """Per joint, the factor on the served σ that makes 2σ hold ``how.sigma_cover`` of the
     forward errors: at pseudo-origins ``n − sigma_calib·i`` (i = 1 … ``sigma_history``) the recipe
     is fitted on the samples before and reads the next ``sigma_calib``. Returns ``(factor [J],
     errors used, |error| / σ at :data:`Z_SHARES` [S, J])``."""
@@ -104,7 +105,7 @@ def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: Windo
     if not z:
         return np.ones(len(ds.joints)), 0, np.full((len(Z_SHARES), len(ds.joints)), np.nan)
     z = np.concatenate(z)
-    return np.maximum(np.quantile(z, SIGMA_COVER, axis=0) / 2.0, 1e-3), len(z), np.quantile(z, Z_SHARES, axis=0)
+    return np.maximum(np.quantile(z, how.sigma_cover, axis=0) / 2.0, 1e-3), len(z), np.quantile(z, Z_SHARES, axis=0)
 
 
 def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: TrainConfig, how: WindowFit,
@@ -135,9 +136,10 @@ def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, co
                 c = d["calibration"][name]
                 c.update(sigma_scale=float(c["sigma_scale"] * factor[j]), forward_factor=float(factor[j]),
                          forward_z={str(q): float(x) for q, x in zip(Z_SHARES, zq[:, j])},
-                         on=f"forward errors at {how.sigma_history} pseudo-origins {how.sigma_calib} apart ({n} errors)")
+                         on=f"forward errors at {how.sigma_history} pseudo-origins {how.sigma_calib} apart ({n} errors, "
+                            f"2σ holding {100 * how.sigma_cover:.0f} %)")
         d["provenance"]["recipe"] = {"window": how.window, "dedrift": how.dedrift, "sigma_calib": how.sigma_calib,
-                                     "sigma_history": how.sigma_history}
+                                     "sigma_history": how.sigma_history, "sigma_cover": how.sigma_cover}
         if out:
             save_checkpoint(path, d)
         return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), res.history, d["calibration"],
