@@ -35,13 +35,15 @@ def test_the_window_trains_on_the_newest_and_sigma_is_scaled_on_forward_errors(s
     # the same training without the forward σ, and the factor computed on its own: their product
     plain = train_preset(ds, list(range(110)), None, cfg, WindowFit(window=50, dedrift=5), tmp_path / "p.pt",
                          progress=False)
-    factor, n, _ = forward_factor(ds, list(range(110)), cfg, how)
-    assert n == 40
+    factor, stats, _ = forward_factor(ds, list(range(110)), cfg, how)
+    assert stats["n"] == 40
     for j, name in enumerate(ds.joints):
         c = res.calibration[name]
         assert c["forward_factor"] == pytest.approx(factor[j])
         assert c["sigma_scale"] == pytest.approx(plain.calibration[name]["sigma_scale"] * factor[j])
         assert "forward errors at 2 pseudo-origins 20 apart (40 errors" in c["on"]
+        assert c["cover_2s"] == pytest.approx(stats["cover_2s"][j]) and c["cover_2s"] >= 0.9  # 2σ holds 90 % of them
+        assert c["train_mae"] == pytest.approx(plain.calibration[name]["mae"])
     # de-drifted labels: the window's labels are moved, the others are left alone
     from i2j.learn.recipe import dedrifted
 

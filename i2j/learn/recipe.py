@@ -88,12 +88,13 @@ Z_SHARES = (0.5, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99, 1.0)
 
 
 def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit, cache: dict | None = None,
-                   progress: bool = False) -> tuple[np.ndarray, int, np.ndarray]:
+                   progress: bool = False) -> tuple[np.ndarray, dict, np.ndarray]:
     """Per joint, the factor on the served σ that makes 2σ hold ``how.sigma_cover`` of the
     forward errors: at pseudo-origins ``n − sigma_calib·i`` (i = 1 … ``sigma_history``) the recipe
     is fitted on the samples before and reads the next ``sigma_calib``. Returns ``(factor [J],
-    errors used, |error| / σ at :data:`Z_SHARES` [S, J])``."""
-    n, z = len(train_idx), []
+    {"n", "mae" [J], "cover_1s" [J], "cover_2s" [J]} of the forward errors with σ so scaled,
+    |error| / σ at :data:`Z_SHARES` [S, J])``."""
+    n, z, err = len(train_idx), [], []
     for i in range(1, how.sigma_history + 1):
         p = n - how.sigma_calib * i
         if len(how.samples(train_idx[:p])) < 2 * how.sigma_calib:
@@ -101,11 +102,14 @@ def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: Windo
         res = fit_window(ds, train_idx[:p], config, how, None, progress, cache)
         nxt = list(train_idx[p:p + how.sigma_calib])
         v, s = res.sensor.predict([ds.image(j) for j in nxt])
-        z.append(np.abs(v - np.asarray(ds.labels(), np.float64)[nxt]) / np.maximum(s, 1e-9))
+        err.append(np.abs(v - np.asarray(ds.labels(), np.float64)[nxt]))
+        z.append(err[-1] / np.maximum(s, 1e-9))
     if not z:
-        return np.ones(len(ds.joints)), 0, np.full((len(Z_SHARES), len(ds.joints)), np.nan)
-    z = np.concatenate(z)
-    return np.maximum(np.quantile(z, how.sigma_cover, axis=0) / 2.0, 1e-3), len(z), np.quantile(z, Z_SHARES, axis=0)
+        return np.ones(len(ds.joints)), {"n": 0}, np.full((len(Z_SHARES), len(ds.joints)), np.nan)
+    z, err = np.concatenate(z), np.concatenate(err)
+    factor = np.maximum(np.quantile(z, how.sigma_cover, axis=0) / 2.0, 1e-3)
+    stats = {"n": len(z), "mae": err.mean(0), "cover_1s": (z <= factor).mean(0), "cover_2s": (z <= 2 * factor).mean(0)}
+    return factor, stats, np.quantile(z, Z_SHARES, axis=0)
 
 
 def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: TrainConfig, how: WindowFit,
@@ -131,9 +135,14 @@ def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, co
         res = fit_window(ds, train_idx, config, how, path, progress, cache)
         d = read_checkpoint(path)
         if how.sigma_history and how.sigma_calib:
-            factor, n, zq = forward_factor(ds, train_idx, config, how, cache, progress=False)
+            factor, stats, zq = forward_factor(ds, train_idx, config, how, cache, progress=False)
+            n = stats["n"]
             for j, name in enumerate(ds.joints):
                 c = d["calibration"][name]
+                # mae and coverage of the forward errors (what σ now holds); the training residuals' kept apart
+                c.update({f"train_{k}": c.pop(k) for k in ("mae", "cover_1s", "cover_2s") if k in c})
+                if n:
+                    c.update({k: float(stats[k][j]) for k in ("mae", "cover_1s", "cover_2s")}, n=int(n))
                 c.update(sigma_scale=float(c["sigma_scale"] * factor[j]), forward_factor=float(factor[j]),
                          forward_z={str(q): float(x) for q, x in zip(Z_SHARES, zq[:, j])},
                          on=f"forward errors at {how.sigma_history} pseudo-origins {how.sigma_calib} apart ({n} errors, "
