@@ -119,10 +119,12 @@ def test_shipped_ccr_real_model_on_real_photographs(ccr_real):
     except CheckpointError as e:
         pytest.fail(f"the shipped ccr-real model does not load: {e}")
     assert s.joints == ["a", "b"]
-    v, sig = s.predict([ds.image(i) for i in (0, 400, 799)])
+    # its recipe (the ccr-real preset) trains on the newest 100 photographs only: 700-799
+    assert s.checkpoint["provenance"]["recipe"]["window"] == 100
+    v, sig = s.predict([ds.image(i) for i in (700, 750, 799)])
     assert v.shape == (3, 2) and np.isfinite(v).all() and (sig > 0).all()
     # trained on these photographs: it reads joint b to within a rad on them
-    assert np.abs(v[:, 1] - ds.labels()[[0, 400, 799], 1]).mean() < 1.0
+    assert np.abs(v[:, 1] - ds.labels()[[700, 750, 799], 1]).mean() < 1.0
 
 
 @pytest.mark.parametrize("cal, msg", [

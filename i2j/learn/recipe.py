@@ -87,6 +87,14 @@ def fit_window(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit
 Z_SHARES = (0.5, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99, 1.0)
 
 
+def _plain(sensor):
+    """The same sensor on its plain module: a traced form is kept or not by a timing race at load
+    and reads ~1e-7 rad apart, which would make σ's fit differ run to run."""
+    from i2j.sensor import JointSensor
+
+    return JointSensor(sensor.model, sensor.checkpoint, sensor.path, fast=False)
+
+
 def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit, cache: dict | None = None,
                    progress: bool = False) -> tuple[np.ndarray, dict, np.ndarray]:
     """Per joint, the factor on the served σ that makes 2σ hold ``how.sigma_cover`` of the
@@ -101,7 +109,7 @@ def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: Windo
             break
         res = fit_window(ds, train_idx[:p], config, how, None, progress, cache)
         nxt = list(train_idx[p:p + how.sigma_calib])
-        v, s = res.sensor.predict([ds.image(j) for j in nxt])
+        v, s = _plain(res.sensor).predict([ds.image(j) for j in nxt])
         err.append(np.abs(v - np.asarray(ds.labels(), np.float64)[nxt]))
         z.append(err[-1] / np.maximum(s, 1e-9))
     if not z:
@@ -151,5 +159,5 @@ def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, co
                                      "sigma_history": how.sigma_history, "sigma_cover": how.sigma_cover}
         if out:
             save_checkpoint(path, d)
-        return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), res.history, d["calibration"],
-                           time.time() - t0)
+        return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d, fast=False), res.history,
+                           d["calibration"], time.time() - t0)
