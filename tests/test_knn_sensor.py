@@ -83,3 +83,21 @@ def test_evaluate_bench_and_servo_take_a_knn_model(knn_model, sim_data, capsys):
     out = json.loads(capsys.readouterr().out)
     assert code in (0, 1) and out["frames"] > 10
     assert np.isfinite(out["joints"]["b"]["final"])
+
+
+def test_the_backtest_command_gives_the_recipe_beside_the_baseline(sim_data, tmp_path, capsys):
+    rep = tmp_path / "rep"
+    assert main(["backtest", "--data", str(sim_data), "--origins", "120,180", "--horizon", "40", "--preset", "knn",
+                 "--perturb", "occlusion", "--report", str(rep), "--no-progress", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["origins"] == [120, 180] and s["recipe"] == "knn" and "baseline" in s["baseline"]
+    b = s["joints"]["b"]
+    assert [r["test"] for r in b["per_origin"]] == [[120, 160], [180, 220]]
+    for r, base in zip(b["per_origin"], b["baseline_per_origin"]):
+        assert r["ratio"] == pytest.approx(r["mae"] / base["mae"]) and set(r) >= {"median", "lt_0.05", "cover_2s"}
+    assert b["mean"]["mae"] == pytest.approx(np.mean([r["mae"] for r in b["per_origin"]]))
+    assert set(b["perturbed"]) == {"occlusion"} and "robust" in s["targets"]
+    assert {p.name for p in rep.iterdir()} == {"backtest.md", "backtest.json", "backtest.png"}
+    md = (rep / "backtest.md").read_text()
+    assert "| knn | 120 | 120–159 |" in md and "baseline" in md and "| occlusion |" in md
+    assert main(["backtest", "--data", str(sim_data), "--origins", "260", "--no-progress"]) == 2  # nothing after it to score
