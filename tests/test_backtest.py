@@ -1,4 +1,5 @@
-"""The nearest-neighbour reader (i2j.knn) and the rolling-origin backtest (i2j.backtest).
+"""The nearest-neighbour reader (i2j.sensor.knn, i2j.learn.knn_fit) and the rolling-origin backtest
+(i2j.evaluate.backtest).
 
 Synthetic photographs: a bright bar whose angle is the joint b, on a noisy background; the
 rig's drift is an offset added to the labels from some sample on. One test reads the real
@@ -11,10 +12,10 @@ import cv2
 import numpy as np
 import pytest
 
-from i2j.backtest import (CachedImages, Recipe, backtest, baseline, check_origins, knn_recipe, meets_targets, ratios,
-                          table)
-from i2j.knn import (KnnFeatures, adapt_knn, dedrift_labels, feature, features, fit_knn, fit_sigma, knn_values,
-                     neighbours, running_mean)
+from i2j.evaluate.backtest import (CachedImages, Recipe, backtest, baseline, check_origins, knn_recipe, meets_targets,
+                                   ratios, table)
+from i2j.learn.knn_fit import adapt_knn, dedrift_labels, fit_knn, fit_sigma, running_mean
+from i2j.sensor.knn import KnnFeatures, feature, features, knn_values, neighbours
 
 
 def bar_image(b: float, seed: int, w: int = 96, h: int = 72) -> np.ndarray:
@@ -88,6 +89,22 @@ def test_neighbours_are_the_nearest_and_leave_one_out_skips_self():
     assert list(idx[:, 0]) == [1, 0, 1, 2]
     v, spread = knn_values(np.array([[0.0], [2.0], [4.0], [6.0]]), np.array([[0, 1]]), np.ones((1, 2)))
     assert v[0, 0] == pytest.approx(1.0) and spread[0, 0] == pytest.approx(1.0)
+
+
+def test_a_trimmed_distance_ignores_an_occluded_part():
+    rng = np.random.default_rng(2)
+    train = rng.normal(0, 1, (20, 100)).astype(np.float32)
+    query = train[[7]] + rng.normal(0, 0.05, (1, 100)).astype(np.float32)
+    query[0, :8] = 30.0  # an occluder over 8 % of the features
+    plain, _ = neighbours(train, query, 1)
+    trimmed, dist = neighbours(train, query, 1, trim=0.1)
+    assert plain[0, 0] != 7  # the occluder picks the plain distance's neighbour; the trimmed one is not fooled
+    assert trimmed[0, 0] == 7 and dist[0, 0] < 1.0
+    # trimming leaves the ranking of an unoccluded query alone
+    clean = train[[3]] + rng.normal(0, 0.05, (1, 100)).astype(np.float32)
+    assert neighbours(train, clean, 3, trim=0.1)[0][0, 0] == neighbours(train, clean, 3)[0][0, 0] == 3
+    with pytest.raises(ValueError, match="trim"):
+        neighbours(train, query, 1, trim=1.0)
 
 
 def test_fit_sigma_holds_its_target_share():

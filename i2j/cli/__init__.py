@@ -24,7 +24,7 @@ import contextlib
 import json
 import sys
 
-from i2j.cli import adapt, bench, calibrate, coupled_map, dataset, evaluate, replay, rig, servo, train
+from i2j.cli import adapt, backtest, bench, calibrate, coupled_map, dataset, evaluate, replay, rig, servo, train
 from i2j.cli.common import finite, print_text
 from i2j.cli.signals import Stopped, stop_on_signals
 
@@ -33,7 +33,7 @@ MOVING = ("servo", "demo", "calibrate", "dataset acquire", "rig move", "bench")
 
 #: the command groups, in the order ``i2j --help`` lists them
 GROUPS = (servo.register_demo, dataset, train, evaluate, adapt, coupled_map, servo.register_servo, calibrate,
-          replay, rig, bench)
+          replay, rig, backtest, bench)
 
 
 def _version() -> str:

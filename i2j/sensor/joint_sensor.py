@@ -25,7 +25,8 @@ from typing import Sequence
 import numpy as np
 
 from i2j.errors import CheckpointError, SensorError
-from i2j.sensor.preprocess import Preprocess
+from i2j.sensor.knn import KNN_ARCH, KnnReader, feature, small_feature
+from i2j.sensor.preprocess import Preprocess, check_image
 from i2j.sensor.readout import ReadOut
 
 log = logging.getLogger(__name__)
@@ -87,12 +88,15 @@ class JointSensor:
     """
 
     def __init__(self, net, checkpoint: dict, path: str | None = None) -> None:
+        # arch "knn": no network (net None); the nearest-neighbour bank reads the frames (i2j.sensor.knn)
+        self.knn = (KnnReader.from_dict(checkpoint.get("knn") or {}, len(checkpoint["joints"]), path or "checkpoint")
+                    if checkpoint["arch"] == KNN_ARCH else None)
         if hasattr(net, "state_dict"):  # a torch module
             from i2j.sensor.engine import TorchEngine
 
             net = TorchEngine(net)
         self.net = net
-        self.engine: str = net.name
+        self.engine: str = "numpy" if self.knn is not None else net.name
         self.model = getattr(net, "model", None)
         self.path = path
         self.checkpoint = {k: v for k, v in checkpoint.items() if k not in ("state_dict", "train_state")}
@@ -146,7 +150,7 @@ class JointSensor:
         from i2j.sensor.engine import TorchEngine
 
         model, d = load_checkpoint(p, arch)
-        return cls(TorchEngine(model, threads), d, str(p))
+        return cls(None if model is None else TorchEngine(model, threads), d, str(p))
 
     @classmethod
     def _load_onnx(cls, p: Path, arch: str | None, threads: int, strict: bool) -> "JointSensor | None":
@@ -173,6 +177,8 @@ class JointSensor:
         from i2j.sensor.checkpoint import load_checkpoint
 
         model, d = load_checkpoint(p, arch)
+        if model is None:  # a nearest-neighbour checkpoint: no network to export (numpy serves)
+            return cls(None, d, str(p))
         ref = cls(model, d, str(p))  # refuses an unfinished or damaged checkpoint before anything is written
         entry = exported.export(model, d, p, digest)
         sensor = cls(OnnxEngine(entry.onnx, threads), entry.checkpoint, str(p))
@@ -208,12 +214,14 @@ class JointSensor:
 
     @property
     def threads(self) -> int:
-        """The network's intra-op threads (torch: its process-wide setting)."""
-        return self.net.threads
+        """The network's intra-op threads (torch: its process-wide setting; 1 for a nearest-neighbour
+        sensor, which has no network)."""
+        return 1 if self.net is None else self.net.threads
 
     def set_threads(self, n: int) -> None:
         """Run the network on ``n`` intra-op threads from now on (torch: process-wide)."""
-        self.net = self.net.with_threads(n)
+        if self.net is not None:
+            self.net = self.net.with_threads(n)
 
     # ---------------------------------------------------------------------------------------
 
@@ -224,6 +232,10 @@ class JointSensor:
         if len(images) == 0:
             j = len(self.joints)
             return np.zeros((0, j)), np.zeros((0, j))
+        if self.knn is not None:  # the bank's own features of the whole frame (grey first)
+            for i, im in enumerate(images):
+                check_image(im, f"image {i}")
+            return self.readout(*self.knn.read_base(np.stack([feature(im, self.knn.spec) for im in images])))
         # checks every frame (check_image) on the way
         return self.predict_prepared(self.preprocess.batch_uint8(images))
 
@@ -241,6 +253,9 @@ class JointSensor:
         if len(b) == 0:
             j = len(self.joints)
             return np.zeros((0, j)), np.zeros((0, j))
+        if self.knn is not None:  # prepared frames are resized before grey: see i2j.sensor.knn.small_feature
+            feats = np.stack([small_feature(im, self.knn.spec) for im in b])
+            return self.readout(*self.knn.read_base(feats))
         v, ls = self.net(self.preprocess.array(b))
         return self.readout(v.astype(np.float64), np.exp(ls).astype(np.float64))
 
