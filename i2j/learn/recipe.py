@@ -88,11 +88,11 @@ Z_SHARES = (0.5, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99, 1.0)
 
 
 def _plain(sensor):
-    """The same sensor on its plain module: a traced form is kept or not by a timing race at load
-    and reads ~1e-7 rad apart, which would make σ's fit differ run to run."""
+    """The same sensor on the torch engine's plain module (a training's own sensor is one: no
+    trace, which would read ~1e-7 rad apart and make σ's fit differ run to run)."""
     from i2j.sensor import JointSensor
 
-    return JointSensor(sensor.model, sensor.checkpoint, sensor.path, fast=False)
+    return sensor if sensor.engine == "torch" else JointSensor(sensor.torch_model(), sensor.checkpoint, sensor.path)
 
 
 def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit, cache: dict | None = None,
@@ -159,5 +159,5 @@ def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, co
                                      "sigma_history": how.sigma_history, "sigma_cover": how.sigma_cover}
         if out:
             save_checkpoint(path, d)
-        return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d, fast=False), res.history,
+        return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), res.history,
                            d["calibration"], time.time() - t0)
