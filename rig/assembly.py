@@ -179,28 +179,9 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
         _check_filmable(cfg, sim_joints, emu_joints, hw_joints)
     clock = SimClock(realtime=realtime or bool(hw_joints) or bool(emu_joints) or cfg.camera.source != "sim")
     opened: list[Any] = []
-    emulated = None
     try:
-        servos: dict[str, Servo] = {}
-        arm = None
-        if emu_joints:
-            emulated = _open_emulated(emu_joints, seed)
-            opened.append(emulated)
-            hw_joints = hw_joints + emulated.configs
-        if sim_joints:
-            from rig.sim.sim_arm import SimArm
-
-            sub = RigConfig(camera=cfg.camera, joints=sim_joints, gripper=None, path=cfg.path)
-            arm = SimArm(sub, clock, seed=seed, **(servo_kw or {}))
-            opened.append(arm)
-            servos.update(arm.servos)
-        if hw_joints:
-            from rig.dynamixel import DynamixelServo
-
-            made = DynamixelServo.from_configs(hw_joints)
-            opened.extend(made)
-            servos.update({j.name: s for j, s in zip(hw_joints, made)})
-        servos = {j.name: servos[j.name] for j in cfg.joints}
+        servos, arm, emulated, hw_joints = _open_servos(cfg, clock, sim_joints, emu_joints, hw_joints, seed, servo_kw,
+                                                        opened)
         state = emulated.truth if emulated is not None else (arm.state if arm is not None else None)
         camera = _open_camera(cfg, clock, state, arm.params if arm is not None else None, seed, randomize, camera_kw)
         opened.append(camera)
@@ -223,3 +204,30 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
         raise
     return Rig(cfg, camera, servos, clock, gripper, arm if (arm is not None and not hw_joints) else None,
                emulated=emulated, faults=schedule)
+
+
+def _open_servos(cfg: RigConfig, clock: SimClock, sim_joints: list, emu_joints: list, hw_joints: list, seed: int,
+                 servo_kw: dict | None, opened: list) -> tuple[dict[str, Servo], Any, Any, list]:
+    """Every servo of ``cfg``, in its joints' order; each part opened is appended to ``opened``
+    (for the caller to close should a later part fail) → ``(servos, simulated arm or None,
+    emulated buses or None, the joints driven through the Dynamixel driver)``."""
+    servos: dict[str, Servo] = {}
+    arm = emulated = None
+    if emu_joints:
+        emulated = _open_emulated(emu_joints, seed)
+        opened.append(emulated)
+        hw_joints = hw_joints + emulated.configs
+    if sim_joints:
+        from rig.sim.sim_arm import SimArm
+
+        sub = RigConfig(camera=cfg.camera, joints=sim_joints, gripper=None, path=cfg.path)
+        arm = SimArm(sub, clock, seed=seed, **(servo_kw or {}))
+        opened.append(arm)
+        servos.update(arm.servos)
+    if hw_joints:
+        from rig.dynamixel import DynamixelServo
+
+        made = DynamixelServo.from_configs(hw_joints)
+        opened.extend(made)
+        servos.update({j.name: s for j, s in zip(hw_joints, made)})
+    return {j.name: servos[j.name] for j in cfg.joints}, arm, emulated, hw_joints
