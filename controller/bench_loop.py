@@ -38,6 +38,13 @@ from controller.limits import limits_from_rig
 TOL = 0.05
 
 
+def target_timeout(target: dict[str, float], start: dict[str, float], plants: dict) -> float:
+    """The time a bench gives one target, s: three times the speed-limited minimum duration of the
+    move from ``start`` (rad) plus 2 s, at least 3 s."""
+    t_min = max(abs(target[n] - start[n]) / plants[n].max_speed for n in target)
+    return max(3.0, 3.0 * t_min + 2.0)
+
+
 def random_targets(cfg, n: int, seed: int, margin: float = 0.05) -> list[dict[str, float]]:
     rng = np.random.default_rng(seed)
     out = []
@@ -154,8 +161,7 @@ def _positioning(cfg, sensor, calib, record: str, targets: int, seed: int, hold_
         loops = [loop]
         timer = loop.timer
         for tg in random_targets(cfg, targets, seed + 1):
-            t_min = max(abs(tg[n] - (rig.truth() or tg)[n]) / plants[n].max_speed for n in tg)
-            res = loop.run(tg, timeout=max(3.0, 3.0 * t_min + 2.0))
+            res = loop.run(tg, timeout=target_timeout(tg, rig.truth() or tg, plants))
             per_target.append(_figures(res.summary(), plants))
             if res.stopped:  # a fresh loop (fresh filter and law) on the same rig, as an operator would
                 loop = build_loop(rig, sensor, calib=calib, recorder=rec, hold_frames=hold_frames)

@@ -3,7 +3,10 @@
 Random targets across the joint ranges (5 % margin), one after the other with no rest between,
 through one loop on one open rig (a hardware-in-the-loop rig runs on the wall clock through the
 real driver). A run the watchdog stops is followed by a fresh loop on the same rig, as an operator
-would. Per minute: targets tried, reached (by the true joints within 0.05 rad where the rig knows
+would. Each target has the bench's time (``bench_loop.target_timeout``: three times the
+speed-limited minimum duration of the move plus 2 s); one neither reached nor stopped is listed
+under ``missed`` with how it ended (timed out, or reached by the estimate but off by the truth).
+Per minute: targets tried, reached (by the true joints within 0.05 rad where the rig knows
 them), stopped safely, the process's resident memory (RSS, MB), the loop's event list, compute
 p99 (ms), overruns and the longest overrun streak. The whole run: RSS growth from the end of the
 first minute to the end, and whether every target was reached or stopped safely.
@@ -33,7 +36,7 @@ def rss_mb() -> float:
 
 def soak(rig: str = "hil", minutes: float = 10.0, model: str = "sim", seed: int = 0) -> dict:
     """The soak (see the module docstring); figures in rad, s, ms, MB."""
-    from controller.bench_loop import bench_rig, random_targets
+    from controller.bench_loop import bench_rig, random_targets, target_timeout
     from controller.servo_loop import build_loop, loop_threads
     from i2j.sensor import JointSensor
     from rig.assembly import open_rig
@@ -43,6 +46,7 @@ def soak(rig: str = "hil", minutes: float = 10.0, model: str = "sim", seed: int 
     cfg = bench_rig(rig)
     targets = iter(random_targets(cfg, 1_000_000, seed + 1))
     per_minute: list[dict] = []
+    missed: list[dict] = []
     with open_rig(cfg, seed=seed) as opened:
         loop = build_loop(opened, sensor)
         replaced = {"overruns": 0}  # counted by loops the watchdog stopped and a fresh one replaced
@@ -53,11 +57,17 @@ def soak(rig: str = "hil", minutes: float = 10.0, model: str = "sim", seed: int 
             loop.max_streak = 0
             streak = 0
             while opened.clock.now() - t0 < 60.0 * min(m["minute"], minutes):
-                res = loop.run(next(targets), timeout=5.0)
+                tg = next(targets)
+                plants = {n: law.plant for n, law in loop.law.joints.items()}
+                res = loop.run(tg, timeout=target_timeout(tg, opened.truth() or tg, plants))
                 m["targets"] += 1
                 truth = opened.truth()
                 err = max(abs(truth[n] - res.targets[n]) for n in res.targets) if truth else math.nan
-                m["reached"] += bool(res.reached and (not truth or err <= TOL))
+                ok = bool(res.reached and (not truth or err <= TOL))
+                m["reached"] += ok
+                if not ok and not res.stopped:  # neither: say which target, and how it ended
+                    missed.append({"minute": m["minute"], "target": dict(tg), "true_error": err,
+                                   "ended": "off target" if res.reached else "timed out"})
                 streak = max(streak, loop.max_streak)
                 if res.stopped:  # a fresh loop (filter, law) on the same rig, the same timer
                     m["stopped"] += 1
@@ -75,4 +85,4 @@ def soak(rig: str = "hil", minutes: float = 10.0, model: str = "sim", seed: int 
     return {"rig": cfg.path, "minutes": minutes, **total,
             "rss_growth_mb": per_minute[-1]["rss_mb"] - per_minute[0]["rss_mb"] if per_minute else math.nan,
             "every_target_reached_or_stopped_safely": total["reached"] + total["stopped"] >= total["targets"],
-            "per_minute": per_minute}
+            "missed": missed, "per_minute": per_minute}

@@ -64,3 +64,16 @@ def test_servo_on_the_hil_rig_reaches_b_1_2_by_the_true_joint():
     b = res.summary()["joints"]["b"]
     assert res.reached and b["source"] == "truth" and abs(b["error"]) <= 0.05, b
     assert res.t_end - res.t_start >= abs(b["target"] - b["start"]) / 4.8  # real time
+
+
+def test_a_short_soak_reports_every_target_and_names_the_missed_ones():
+    # the soak's bookkeeping on the real driver: a few seconds of random targets, each either
+    # reached (by the true joints), stopped, or listed as missed with how it ended
+    from controller.bench_soak import soak
+
+    out = soak(rig="hil", minutes=0.1)
+    assert out["targets"] >= 2
+    assert out["reached"] + out["stopped"] + len(out["missed"]) >= out["targets"]  # a stopped run may also have arrived
+    assert all(m["ended"] in ("timed out", "off target") for m in out["missed"])
+    assert out["per_minute"] and out["per_minute"][0]["rss_mb"] > 0
+    assert out["every_target_reached_or_stopped_safely"] == (not out["missed"])
