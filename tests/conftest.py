@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 from pathlib import Path
 
@@ -13,8 +12,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: ``estimation.JointFilter``'s settings before the loop's tuning became its defaults. The filter
 #: tests below worked out their figures with these (a random-walk rate, accel 0.3, a 1.5 s reset,
-#: no wide-σ inflation); they pass them explicitly (``controller.bench_filter`` has the same).
-UNTUNED = {"accel": 0.3, "tau_d": math.inf, "reset_after": 1.5, "wide_sigma": math.inf, "wide_inflation": 1.0}
+#: no wide-σ inflation); they pass them explicitly, as ``bench filter`` does (one definition, there).
+from controller.bench_filter import BENCH_FILTER_TUNING as UNTUNED  # noqa: E402
 
 
 def untuned_filter(*args, **kw):

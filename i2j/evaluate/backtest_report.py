@@ -19,6 +19,7 @@ from typing import Sequence
 import numpy as np
 
 from i2j.evaluate.backtest import KEYS, TARGET_COVER, TARGET_RATIO, meets_targets, ratios, table
+from i2j.evaluate.report import finite
 
 FILES = ("backtest.json", "backtest.md", "backtest.png")
 
@@ -136,20 +137,8 @@ def write_report(out, res: dict, base: dict, joints: Sequence[str], command: str
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     s = summary(res, base, joints)
-    (out / "backtest.json").write_text(json.dumps(_finite(s), indent=1))
+    (out / "backtest.json").write_text(json.dumps(finite(s), indent=1))
     (out / "backtest.md").write_text(markdown(res, base, joints, command))
     plot(out / "backtest.png", res, base, joints)
     return s
 
-
-def _finite(obj):
-    """JSON has no NaN: non-finite floats as null."""
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _finite(obj.item())
-    return obj
