@@ -153,7 +153,7 @@ def new_calibration(joints: dict[str, dict], *, rig: str, model: str, vision_lat
     ``vision_latency`` (s): image time → measurement available, the camera's delivery and the
     network's computation (wall clock); ``camera_latency`` (s): the delivery alone, on the rig's
     clock. The loop takes the latter for its delay and bounds its own computation separately
-    (``controller.servo_loop.COMPUTE_BUDGET``)."""
+    (``controller.loop_parts.COMPUTE_BUDGET``)."""
     head = {
         "format": FORMAT,
         "trusted": not untrusted,

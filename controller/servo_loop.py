@@ -61,15 +61,14 @@ from typing import Callable, Iterable, Mapping
 import numpy as np
 
 from controller.blind import BlindZones
-from controller.cycle_timer import COMPUTE, SECTIONS, MonotonicClock, SectionTimer, charge, compute_latency_for
+from controller.cycle_timer import MonotonicClock, SectionTimer, charge, compute_latency_for
 from controller.law import ControlLaw
 from controller.limits import JointLimits, as_limits, check_targets
-from controller.loop_parts import COMPUTE_BUDGET, loop_filter_params, loop_parts
+from controller.loop_parts import loop_parts
 from controller.rig_sensor import check_sensor_joints
 
-# names other modules and tests know from here (their homes: controller.cycle_timer, controller.loop_parts)
-__all__ = ["COMPUTE", "COMPUTE_BUDGET", "SECTIONS", "FrameLog", "LoopResult", "LoopStopped", "SectionTimer",
-           "ServoLoop", "build_loop", "calibrated_loop_options", "loop_filter_params", "loop_threads"]
+__all__ = ["FrameLog", "LoopResult", "LoopStopped", "ServoLoop", "build_loop", "calibrated_loop_options",
+           "loop_threads"]
 
 log = logging.getLogger(__name__)
 

@@ -189,7 +189,7 @@ def test_the_same_loop_runs_through_a_calibration_file(sensor, tmp_path):
         assert res.reached and not res.stopped
     # the loop's delay is the camera's measured delivery plus the compute budget: the network's
     # wall-clock time in vision_latency (it varies from run to run) does not enter the design
-    from controller.servo_loop import COMPUTE_BUDGET
+    from controller.loop_parts import COMPUTE_BUDGET
 
     delays = []
     for vl, cl in ((0.004, 0.002), (0.009, 0.002), (0.009, 0.007)):
