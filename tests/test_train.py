@@ -280,6 +280,53 @@ def test_presets_and_bad_input(bars, tmp_path):
     assert w[-1] == 1.0 and abs(w[-101] - 0.5) < 1e-12
 
 
+def test_init_starts_from_a_checkpoints_weights_and_refuses_one_that_does_not_fit(bars, tmp_path):
+    pre = tmp_path / "pre.pt"
+    train(bars, range(24), None, TrainConfig.from_preset("default", epochs=20, seed=0, jitter=0.0, **SMALL), pre,
+          progress=False)
+    cfg = TrainConfig.from_preset("default", epochs=2, seed=5, jitter=0.0, **SMALL)
+    scratch = train(bars, range(24, 32), None, cfg, None, progress=False)
+    warm = train(bars, range(24, 32), None, replace(cfg, init=str(pre)), tmp_path / "warm.pt", progress=False)
+    # the pre-trained weights already read these bars: the first epoch starts far lower
+    assert warm.history[0]["train_loss"] < 0.5 * scratch.history[0]["train_loss"]
+    d = load_checkpoint(tmp_path / "warm.pt")[1]
+    assert d["config"]["init"] == str(pre) and d["provenance"]["init"]["train_range"] == "0:24"
+    # zero epochs: the very weights of the checkpoint (the output map refitted to these labels)
+    same = train(bars, range(24, 32), None, replace(cfg, init=str(pre), epochs=0), tmp_path / "same.pt",
+                 progress=False)
+    w0, w1 = load_checkpoint(pre)[1]["state_dict"], load_checkpoint(tmp_path / "same.pt")[1]["state_dict"]
+    assert same.history == [] and all(torch.equal(w0[k], w1[k]) for k in w0 if not k.startswith("out_"))
+    other_input = dict(SMALL, input=dict(SMALL["input"], width=32, height=32))
+    with pytest.raises(TrainError, match="input size"):
+        train(bars, range(8), None, TrainConfig.from_preset("default", epochs=1, init=str(pre), **other_input),
+              None, progress=False)
+    other_net = dict(SMALL, model_options={"widths": [8, 8, 8, 8], "hidden": 16})
+    with pytest.raises(TrainError, match="model options"):
+        train(bars, range(8), None, TrainConfig.from_preset("default", epochs=1, init=str(pre), **other_net),
+              None, progress=False)
+    with pytest.raises(TrainError, match="--init and --resume"):
+        train(bars, range(8), None, replace(cfg, init=str(pre)), pre, progress=False, resume=True)
+    with pytest.raises(TrainError, match="neither a shipped name"):
+        train(bars, range(8), None, replace(cfg, init=str(tmp_path / "none.pt")), None, progress=False)
+
+
+def test_cli_train_init_and_its_bad_input(bars, tmp_path, capsys):
+    pre = tmp_path / "pre.pt"
+    args = ["train", "--data", str(bars.root), "--epochs", "1", "--train-range", "0:16", "--input", "64x48",
+            "--augment", "none", "--threads", "1", "--no-progress", "--json"]
+    assert main(args + ["--out", str(pre)]) == 0
+    capsys.readouterr()
+    assert main(args + ["--out", str(tmp_path / "ft.pt"), "--init", str(pre)]) == 0
+    capsys.readouterr()
+    assert load_checkpoint(tmp_path / "ft.pt")[1]["provenance"]["init"]["checkpoint"] == "pre.pt"
+    assert main(args + ["--out", str(tmp_path / "x.pt"), "--init", str(pre), "--input", "32x32"]) == 2
+    err = capsys.readouterr().err
+    assert "--init" in err and "input size" in err and "Traceback" not in err
+    assert main(["train", "--data", str(bars.root), "--out", str(tmp_path / "y.pt"), "--preset", "knn", "--init",
+                 str(pre), "--no-progress"]) == 2
+    assert "nearest-neighbour" in capsys.readouterr().err
+
+
 def test_paper_preset_vgg16_trains_a_step(bars, tmp_path):
     cfg = TrainConfig.from_preset("paper", epochs=2, batch_size=4, threads=1,
                                   input={"width": 32, "height": 32, "interpolation": "nearest", "crop": None,

@@ -16,6 +16,10 @@ def register(sub) -> None:
     p.add_argument("--origins", default="500,600,700", help="comma list of origins (0-based sample indices)")
     p.add_argument("--preset", "--recipe", dest="preset", default="knn", choices=list(PRESETS),
                    help="the recipe: a preset of 'i2j train' (default knn; baseline is the 3-NN bar itself)")
+    p.add_argument("--init", metavar="CKPT", help="a network recipe's trainings start from this checkpoint's weights "
+                                                  "(e.g. pre-trained on the simulated rig; 'i2j train --init')")
+    p.add_argument("--window", type=int, help="a network recipe trains on the newest N samples before each origin "
+                                              "(0: all; default: the preset's)")
     p.add_argument("--adapt", type=int, default=0, help="adapt on the first N frames after each origin, score the rest")
     p.add_argument("--horizon", type=int, default=100, help="frames after each origin (default 100)")
     p.add_argument("--perturb", help="also read the test blocks under the paper's perturbations: 'all' or a comma list")
@@ -39,7 +43,15 @@ def _run(args, ds, origins, perturb, workdir):
 
     from i2j.evaluate.backtest import backtest as run, baseline, preset_recipe
 
-    recipe = preset_recipe(args.preset, workdir)
+    from i2j.errors import EvaluationError
+
+    data = {} if getattr(args, "window", None) is None else {"window": int(args.window)}
+    if data and data["window"] < 0:
+        raise EvaluationError(f"--window {args.window}: give a count of samples ≥ 0 (0: all before the origin)")
+    try:
+        recipe = preset_recipe(args.preset, workdir, init=getattr(args, "init", None), data=data)
+    except ValueError as e:
+        raise EvaluationError(f"--preset {args.preset}: {e}") from None
     bar = tqdm(total=2 * len(origins), desc="backtest", unit="origin", file=sys.stderr, disable=args.no_progress)
 
     def tick(p):
@@ -81,6 +93,8 @@ def backtest(args: argparse.Namespace) -> dict:
         res, base = _run(args, ds, origins, perturb, args.workdir or tmp)
     joints = [j for j in ("b", "a") if j in ds.joints] or list(ds.joints)
     command = ("i2j backtest --data DATA --origins " + ",".join(map(str, origins)) + f" --preset {args.preset}"
+               + (f" --init {args.init}" if getattr(args, "init", None) else "")
+               + (f" --window {args.window}" if getattr(args, "window", None) is not None else "")
                + (f" --adapt {args.adapt}" if args.adapt else "") + (f" --perturb {args.perturb}" if perturb else ""))
     s = write_report(args.report, res, base, joints, command) if args.report else summary(res, base, joints)
     if not args.json:

@@ -27,6 +27,8 @@ def register(sub) -> None:
     p.add_argument("--train-range", help="samples to train on, as START:STOP (0-based, STOP exclusive)")
     p.add_argument("--val-range", help="samples to validate on, as START:STOP")
     p.add_argument("--resume", action="store_true", help="resume from the checkpoint's training state")
+    p.add_argument("--init", metavar="CKPT", help="start from this checkpoint's network weights (pre-training, e.g. "
+                                                  "on the simulated rig): the same architecture, joints and input size")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: the preset's)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     a = p.add_argument_group("advanced", "the recipe's knobs, one by one (default: the preset's)")
@@ -69,7 +71,7 @@ def _overrides(args: argparse.Namespace, joints: list[str], preset_options: dict
     if args.arch:
         over["arch"] = "knn" if args.arch.lower() == "knn" else canonical_arch(args.arch)
     for k in ("epochs", "seed", "weights", "batch_size", "lr", "threads", "labels", "forward_block", "forward_sigma",
-              "forward_correction", "jitter", "sigma_bins", "value_loss", "value_map"):
+              "forward_correction", "jitter", "sigma_bins", "value_loss", "value_map", "init"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     if getattr(args, "slack", None):

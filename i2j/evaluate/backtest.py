@@ -262,29 +262,39 @@ def knn_preset_recipe(options: dict, name: str) -> Recipe:
                       shift=o["adapt"] == "shift", name=name, trim=o["trim"])
 
 
-def preset_recipe(name: str, workdir=None) -> Recipe:
+def preset_recipe(name: str, workdir=None, init: str | None = None, data: dict | None = None,
+                  label: str | None = None) -> Recipe:
     """The recipe of the preset ``name`` (:data:`i2j.learn.presets.PRESETS`): a nearest-neighbour
     preset as :func:`knn_preset_recipe`, any other as :func:`i2j.learn.recipe.train_preset` (its
     window, de-drifted labels and σ on forward errors) on the samples before the origin, adapted
-    by :func:`i2j.learn.adapt.adapt_checkpoint`; its checkpoints go to ``workdir`` (needed)."""
+    by :func:`i2j.learn.adapt.adapt_checkpoint`; its checkpoints go to ``workdir`` (needed).
+    ``init``: every training starts from that checkpoint's network weights (``i2j train --init``);
+    ``data``: :data:`i2j.learn.presets.DATA_KEYS` over the preset's (e.g. ``{"window": 50}``)."""
     from pathlib import Path
 
-    from i2j.learn.presets import PRESETS, data_options
+    from i2j.learn.presets import DATA_KEYS, PRESETS, data_options
 
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: choose one of {', '.join(PRESETS)}")
+    bad = [k for k in (data or {}) if k not in DATA_KEYS]
+    if bad:
+        raise ValueError(f"unknown data keys {bad}: choose from {', '.join(DATA_KEYS)}")
     if PRESETS[name].get("arch") == "knn":
+        if init:
+            raise ValueError(f"preset {name!r} is a nearest-neighbour reader: it has no network weights to --init")
         return knn_preset_recipe(PRESETS[name].get("model_options"), name)
     if workdir is None:
         raise ValueError(f"preset {name!r} trains a network: give the backtest a workdir for its checkpoints")
+    how = {**data_options(name), **(data or {})}
+    label = label or name + (f" from {Path(str(init)).name}" if init else "")
 
     def fit(ds, train_idx):
         from i2j.learn.recipe import WindowFit, train_preset
         from i2j.learn.train import TrainConfig
 
-        out = Path(workdir) / f"{name}-{train_idx[-1] + 1}.pt"
-        res = train_preset(ds, train_idx, None, TrainConfig.from_preset(name, joints=list(ds.joints)),
-                           WindowFit(**data_options(name)), out, progress=False)
+        out = Path(workdir) / f"{label.replace(' ', '_').replace('/', '_')}-{train_idx[-1] + 1}.pt"
+        res = train_preset(ds, train_idx, None, TrainConfig.from_preset(name, joints=list(ds.joints), init=init),
+                           WindowFit(**how), out, progress=False)
         res.sensor.checkpoint_path = out
         return res.sensor
 
@@ -296,7 +306,7 @@ def preset_recipe(name: str, workdir=None) -> Recipe:
         adapt_checkpoint(str(sensor.checkpoint_path), ds, adapt_idx, out)
         return JointSensor.load(out)
 
-    return Recipe(name, fit, adapt)
+    return Recipe(label, fit, adapt)
 
 
 def baseline() -> Recipe:

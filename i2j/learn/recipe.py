@@ -131,6 +131,10 @@ def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, co
     from i2j.sensor import JointSensor
 
     t0 = time.time()
+    if config.arch == KNN_ARCH and config.init:
+        from i2j.errors import TrainError
+
+        raise TrainError(f"--init {config.init}: the nearest-neighbour reader (arch knn) has no network weights to start from")
     if config.arch == KNN_ARCH:
         d, _ = train_knn(ds, train_idx, knn_options if knn_options is not None else config.model_options, out, progress)
         return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), [], d["calibration"],

@@ -104,6 +104,10 @@ class TrainConfig:
             zones collapsed); on the validation set (required, with ``value_map``) a value map
             and σ are fitted in that coordinate, and readings are taken back to the joint by the
             posterior of :func:`i2j.sensor.slack.invert` (the joint's σ scale and bands fitted after).
+        init: a checkpoint whose network weights the training starts from (pre-training, e.g. on
+            the simulated rig, then fine-tuning here), or None (seeded random weights). It must
+            hold the same architecture, model options, joints and input size (:func:`init_weights`);
+            the output map still starts at this training's labels' mean and spread.
     """
 
     arch: str = "fast"
@@ -134,6 +138,7 @@ class TrainConfig:
     sigma_bins: int = 0
     value_map: int = 0
     slack: dict = field(default_factory=dict)
+    init: str | None = None
 
     @classmethod
     def from_preset(cls, preset: str = "default", joints: Sequence[str] | None = None, **overrides) -> "TrainConfig":
@@ -549,6 +554,8 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     config = replace(config, slack={n: [list(z) for z in zs] for n, zs in zones.items()})
     Y, Yv, X, Xv = _load_data(ds, config, train_idx, val_idx, pre, progress and rank == 0)
     provenance = _provenance(ds, train_idx, val_idx, Y, joints)
+    if config.init:
+        provenance["init"] = _init_provenance(config.init)
 
     def on_epoch(entry, train_state):
         if out_path is not None:
@@ -596,6 +603,10 @@ def _start_model(config: TrainConfig, joints: list[str], pre: Preprocess, out_pa
         load_imagenet_features(model, config.weights)
     if resume and config.arch == "fast_ensemble":
         raise TrainError("--resume works for single models; an ensemble trains its members in one run")
+    if resume and config.init:
+        raise TrainError("--init and --resume: a resumed run continues its own checkpoint; give one of them")
+    if config.init:
+        init_weights(model, config, joints, pre)
     if not resume:
         return model, None
     if out_path is None or not out_path.is_file():
@@ -607,6 +618,36 @@ def _start_model(config: TrainConfig, joints: list[str], pre: Preprocess, out_pa
         raise TrainError(f"--resume: {out_path} holds a {d['arch']!r} model, the run asks for {config.arch!r}")
     _check_resumable(d, config, joints, pre, out_path)
     return model_from_checkpoint(d, str(out_path)), d["train_state"]
+
+
+def init_weights(model: JointNet, config: TrainConfig, joints: list[str], pre: Preprocess) -> None:
+    """Load the network weights of the checkpoint ``config.init`` into ``model`` (in place).
+
+    Refused, with one line naming what differs, unless the checkpoint holds the same architecture,
+    model options, joints (names, in order) and input size (width × height, colour) as this run;
+    its crop, interpolation and normalisation may differ (what the weights see is still an image
+    of that size). The training state, calibration and value maps are not taken over."""
+    from i2j.errors import CheckpointError
+
+    from i2j.sensor.joint_sensor import resolve_model_path
+
+    src = str(config.init)
+    try:
+        d = read_checkpoint(resolve_model_path(src))
+    except (CheckpointError, OSError) as e:
+        raise TrainError(f"--init {src}: {e}") from None
+    theirs = Preprocess.from_dict(d["preprocess"])
+    for what, a, b in (("architecture", d.get("arch"), config.arch),
+                       ("model options", dict(d.get("model_options") or {}), dict(config.model_options)),
+                       ("joints", list(d.get("joints") or []), list(joints)),
+                       ("input size", [theirs.width, theirs.height, theirs.color], [pre.width, pre.height, pre.color])):
+        if a != b:
+            raise TrainError(f"--init {src}: the checkpoint holds {what} {a}, this training has {b}: "
+                             "pre-train with the same architecture, options, joints and --input")
+    try:
+        model.load_state_dict(d["state_dict"])
+    except (RuntimeError, KeyError) as e:
+        raise TrainError(f"--init {src}: its weights do not fit a {config.arch!r} model ({str(e).splitlines()[0]})") from None
 
 
 def _check_resumable(d: dict, config: TrainConfig, joints: list[str], pre: Preprocess, out_path: Path) -> None:
@@ -669,6 +710,15 @@ def _provenance(ds, train_idx: list[int], val_idx: list[int], Y: np.ndarray, joi
             "train_range": index_ranges(train_idx), "val_range": index_ranges(val_idx),
             "label_ranges": {j: [float(Y[:, k].min()), float(Y[:, k].max())] for k, j in enumerate(joints)},
             "software_version": _version(), "adapted_on": []}
+
+
+def _init_provenance(src: str) -> dict:
+    """What the weights a training started from were trained on (``provenance["init"]``)."""
+    from i2j.sensor.joint_sensor import resolve_model_path
+
+    p = read_checkpoint(resolve_model_path(src)).get("provenance") or {}
+    return {"checkpoint": Path(str(src)).name, "dataset_name": p.get("dataset_name"),
+            "train_range": p.get("train_range")}
 
 
 def _pack(model: JointNet, config: TrainConfig, pre: Preprocess, joints: list[str], provenance: dict,
