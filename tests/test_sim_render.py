@@ -80,3 +80,86 @@ def test_bench_sim_reports_both_sizes():
 
     r = run(quick=True)
     assert r["fps_480x330"] > 0 and r["fps_1080x720"] > 0 and r["fps_480x330_randomized"] > 0 and r["cores"] == 1
+
+
+# ------------------------------------------------------------------------------------------------
+# Looks: the photographs' framing and arm (``look="ccr"``), the default untouched.
+
+
+def test_the_default_look_is_the_default_picture():
+    from rig.sim.render import LOOKS, Look, View
+
+    q = {"a": 10.4, "b": 2.2}
+    assert np.array_equal(render(q, look="default"), render(q)) and LOOKS["default"] == Look()
+    assert View.of(480, 330, Look()) == View.of(480, 330)
+    with pytest.raises(ValueError, match="unknown look"):
+        render(q, look="nope")
+
+
+def test_a_curl_that_carries_its_length_share_is_the_uniform_arc():
+    import dataclasses
+
+    from rig.sim.arm import cc_arc, operative_arc
+
+    s = np.linspace(0.0, 0.4, 41)
+    p = ArmParams()
+    uniform, _ = cc_arc(np.zeros(2), p.psi_o, 1.2, p.L_o, s)
+    two, ang = operative_arc(np.zeros(2), 1.2, dataclasses.replace(p, curl_len=0.3, curl_share=0.3), s)
+    assert np.allclose(two, uniform, atol=1e-12) and np.allclose(ang, p.psi_o + 1.2 * s / p.L_o)
+    curled, ang = operative_arc(np.zeros(2), 1.2, dataclasses.replace(p, curl_len=0.3, curl_share=0.8), s)
+    assert abs(ang[12] - (p.psi_o + 0.96)) < 1e-9 and abs(ang[-1] - (p.psi_o + 1.2)) < 1e-9  # 80 % turned by s = 0.12 m
+    assert np.allclose(np.diff(curled, axis=0).__pow__(2).sum(1) ** 0.5, 0.01, atol=1e-4)  # arc length kept
+
+
+def test_the_ccr_look_frames_the_rig_as_the_photographs_do():
+    from rig.sim.render import CCR_LOOK, View
+
+    v, p = View.of(480, 330, CCR_LOOK), CCR_LOOK.params
+    bases = v.project(np.array([p.base_o, p.base_s]))
+    assert np.allclose(bases, [[96, 297], [332, 297]], atol=2.0)
+    g = v.project(arm_shape({"a": A_SETPOINTS[4], "b": 0.0}, p).gripper[None])[0]
+    assert np.allclose(g, [330, 257], atol=4.0)   # the photographs' gripper at a = 11.065 rad
+    assert diff(render({"a": A_SETPOINTS[4], "b": 1.0}, look="ccr"), render({"a": A_SETPOINTS[4], "b": 1.0})) > 5
+
+
+def test_b_zero_moves_the_slack_zones_with_the_picture():
+    import dataclasses
+
+    from rig.sim.arm import slack_zones
+
+    p = dataclasses.replace(ArmParams(), b_zero=-0.5, b_slack=1.0, b_limit=-3.0)
+    assert slack_zones(p)["b"] == [(-np.inf, -3.5), (-0.5, 0.5)]
+    assert in_slack({"b": -0.4}, p) and in_slack({"b": -3.6}, p) and not in_slack({"b": 0.6}, p)
+    same = [render({"a": A, "b": b}, params=p) for b in (-0.45, 0.45)]
+    assert np.array_equal(*same) and diff(render({"a": A, "b": 0.6}, params=p), same[0]) > 0.05
+    half = dataclasses.replace(p, r_b=p.r / 2)
+    assert abs(arm_shape({"a": A, "b": 2.5}, half).theta_b - arm_shape({"a": A, "b": 2.5}, p).theta_b / 2) < 1e-12
+
+
+def test_a_look_data_set_draws_its_slack_per_block_and_repeats_per_seed(tmp_path):
+    from rig.dataset import Dataset
+    from rig.errors import DatasetError
+    from rig.sim.look_dataset import block_params, simulate_look_dataset
+
+    s = simulate_look_dataset(tmp_path / "a", 12, block=5, seed=3)
+    simulate_look_dataset(tmp_path / "b", 12, block=5, seed=3)
+    assert len(s["blocks"]) == 3 and len({b["b_zero"] for b in s["blocks"]}) == 3
+    a, b = Dataset(tmp_path / "a"), Dataset(tmp_path / "b")
+    assert np.array_equal(a.labels(), a.labels(True)) and np.array_equal(a.labels(), b.labels())
+    assert all(np.array_equal(a.image(i), b.image(i)) for i in (0, 11))
+    assert set(np.round(a.labels()[:, 0], 6)) <= set(np.round(A_SETPOINTS, 6))
+    p0, p1 = block_params("ccr", 3, 0), block_params("ccr", 3, 1)
+    assert p0.b_zero != p1.b_zero and p0.curl_share == p1.curl_share == 0.8
+    with pytest.raises(DatasetError, match="already holds"):
+        simulate_look_dataset(tmp_path / "a", 3)
+
+
+def test_cli_simulates_a_look_data_set_and_refuses_to_overwrite_it(tmp_path, capsys):
+    from i2j.cli import main
+
+    out = str(tmp_path / "ccr")
+    assert main(["dataset", "simulate", "--look", "ccr", "--n", "4", "--block", "2", "--out", out, "--json"]) == 0
+    assert '"look": "ccr"' in capsys.readouterr().out
+    assert main(["dataset", "simulate", "--look", "ccr", "--n", "4", "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert "already holds" in err and "Traceback" not in err

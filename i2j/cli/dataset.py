@@ -19,6 +19,10 @@ def register(sub) -> None:
     p.add_argument("--size", default="480x330", help="image size WxH (default 480x330; the paper's camera: 1080x720)")
     p.add_argument("--setpoints", action="store_true",
                    help="hold joint a at the real photographs' five set-points (default: uniform in its limits)")
+    p.add_argument("--look", default="default", choices=["default", "ccr"],
+                   help="ccr: the photographs' framing, board and arm, slack drawn anew per --block, drawn at the "
+                        "joints without servos (docs/sim.md; a new data set only); default: the simulated rig")
+    p.add_argument("--block", type=int, default=100, help="with --look ccr: samples per draw of the slack zones")
     p = add_command(dsub, "acquire", acquire, "acquire a data set on a rig (the paper's protocol)")
     p.add_argument("--rig", required=True, help="rig file (TOML), 'sim' or 'hil'")
     add_inject(p)
@@ -41,7 +45,14 @@ def register(sub) -> None:
 
 
 def simulate(args: argparse.Namespace) -> dict:
-    from rig.acquisition import simulate_dataset
+    from rig.acquisition import _size, simulate_dataset
+    from rig.sim.arm import A_SETPOINTS
+    from rig.sim.look_dataset import simulate_look_dataset
+
+    if getattr(args, "look", "default") != "default":
+        return simulate_look_dataset(args.out, args.n, look=args.look, seed=args.seed, block=args.block,
+                                     randomize=args.randomize, a_values=A_SETPOINTS if args.setpoints else None,
+                                     size=_size(args.size))
 
     return simulate_dataset(args.out, args.n, seed=args.seed, randomize=args.randomize,
                             size=getattr(args, "size", "480x330"), setpoints=getattr(args, "setpoints", False),

@@ -70,6 +70,10 @@ class ArmParams:
     b_limit: float = -3.6        # left bending stops here (disks closed up), rad
     disk_pitch: float = 0.010    # spacer-disk spacing along the backbone, m
     disk_diameter: float = 0.024  # drawn width of a spacer disk, m (as the photographs show)
+    curl_len: float = 0.0        # operative curl: the first curl_len × L_o of the arm …
+    curl_share: float = 0.0      # … carries this share of θ_a (0, 0: uniform curvature, one segment)
+    r_b: float = 0.0             # spool radius of joint b, m (0: r)
+    b_zero: float = 0.0          # b at which the upper segment is straight (the slack zone starts there), rad
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -90,14 +94,14 @@ def tendon_takeup(b: float, p: ArmParams) -> float:
 def in_slack(q: dict[str, float], p: ArmParams | None = None, margin: float = 0.0) -> bool:
     """True where joint b is inside a slack zone (the image cannot tell b apart), ``margin`` rad wide."""
     p = p or ArmParams()
-    b = float(q.get("b", 0.0))
+    b = float(q.get("b", 0.0)) - p.b_zero
     return (-margin <= b <= p.b_slack + margin) or b <= p.b_limit + margin
 
 
 def slack_zones(p: ArmParams | None = None) -> dict[str, list[tuple[float, float]]]:
     """Intervals of each joint (rad) over which the shape does not change."""
     p = p or ArmParams()
-    return {"a": [], "b": [(-math.inf, p.b_limit), (0.0, p.b_slack)]}
+    return {"a": [], "b": [(-math.inf, p.b_limit + p.b_zero), (p.b_zero, p.b_zero + p.b_slack)]}
 
 
 def bending(q: dict[str, float], p: ArmParams) -> tuple[float, float]:
@@ -105,7 +109,7 @@ def bending(q: dict[str, float], p: ArmParams) -> tuple[float, float]:
     a = float(q.get("a", DEFAULT_Q["a"]))
     b = float(q.get("b", DEFAULT_Q["b"]))
     k = p.r / p.d
-    return k * (a - p.a_straight), k * tendon_takeup(b, p)
+    return k * (a - p.a_straight), (p.r_b or p.r) / p.d * tendon_takeup(b - p.b_zero, p)
 
 
 def cc_arc(p0: np.ndarray, alpha0: float, theta: float, length: float, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -118,6 +122,22 @@ def cc_arc(p0: np.ndarray, alpha0: float, theta: float, length: float, s: np.nda
         rho = length / theta
         pts = np.stack([p0[0] + rho * (math.cos(alpha0) - np.cos(alpha)),
                         p0[1] + rho * (np.sin(alpha) - math.sin(alpha0))], axis=1)
+    return pts, alpha
+
+
+def operative_arc(base: np.ndarray, theta_a: float, p: ArmParams, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Points ``[N, 2]`` (m) and tangent angles ``[N]`` (rad) of the operative arm at arc lengths
+    ``s`` ``[N]``: one CC segment, or with ``p.curl_len`` > 0 two, the first ``curl_len · L_o``
+    bending ``curl_share · θ_a`` (the real arm's curl near its base) and the rest the remainder."""
+    if p.curl_len <= 0.0:
+        return cc_arc(base, p.psi_o, theta_a, p.L_o, s)
+    s = np.asarray(s, dtype=np.float64)
+    l1, th1 = p.curl_len * p.L_o, p.curl_share * theta_a
+    pts, alpha = cc_arc(base, p.psi_o, th1, l1, np.minimum(s, l1))
+    p1, _ = cc_arc(base, p.psi_o, th1, l1, np.array([l1]))
+    far = s > l1
+    if far.any():
+        pts[far], alpha[far] = cc_arc(p1[0], p.psi_o + th1, theta_a - th1, p.L_o - l1, s[far] - l1)
     return pts, alpha
 
 
@@ -151,10 +171,10 @@ def arm_shape(q: dict[str, float], p: ArmParams | None = None, samples: int = 24
     bs = np.asarray(p.base_s, dtype=np.float64)
     # Operative arm and its disks.
     s_o = np.linspace(0.0, p.L_o, samples)
-    op, _ = cc_arc(bo, p.psi_o, th_a, p.L_o, s_o)
+    op, _ = operative_arc(bo, th_a, p, s_o)
     n_o = max(2, int(p.L_o / p.disk_pitch))
-    d_o, a_o = cc_arc(bo, p.psi_o, th_a, p.L_o, (np.arange(n_o) + 0.5) * p.L_o / n_o)
-    g, _ = cc_arc(bo, p.psi_o, th_a, p.L_o, np.array([p.L_o]))
+    d_o, a_o = operative_arc(bo, th_a, p, (np.arange(n_o) + 0.5) * p.L_o / n_o)
+    g, _ = operative_arc(bo, th_a, p, np.array([p.L_o]))
     g = g[0]
     # Supportive lower part: the circular arc through G that leaves the base vertically.
     dx, h = float(g[0] - bs[0]), float(g[1] - bs[1])

@@ -21,7 +21,7 @@ picture), lighting gain, gamma and white balance, blur, sensor noise and JPEG qu
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -51,17 +51,23 @@ class View:
     f: float
     cx: float
     cy: float
+    fy: float = 0.0  # vertical focal length, px (0: the same as f)
 
     @classmethod
-    def of(cls, width: int, height: int) -> "View":
-        return cls(width, height, (width / 2) / math.tan(HFOV / 2), width / 2, height / 2)
+    def of(cls, width: int, height: int, look: "Look | None" = None) -> "View":
+        f, cx, cy = (width / 2) / math.tan(HFOV / 2), width / 2, height / 2
+        if look is None or look.warp is None:
+            return cls(width, height, f, cx, cy)
+        sx, sy, dx, dy = look.warp
+        s = width / 480.0
+        return cls(width, height, sx * f, sx * cx + dx * s, sy * cy + dy * s, sy * f)
 
     def project(self, pts: np.ndarray, z: float | np.ndarray = 0.0) -> np.ndarray:
         """World points ``[N, 2]`` (X, Y in m) at depth ``z`` (m) → pixel coordinates ``[N, 2]`` float."""
         pts = np.asarray(pts, dtype=np.float64)
         depth = CAM_Z - np.asarray(z, dtype=np.float64)
         x = self.cx + self.f * (pts[:, 0] - CAM_X) / depth
-        y = self.cy - self.f * (pts[:, 1] - CAM_Y) / depth
+        y = self.cy - (self.fy or self.f) * (pts[:, 1] - CAM_Y) / depth
         return np.stack([x, y], axis=1)
 
 
@@ -89,8 +95,55 @@ def _blob(img: np.ndarray, cx: float, cy: float, rx: float, ry: float, gain: flo
     img[y0:y1, x0:x1] += gain * m
 
 
-def _background(view: View, variant: int | None) -> np.ndarray:
+@dataclass(frozen=True)
+class Look:
+    """How a scene looks: the camera's framing, the board's colour, the card's place and the arm's
+    shape (:class:`rig.sim.arm.ArmParams`). :data:`LOOKS` names them; ``default`` is the picture
+    the rest of the project (the shipped ``sim`` model, the tests) is made of.
+
+    Attributes:
+        name: the look's name (the background cache's key).
+        warp: ``(sx, sy, dx, dy)``: the picture scaled by sx, sy about the origin and shifted by
+            dx, dy px (at 480 px wide), as other intrinsics of the same camera (None: as is).
+        board: the whiteboard's colour, BGR.
+        card: where the distractor card sits in the unrandomised scene: ``right`` (low, right of
+            the supportive arm) or ``left`` (high on the board's left, as in the photographs).
+        params: the arm's geometry.
+    """
+
+    name: str = "default"
+    warp: tuple[float, float, float, float] | None = None
+    board: tuple[int, int, int] = BOARD
+    card: str = "right"
+    params: ArmParams = field(default_factory=ArmParams)
+
+
+#: The photographs' look (measured on photographs 400–800, where a = 11.065 rad): the camera
+#: framing them (the bases at x 96 and 332 px, y 297 px; the straight supportive arm's top at
+#: y 33 px, at 480×330), the board's grey-green, the card high on the left; the operative arm's
+#: curl near its base (its first 40 % carrying 80 % of the bending, the base tangent vertical,
+#: a_straight 6.8 rad: its centre line within 3.5 px of the photographs' at a = 11.065 rad); the
+#: upper segment's bending with b (spool radius 4.5 mm, straight at b = −0.25 rad, no slack on the
+#: right, the disks closing at b = −5.05 rad: the top of the arm within 14 px of the photographs'
+#: median per band of b, against 38 px with the default arm in this framing).
+CCR_LOOK = Look(name="ccr", warp=(1.0737, 1.0147, -32.5, 4.1), board=(192, 207, 204), card="left",
+                params=ArmParams(psi_o=0.0, curl_len=0.4, curl_share=0.8, a_straight=6.8, r_b=0.0045, b_zero=-0.25,
+                                 b_slack=0.0, b_limit=-4.8))
+LOOKS = {"default": Look(), "ccr": CCR_LOOK}
+
+
+def look_of(look: "Look | str | None") -> Look:
+    """A :class:`Look`, or the one :data:`LOOKS` names (None: ``default``)."""
+    if look is None or isinstance(look, Look):
+        return look or LOOKS["default"]
+    if look not in LOOKS:
+        raise ValueError(f"unknown look {look!r}: choose one of {', '.join(LOOKS)}")
+    return LOOKS[look]
+
+
+def _background(view: View, variant: int | None, look: Look | None = None) -> np.ndarray:
     """The static scene for one view; ``variant`` None is the default scene, else a randomised one."""
+    look = look or LOOKS["default"]
     w, h = view.width, view.height
     s = w / 480.0
     rng = np.random.default_rng(1000 + (variant if variant is not None else -1) + 1)
@@ -117,7 +170,7 @@ def _background(view: View, variant: int | None) -> np.ndarray:
     v = (yy - 0.5 * (y0 + y1)) / max(1.0, y1 - y0)
     shade = (1.0 - 0.10 * (u * u + v * v) * 4 - 0.03 * v)[..., None]
     bimg = np.empty_like(img)
-    bimg[:] = BOARD
+    bimg[:] = look.board
     bimg *= shade
     # Ceiling lights reflected on the board (four soft patches, as in the photographs).
     for lx, ly, rx, ry, g in ((0.12, 0.93, 28, 12, 40), (0.34, 0.73, 26, 11, 38),
@@ -138,7 +191,9 @@ def _background(view: View, variant: int | None) -> np.ndarray:
     rail = view.project(np.array([[0.54, 1.0], [0.54, 0.50]]), -0.25)
     cv2.line(img, tuple(int(v) for v in rail[0]), tuple(int(v) for v in rail[1]), (175, 175, 182), max(2, int(6 * s)))
     # Distractor card on the board (green, with a light label and a darker pattern).
-    if variant is None:
+    if variant is None and look.card == "left":
+        cx_, cy_ = -0.15, 0.45
+    elif variant is None:
         cx_, cy_ = 0.575, 0.05
     elif rng.random() < 0.5:
         cx_, cy_ = rng.uniform(-0.18, 0.0), rng.uniform(0.36, 0.47)
@@ -155,7 +210,7 @@ def _background(view: View, variant: int | None) -> np.ndarray:
         cv2.line(img, (int(c0x + 0.45 * (c1x - c0x)), int(yk)), (int(c0x + 0.9 * (c1x - c0x)), int(yk)),
                  (120, 170, 110), max(1, int(s)))
     # Acrylic bases (transparent plates seen from above) with their posts and the arms' feet.
-    p = ArmParams()
+    p = look.params
     for (bx, _), (w0, w1) in ((p.base_o, (-0.11, 0.13)), (p.base_s, (-0.07, 0.14))):
         z_back, z_front = -0.07, 0.07
         quad = np.concatenate([view.project(np.array([[bx + w0, 0.0], [bx + w1, 0.0]]), z_back),
@@ -184,15 +239,16 @@ def _background(view: View, variant: int | None) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
-_CACHE: dict[tuple[int, int, int | None], np.ndarray] = {}
+_CACHE: dict[tuple, np.ndarray] = {}
 
 
-def background(width: int, height: int, variant: int | None = None) -> np.ndarray:
+def background(width: int, height: int, variant: int | None = None, look: Look | str | None = None) -> np.ndarray:
     """The cached static scene, ``[H, W, 3]`` uint8 BGR (do not modify it: copy it)."""
-    key = (int(width), int(height), variant)
+    look = look_of(look)
+    key = (int(width), int(height), variant) + (() if look.name == "default" else (look.name,))
     bg = _CACHE.get(key)
     if bg is None:
-        bg = _background(View.of(int(width), int(height)), variant)
+        bg = _background(View.of(int(width), int(height), look), variant, look)
         bg.setflags(write=False)
         _CACHE[key] = bg
     return bg
@@ -280,6 +336,7 @@ def render(
     rng: np.random.Generator | None = None,
     noise: float = 0.0,
     params: ArmParams | None = None,
+    look: Look | str | None = None,
 ) -> np.ndarray:
     """The camera's picture of the arm at the true joint values ``q`` (rad; keys ``a``, ``b``).
 
@@ -287,17 +344,19 @@ def render(
         width, height: image size, px (480×330 default; the paper's camera 1080×720).
         randomize: domain randomisation, drawn from ``rng`` (required then).
         noise: sensor noise σ, grey levels, drawn from ``rng`` (0: none).
-        params: arm geometry (default :class:`ArmParams`).
+        params: arm geometry (default: the look's).
+        look: the scene's look (:data:`LOOKS`; default ``default``).
     Returns:
         ``[height, width, 3]`` uint8 BGR. Without randomisation and noise it is a pure function of
         ``q`` and the size.
     """
     if (randomize or noise > 0) and rng is None:
         raise ValueError("render(randomize=True or noise > 0) needs rng=np.random.default_rng(seed)")
-    view = View.of(width, height)
+    look = look_of(look)
+    view = View.of(width, height, look)
     variant = int(rng.integers(N_VARIANTS)) if randomize else None
-    img = background(width, height, variant).copy()
-    draw_arm(img, q, view, params)
+    img = background(width, height, variant, look).copy()
+    draw_arm(img, q, view, params or look.params)
     if randomize:
         img = _randomise(img, rng)
     if noise > 0:
