@@ -1,17 +1,17 @@
 """Sim-to-real on the rolling-origin backtest (issue 16, item 4): pre-train on the simulated rig in
 the photographs' look, then fine-tune on the newest N photographs before each origin.
 
-    python scripts/sim_transfer.py pretrain --out DIR [--n 4000] [--epochs 30]
+    python scripts/sim_transfer.py pretrain --out DIR [--n 4000] [--epochs 30] [--look ccr]
     python scripts/sim_transfer.py table DATA --init DIR/sim-ccr.pt [--origins 500,600,700]
-        [--n-real 20,50,100] [--out RESULTS]
+        [--n-real 20,50,100] [--variants] [--only WORDS] [--out RESULTS]
 
 ``pretrain`` writes ``DIR/sim-ccr`` (``--n`` frames of :func:`rig.sim.look_dataset.simulate_look_dataset`:
 look ``ccr``, joint a at 11.065 rad as in photographs 400–800, slack drawn per block of 100,
 domain-randomised) and trains ``DIR/sim-ccr.pt`` on it with the ``ccr-real`` preset's network and
 input (``fast`` at 64×48 on the crop x 0.25–1, y 0–0.8; 30 epochs, one thread), its newest 10 %
 held out to calibrate σ. ``table`` runs, on the same protocol as ``i2j backtest`` (DATA: the real
-photographs, ``i2j dataset import --format ccr``): the 3-NN baseline; the pre-trained model
-zero-shot; for each N the ``ccr-real`` recipe on the newest N before the origin (labels
+photographs, ``i2j dataset import --format ccr``): the 3-NN baseline; the shipped ``sim`` model
+and the pre-trained model zero-shot; for each N the ``ccr-real`` recipe on the newest N before the origin (labels
 de-drifted, σ on forward errors at 4 pseudo-origins min(50, N/2) apart) from scratch and from the
 pre-trained weights (``i2j train --init``); and the same recipe on every photograph before the
 origin. It prints the table of joint b (MAE, < 0.05 rad, 2σ holds, per origin; the ratios) and
@@ -42,17 +42,17 @@ def pretrain(args) -> None:
 
     torch.set_num_threads(1)
     out = Path(args.out)
-    data = out / "sim-ccr"
+    data = out / f"sim-{args.look}"
     if not (data / "labels.csv").exists():
-        s = simulate_look_dataset(data, args.n, look="ccr", seed=args.seed, a_values=(A_SETPOINTS[4],))
+        s = simulate_look_dataset(data, args.n, look=args.look, seed=args.seed, a_values=(A_SETPOINTS[4],))
         print(f"simulated {s['count']} frames in {s['seconds']} s", file=sys.stderr)
     ds = Dataset(data)
     n = len(ds)
     cut = n - max(1, n // 10)
     cfg = TrainConfig.from_preset("ccr-real", joints=list(ds.joints), epochs=args.epochs, seed=args.seed, threads=1)
     t0 = time.time()
-    res = train(ds, range(cut), range(cut, n), cfg, out / "sim-ccr.pt", progress=not args.no_progress)
-    print(json.dumps({"checkpoint": str(out / "sim-ccr.pt"), "seconds": round(time.time() - t0, 1),
+    res = train(ds, range(cut), range(cut, n), cfg, out / f"sim-{args.look}.pt", progress=not args.no_progress)
+    print(json.dumps({"checkpoint": str(out / f"sim-{args.look}.pt"), "seconds": round(time.time() - t0, 1),
                       "val_mae": {j: c.get("mae") for j, c in res.calibration.items()}}))
 
 
@@ -68,14 +68,36 @@ class Fixed:
         return self.sensor
 
 
-def recipes(init: str, n_real: list[int], workdir: Path):
+#: Steps of the ``ccr-real`` preset on its 100 samples (30 epochs of 3 batches of 32): the
+#: ``steps`` variants train a smaller window for as many steps (a window under 64 samples makes
+#: one batch an epoch, so 30 epochs are 30 steps).
+STEPS = 90
+
+
+def recipes(init: str, n_real: list[int], workdir: Path, variants: bool = False):
+    """The table's rows: zero-shot; per N real-only and sim-pre-trained (the ``ccr-real`` recipe
+    as it is; with ``variants`` also: real-only for :data:`STEPS` steps, and sim-pre-trained at the
+    fine-tuning rate throughout — no first stage at 3e-3, which moves every weight by about 0.1
+    in 30 Adam steps and so erases the pre-training — as it is and for :data:`STEPS` steps);
+    real-only on all before the origin."""
     from i2j.evaluate.backtest import Recipe, preset_recipe
 
-    out = [Recipe("sim-pre-trained, zero-shot", Fixed(init).fit)]
+    out = [Recipe("shipped sim model, zero-shot", Fixed("sim").fit), Recipe("sim-pre-trained, zero-shot", Fixed(init).fit)]
     for n in n_real:
         how = {"window": n, "sigma_calib": min(50, n // 2)}
+        steps = {"epochs": STEPS // max(1, n // 32)}
+        gentle = {"transfer_fraction": 0.0}
         out.append(preset_recipe("ccr-real", workdir, data=how, label=f"real-only, newest {n}"))
         out.append(preset_recipe("ccr-real", workdir, init=init, data=how, label=f"sim-pre-trained + newest {n}"))
+        if variants:
+            if steps["epochs"] != 30:
+                out.append(preset_recipe("ccr-real", workdir, data=how, config=steps,
+                                         label=f"real-only, newest {n}, {STEPS} steps"))
+            out.append(preset_recipe("ccr-real", workdir, init=init, data=how, config=gentle,
+                                     label=f"sim-pre-trained + newest {n}, fine-tuning rate"))
+            if steps["epochs"] != 30:
+                out.append(preset_recipe("ccr-real", workdir, init=init, data=how, config={**gentle, **steps},
+                                         label=f"sim-pre-trained + newest {n}, fine-tuning rate, {STEPS} steps"))
     out.append(preset_recipe("ccr-real", workdir, data={"window": 0}, label="real-only, all before the origin"))
     return out
 
@@ -110,7 +132,9 @@ def table(args) -> None:
     results, out = [], Path(args.out) if args.out else None
     with tempfile.TemporaryDirectory() as tmp:
         base = backtest(ds, baseline(), origins)
-        for rec in recipes(args.init, n_real, Path(args.workdir or tmp)):
+        rows = recipes(args.init, n_real, Path(args.workdir or tmp), args.variants)
+        keep = [r for r in rows[:-1] if not args.only or any(w in r.name for w in args.only.split(","))]
+        for rec in keep + rows[-1:]:  # the reference (all before the origin) always
             t0 = time.time()
             results.append(backtest(ds, rec, origins))
             print(f"{rec.name}: b " + " / ".join(f"{p['joints']['b']['mae']:.3f}" for p in results[-1]["origins"])
@@ -135,6 +159,7 @@ def main(argv=None) -> None:
     p = sub.add_parser("pretrain")
     p.add_argument("--out", required=True)
     p.add_argument("--n", type=int, default=4000)
+    p.add_argument("--look", default="ccr", help="the scene's look (rig.sim.render.LOOKS; default ccr)")
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true")
@@ -145,6 +170,8 @@ def main(argv=None) -> None:
     p.add_argument("--n-real", default="20,50,100")
     p.add_argument("--out")
     p.add_argument("--workdir")
+    p.add_argument("--variants", action="store_true", help="also the steps-matched and fine-tuning-rate rows")
+    p.add_argument("--only", help="comma list: run only the rows whose name holds one of these (and the reference)")
     args = ap.parse_args(argv)
     pretrain(args) if args.cmd == "pretrain" else table(args)
 

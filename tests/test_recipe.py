@@ -61,3 +61,37 @@ def test_a_plain_preset_is_a_plain_training(sim_data, tmp_path):
     cfg = TrainConfig.from_preset("default", joints=list(ds.joints), epochs=1, threads=1)
     res = train_preset(ds, list(range(40)), list(range(40, 60)), cfg, WindowFit(), tmp_path / "d.pt", progress=False)
     assert "validation" in res.calibration["b"]["on"] and "forward_factor" not in res.calibration["b"]
+
+
+def test_a_backtest_recipe_starts_every_training_from_init(sim_data, tmp_path, capsys):
+    import torch
+
+    from i2j.evaluate.backtest import preset_recipe
+    from i2j.learn.train import TrainConfig, train
+    from i2j.sensor.checkpoint import read_checkpoint
+    from rig.dataset import Dataset
+
+    torch.set_num_threads(1)
+    ds = Dataset(sim_data)
+    pre = tmp_path / "pre.pt"
+    train(ds, range(40), None, TrainConfig.from_preset("ccr-real", joints=list(ds.joints), epochs=1, threads=1), pre,
+          progress=False)
+    rec = preset_recipe("ccr-real", tmp_path, init=str(pre), data={"window": 30, "sigma_history": 0},
+                        config={"epochs": 1}, label="warm")
+    assert rec.name == "warm"
+    sensor = rec.fit(ds, list(range(100)))
+    d = read_checkpoint(sensor.checkpoint_path)
+    assert d["config"]["init"] == str(pre) and d["config"]["epochs"] == 1
+    assert d["provenance"]["train_range"] == "70:100" and d["provenance"]["init"]["train_range"] == "0:40"
+    with pytest.raises(ValueError, match="no network weights"):
+        preset_recipe("knn", tmp_path, init=str(pre))
+    with pytest.raises(ValueError, match="unknown data keys"):
+        preset_recipe("ccr-real", tmp_path, data={"windw": 3})
+    # the command line: a checkpoint that is not there is one line, exit 2
+    rc = main(["backtest", "--data", str(sim_data), "--origins", "100", "--horizon", "20", "--preset", "ccr-real",
+               "--init", str(tmp_path / "none.pt"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--init" in err and "Traceback" not in err
+    assert main(["backtest", "--data", str(sim_data), "--origins", "100", "--horizon", "20", "--preset", "knn",
+                 "--init", str(pre), "--no-progress"]) == 2
+    assert "no network weights" in capsys.readouterr().err

@@ -263,13 +263,14 @@ def knn_preset_recipe(options: dict, name: str) -> Recipe:
 
 
 def preset_recipe(name: str, workdir=None, init: str | None = None, data: dict | None = None,
-                  label: str | None = None) -> Recipe:
+                  label: str | None = None, config: dict | None = None) -> Recipe:
     """The recipe of the preset ``name`` (:data:`i2j.learn.presets.PRESETS`): a nearest-neighbour
     preset as :func:`knn_preset_recipe`, any other as :func:`i2j.learn.recipe.train_preset` (its
     window, de-drifted labels and σ on forward errors) on the samples before the origin, adapted
     by :func:`i2j.learn.adapt.adapt_checkpoint`; its checkpoints go to ``workdir`` (needed).
     ``init``: every training starts from that checkpoint's network weights (``i2j train --init``);
-    ``data``: :data:`i2j.learn.presets.DATA_KEYS` over the preset's (e.g. ``{"window": 50}``)."""
+    ``data``: :data:`i2j.learn.presets.DATA_KEYS` over the preset's (e.g. ``{"window": 50}``);
+    ``config``: :class:`i2j.learn.train.TrainConfig` fields over the preset's (e.g. ``{"epochs": 90}``)."""
     from pathlib import Path
 
     from i2j.learn.presets import DATA_KEYS, PRESETS, data_options
@@ -293,7 +294,7 @@ def preset_recipe(name: str, workdir=None, init: str | None = None, data: dict |
         from i2j.learn.train import TrainConfig
 
         out = Path(workdir) / f"{label.replace(' ', '_').replace('/', '_')}-{train_idx[-1] + 1}.pt"
-        res = train_preset(ds, train_idx, None, TrainConfig.from_preset(name, joints=list(ds.joints), init=init),
+        res = train_preset(ds, train_idx, None, TrainConfig.from_preset(name, joints=list(ds.joints), init=init, **(config or {})),
                            WindowFit(**how), out, progress=False)
         res.sensor.checkpoint_path = out
         return res.sensor
