@@ -3,7 +3,7 @@ the photographs' look, then fine-tune on the newest N photographs before each or
 
     python scripts/sim_transfer.py pretrain --out DIR [--n 4000] [--epochs 30] [--look ccr]
     python scripts/sim_transfer.py table DATA --init DIR/sim-ccr.pt [--origins 500,600,700]
-        [--n-real 20,50,100] [--variants] [--only WORDS] [--out RESULTS]
+        [--n-real 20,50,100] [--variants] [--only WORDS] [--reuse OLD/transfer.json] [--out RESULTS]
 
 ``pretrain`` writes ``DIR/sim-ccr`` (``--n`` frames of :func:`rig.sim.look_dataset.simulate_look_dataset`:
 look ``ccr``, joint a at 11.065 rad as in photographs 400–800, slack drawn per block of 100,
@@ -130,12 +130,17 @@ def table(args) -> None:
     origins = [int(o) for o in args.origins.split(",")]
     n_real = [int(n) for n in args.n_real.split(",")]
     results, out = [], Path(args.out) if args.out else None
+    done = {r["recipe"]: r for r in json.loads(Path(args.reuse).read_text())} if args.reuse else {}
     with tempfile.TemporaryDirectory() as tmp:
         base = backtest(ds, baseline(), origins)
         rows = recipes(args.init, n_real, Path(args.workdir or tmp), args.variants)
         keep = [r for r in rows[:-1] if not args.only or any(w in r.name for w in args.only.split(","))]
         for rec in keep + rows[-1:]:  # the reference (all before the origin) always
             t0 = time.time()
+            old = done.get(rec.name)
+            if old is not None and [p["origin"] for p in old["origins"]] == origins:
+                results.append(old)
+                continue
             results.append(backtest(ds, rec, origins))
             print(f"{rec.name}: b " + " / ".join(f"{p['joints']['b']['mae']:.3f}" for p in results[-1]["origins"])
                   + f" ({time.time() - t0:.0f} s)", file=sys.stderr)
@@ -171,6 +176,7 @@ def main(argv=None) -> None:
     p.add_argument("--out")
     p.add_argument("--workdir")
     p.add_argument("--variants", action="store_true", help="also the steps-matched and fine-tuning-rate rows")
+    p.add_argument("--reuse", help="a transfer.json of an earlier run: its rows of the same name and origins are not run again")
     p.add_argument("--only", help="comma list: run only the rows whose name holds one of these (and the reference)")
     args = ap.parse_args(argv)
     pretrain(args) if args.cmd == "pretrain" else table(args)

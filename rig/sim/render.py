@@ -122,9 +122,9 @@ class Look:
 #: framing them (the bases at x 96 and 332 px, y 297 px; the straight supportive arm's top at
 #: y 33 px, at 480×330), the board's grey-green, the card high on the left; the operative arm's
 #: curl near its base (its first 40 % carrying 80 % of the bending, the base tangent vertical,
-#: a_straight 6.8 rad: its centre line within 3.5 px of the photographs' at a = 11.065 rad); the
+#: a_straight 6.8 rad: its centre line 2.5 px on average from the photographs' at a = 11.065 rad); the
 #: upper segment's bending with b (spool radius 4.5 mm, straight at b = −0.25 rad, no slack on the
-#: right, the disks closing at b = −5.05 rad: the top of the arm within 14 px of the photographs'
+#: right, the disks closing at b = −5.05 rad: the top of the arm 14 px on average from the photographs'
 #: median per band of b, against 38 px with the default arm in this framing).
 CCR_LOOK = Look(name="ccr", warp=(1.0737, 1.0147, -32.5, 4.1), board=(192, 207, 204), card="left",
                 params=ArmParams(psi_o=0.0, curl_len=0.4, curl_share=0.8, a_straight=6.8, r_b=0.0045, b_zero=-0.25,
