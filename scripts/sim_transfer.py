@@ -82,22 +82,23 @@ def recipes(init: str, n_real: list[int], workdir: Path, variants: bool = False)
     real-only on all before the origin."""
     from i2j.evaluate.backtest import Recipe, preset_recipe
 
-    out = [Recipe("shipped sim model, zero-shot", Fixed("sim").fit), Recipe("sim-pre-trained, zero-shot", Fixed(init).fit)]
+    sim = f"sim-pre-trained ({Path(init).stem})"
+    out = [Recipe("shipped sim model, zero-shot", Fixed("sim").fit), Recipe(f"{sim}, zero-shot", Fixed(init).fit)]
     for n in n_real:
         how = {"window": n, "sigma_calib": min(50, n // 2)}
         steps = {"epochs": STEPS // max(1, n // 32)}
         gentle = {"transfer_fraction": 0.0}
         out.append(preset_recipe("ccr-real", workdir, data=how, label=f"real-only, newest {n}"))
-        out.append(preset_recipe("ccr-real", workdir, init=init, data=how, label=f"sim-pre-trained + newest {n}"))
+        out.append(preset_recipe("ccr-real", workdir, init=init, data=how, label=f"{sim} + newest {n}"))
         if variants:
             if steps["epochs"] != 30:
                 out.append(preset_recipe("ccr-real", workdir, data=how, config=steps,
                                          label=f"real-only, newest {n}, {STEPS} steps"))
             out.append(preset_recipe("ccr-real", workdir, init=init, data=how, config=gentle,
-                                     label=f"sim-pre-trained + newest {n}, fine-tuning rate"))
+                                     label=f"{sim} + newest {n}, fine-tuning rate"))
             if steps["epochs"] != 30:
                 out.append(preset_recipe("ccr-real", workdir, init=init, data=how, config={**gentle, **steps},
-                                         label=f"sim-pre-trained + newest {n}, fine-tuning rate, {STEPS} steps"))
+                                         label=f"{sim} + newest {n}, fine-tuning rate, {STEPS} steps"))
     out.append(preset_recipe("ccr-real", workdir, data={"window": 0}, label="real-only, all before the origin"))
     return out
 
@@ -122,6 +123,7 @@ def table(args) -> None:
     import torch
 
     from i2j.evaluate.backtest import CachedImages, backtest, baseline
+    from i2j.errors import TrainError
     from i2j.evaluate.report import finite
     from rig.dataset import Dataset
 
@@ -141,7 +143,11 @@ def table(args) -> None:
             if old is not None and [p["origin"] for p in old["origins"]] == origins:
                 results.append(old)
                 continue
-            results.append(backtest(ds, rec, origins))
+            try:
+                results.append(backtest(ds, rec, origins))
+            except TrainError as e:  # a diverged training: the row is left out, and says so
+                print(f"{rec.name}: left out, {e}", file=sys.stderr)
+                continue
             print(f"{rec.name}: b " + " / ".join(f"{p['joints']['b']['mae']:.3f}" for p in results[-1]["origins"])
                   + f" ({time.time() - t0:.0f} s)", file=sys.stderr)
     ref = results[-1]  # real-only on all before the origin

@@ -310,6 +310,12 @@ def test_init_starts_from_a_checkpoints_weights_and_refuses_one_that_does_not_fi
         train(bars, range(8), None, replace(cfg, init=str(tmp_path / "none.pt")), None, progress=False)
 
 
+def test_a_diverged_training_is_one_clear_error(bars):
+    cfg = TrainConfig.from_preset("default", epochs=2, seed=0, jitter=0.0, **dict(SMALL, lr=1e12, lr_finetune=1e12))
+    with pytest.raises(TrainError, match="diverged"):
+        train(bars, range(16), None, cfg, None, progress=False)
+
+
 def test_cli_train_init_and_its_bad_input(bars, tmp_path, capsys):
     pre = tmp_path / "pre.pt"
     args = ["train", "--data", str(bars.root), "--epochs", "1", "--train-range", "0:16", "--input", "64x48",

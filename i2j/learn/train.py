@@ -570,6 +570,7 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
                          state=state, on_epoch=on_epoch, stop_after=stop_after)
     if stop_after is not None and len(history) < config.epochs:
         return TrainResult(out_path, None, history, {}, time.time() - t_start)
+    _check_finite(model, pre, X, config)
     fb = int(config.forward_block or 0)
     if fb and len(train_idx) >= 2 * fb:
         calibration = _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx,
@@ -587,6 +588,17 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
         save_checkpoint(out_path, final)
         _write_curves(history, out_path)
     return TrainResult(out_path, JointSensor.from_checkpoint(final), history, calibration, time.time() - t_start)
+
+
+def _check_finite(model: JointNet, pre: Preprocess, X: np.ndarray, config: TrainConfig) -> None:
+    """Refuse a diverged training (non-finite weights or readings on its own inputs) with one line,
+    before σ's calibration would fail on it."""
+    bad = [k for k, v in model.state_dict().items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    v, s = predict_arrays(model, pre, X[:256])
+    if bad or not (np.isfinite(v).all() and np.isfinite(s).all()):
+        raise TrainError(f"the training diverged (non-finite {'weights ' + bad[0] if bad else 'readings'} after "
+                         f"{config.epochs} epochs at lr {config.lr:g} / {config.lr_finetune:g}"
+                         f"{', from --init ' + str(config.init) if config.init else ''}): lower --lr or change the seed")
 
 
 def _start_model(config: TrainConfig, joints: list[str], pre: Preprocess, out_path: Path | None,
