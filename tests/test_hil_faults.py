@@ -27,6 +27,7 @@ from rig.load import load_rig
 SILENT_BOUND = 0.25    # s: silent servo onset → torque off on every other servo (3 tries × 34 ms + a cycle)
 ERROR_BOUND = 0.10     # s: error bits onset → torque off on every servo (one cycle + one transaction each)
 WATCHDOG = 0.30        # s: the loop's stale bound
+CHECKSUM_TRIES = 3     # tries of one transaction (DynamixelBus.retries): a garbled reply is retried
 ONSET = 2.0            # s after the rig opens: the loop is running by then (sensor warmed up)
 
 
@@ -113,6 +114,34 @@ def test_a_few_lost_replies_are_absorbed_by_the_retries(sensor):
         loop = build_loop(rig, sensor, overrun_streak=None)
         res = _drive(rig, loop, 1.0)
         assert rig.faults.fired and res is not None and not res.stopped
+
+
+def test_a_short_burst_of_bad_checksums_is_retried_and_the_loop_goes_on(sensor):
+    # 2 garbled status packets, below the 3 tries of a transaction: the third try reads a good one
+    with _open(f"checksum@{ONSET}:b,{CHECKSUM_TRIES - 1}") as rig:
+        loop = build_loop(rig, sensor, overrun_streak=None)
+        res = _drive(rig, loop, 1.0)
+        onset = _onset(rig, "checksum")
+        emu, id = rig.emulated.ids["b"]
+        assert not emu._faults.get(id), "the burst was not used up: the garbled replies were never sent"
+        assert res is not None and not res.stopped
+        assert [h for h in res.history if rig.clock.origin + h.t > onset + 0.5], "the loop did not go on"
+        assert all(v == 1 for t, v, _ in _servo(rig, "b").torque_log if t >= onset)  # torque stayed on
+
+
+@pytest.mark.parametrize("joint", ["a", "b"])  # a: AX-12A, Protocol 1.0 checksum; b: XM430, Protocol 2.0 CRC
+def test_a_long_burst_of_bad_checksums_stops_every_joint_safely_as_a_silent_servo(sensor, joint):
+    # as many garbled packets as a transaction has tries (the documented default burst): ServoCorruptError
+    with _open(f"checksum@{ONSET}:{joint}") as rig:
+        assert rig.faults.faults[0].count == CHECKSUM_TRIES
+        loop = build_loop(rig, sensor, overrun_streak=None)
+        res = _drive(rig, loop, 2.0)
+        onset = _onset(rig, "checksum")
+        assert res.stopped == "servo" and "garbled status packets after 3 tries" in res.stop_text, res.stop_text
+        for n in ("a", "b"):  # the burst is spent: the garbled servo's torque-off is acknowledged too
+            off = [t for t, v, _ in _servo(rig, n).torque_log if v == 0 and t >= onset]
+            assert off and off[0] - onset <= SILENT_BOUND, (n, off, onset)
+    assert all(_servo(rig, n).get("torque_enable") == 0 for n in ("a", "b"))
 
 
 def test_error_bits_are_named_not_retried_and_stop_every_servo(sensor):
