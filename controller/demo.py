@@ -64,6 +64,7 @@ def run_servo(rig: str, model: str, target: str, record: str | None = None, cali
     out.update({"record": record, "wall_s": time.perf_counter() - t0,
                 "timing": loop.timing(), "design": loop.law.designs(),
                 "events": [e["text"] for e in loop.events if e["level"] in ("warn", "error")],
+                "event_counts": loop.events.counts(),
                 "faults": loop.faults(), "exit_code": 0 if result.reached else 1})
     return out
 
@@ -120,4 +121,5 @@ def run_demo(model: str = "sim", record: str | None = "demo.rrd", seed: int = 0,
             "recording": record, "open_with": f"rerun {record}" if record else None,
             "compute_p99_ms": timing.get("compute", {}).get("p99_ms", math.nan),
             "telemetry_share": timing.get("telemetry_share", math.nan),
-            "faults": loop.faults(), "runs": runs, "design": loop.law.designs()}
+            "faults": loop.faults(), "event_counts": loop.events.counts(), "runs": runs,
+            "design": loop.law.designs()}

@@ -34,6 +34,11 @@ own read timeout), so a stalled camera holds the servos within ``stale_after``. 
 indices skipped: a missed frame deadline) and ``overruns``. A target outside the limits
 is refused before anything moves (``controller.limits.TargetError``, exit 2).
 
+**Events** (targets, clipped commands, overruns, the watchdog's stops, ...): ``events``, a
+``controller.event_log.EventLog``, keeps the newest ``EVENT_CAP`` (1000) in memory and counts
+every one by kind and level (``events.counts()``: the summaries' ``event_counts``); the recording
+keeps every event.
+
 **Convergence**: every joint's estimate within ``tolerance`` (0.05 rad) of its target for
 ``hold_frames`` consecutive frames. The summary's figures (``final``, ``error``, ``settle_s``,
 ``overshoot``) come from the simulator's truth where there is one (``source: "truth"``) and from
@@ -62,6 +67,7 @@ import numpy as np
 
 from controller.blind import BlindZones
 from controller.cycle_timer import MonotonicClock, SectionTimer, charge, compute_latency_for
+from controller.event_log import EventLog
 from controller.law import ControlLaw
 from controller.limits import JointLimits, as_limits, check_targets
 from controller.loop_parts import loop_parts
@@ -226,7 +232,7 @@ class ServoLoop:
         self._read_timeout = _takes_timeout(camera) and self.realtime
         self.timer = SectionTimer()
         self.frames = 0  # frames processed since the loop was built (the recording's frame count)
-        self.events: list[dict] = []
+        self.events = EventLog()  # the newest EVENT_CAP in memory, every one counted (controller.event_log)
         self.stopped: str | None = None
         self.command: dict[str, float] = {}
         self._t_cmd: float | None = None
@@ -266,10 +272,12 @@ class ServoLoop:
         return self.blind.zones
 
     # ------------------------------------------------------------------ events and safety
-    def event(self, text: str, level: str = "info", t: float | None = None, echo: bool = True) -> None:
-        """One event: kept, recorded, and (errors, unless ``echo`` is False) on stderr."""
+    def event(self, text: str, level: str = "info", t: float | None = None, echo: bool = True,
+              kind: str = "note") -> None:
+        """One event of ``kind`` (``controller.event_log``): kept (the newest ``EVENT_CAP``),
+        counted, recorded (every one), and (errors, unless ``echo`` is False) on stderr."""
         t = self.clock.now() if t is None else t
-        self.events.append({"t": t, "level": level, "text": text})
+        self.events.add(t, level, text, kind)
         # stderr sees errors (the watchdog); warnings (a clipped command, a timeout) and the rest
         # go to the recording and the summary, not to the terminal at every frame
         getattr(log, "warning" if level in ("error", "critical") and echo else "info")(text)
@@ -291,7 +299,7 @@ class ServoLoop:
                     s.command(q)
                     self.command[n] = q
             except Exception as e:
-                self.event(f"joint {n}: could not hold ({e}); torque off on every servo", "error")
+                self.event(f"joint {n}: could not hold ({e}); torque off on every servo", "error", kind="hold")
                 self._torque_off()
                 return
 
@@ -307,10 +315,10 @@ class ServoLoop:
         self.stopped = reason
         if reason == "servo":
             self._torque_off()
-            self.event(f"watchdog: {text}; torque off on every servo", "error")
+            self.event(f"watchdog: {text}; torque off on every servo", "error", kind="watchdog")
         else:
             self._hold()
-            self.event(f"watchdog: {text}; servos hold their position", "error")
+            self.event(f"watchdog: {text}; servos hold their position", "error", kind="watchdog")
 
     # ------------------------------------------------------------------ one frame
     def _read_frame(self):
@@ -430,7 +438,8 @@ class ServoLoop:
                 step = lim.rate * max(now - self._t_cmd, 1e-3)
                 v = min(max(v, self.command[n] - step), self.command[n] + step)
             if lim.clip(u) != u:
-                self.event(f"joint {n}: command {u:.3f} rad clipped to the limit [{lim.lo:g}, {lim.hi:g}]", "warn", now)
+                self.event(f"joint {n}: command {u:.3f} rad clipped to the limit [{lim.lo:g}, {lim.hi:g}]", "warn", now,
+                           kind="clip")
             out[n] = v
         return out
 
@@ -513,7 +522,7 @@ class ServoLoop:
         self._streak += 1
         self.max_streak = max(self.max_streak, self._streak)
         self.event(f"compute overrun {self.counts['overruns']}: {1e3 * compute:.1f} ms > frame period "
-                   f"{1e3 * self.period:.1f} ms ({self._streak} in a row)", "warn", now)
+                   f"{1e3 * self.period:.1f} ms ({self._streak} in a row)", "warn", now, kind="overrun")
         if self.realtime and self.overrun_streak is not None and self._streak >= self.overrun_streak:
             raise LoopStopped("overrun", f"compute overran the frame period {self._streak} frames in a row "
                                          f"(bound {self.overrun_streak})")
@@ -531,7 +540,7 @@ class ServoLoop:
         try:
             self.recorder.log_frame(self.frames, frame.t, **kw)
         except Exception as e:
-            self.event(f"telemetry failed ({e}); recording off", "error")
+            self.event(f"telemetry failed ({e}); recording off", "error", kind="telemetry")
             self.recorder = None
         if not accepted and self.recorder is not None:
             dec = getattr(self.filter, "last_decision", {})
@@ -541,7 +550,7 @@ class ServoLoop:
                     self.recorder.event(f"frame {frame.index}: reading of {', '.join(rejected)} rejected by the gate",
                                         "debug")
                 except Exception as e:  # as for log_frame: a telemetry fault must not stop the loop
-                    self.event(f"telemetry failed ({e}); recording off", "error")
+                    self.event(f"telemetry failed ({e}); recording off", "error", kind="telemetry")
                     self.recorder = None
 
     # ------------------------------------------------------------------ blind zones
@@ -585,7 +594,7 @@ class ServoLoop:
 
             if isinstance(e, PortLostError):  # nothing can reach the servos on that port: say so once
                 self.stopped = "port"
-                self.event(f"servo port lost: {e}", "error", echo=False)
+                self.event(f"servo port lost: {e}", "error", echo=False, kind="port")
             else:
                 self._hold()  # a bug or a stop signal must not leave a move running
             raise
@@ -602,7 +611,7 @@ class ServoLoop:
         full = {n: targets.get(n, self._targets.get(n, q0[n])) for n in self.joints}
         self._targets = dict(full)
         t_start = self.clock.now()
-        self.event(f"target {', '.join(f'{n}={v:.3f}' for n, v in full.items())} rad", "info", t_start)
+        self.event(f"target {', '.join(f'{n}={v:.3f}' for n, v in full.items())} rad", "info", t_start, kind="target")
         return q0, LoopResult(False, 0, full, start, t_start, t_start, [], tolerance=self.tolerance)
 
     def _via_waypoints(self, result: LoopResult, via: dict[str, float], timeout: float) -> None:
@@ -611,7 +620,7 @@ class ServoLoop:
         full, t_start = result.targets, result.t_start
         self.event(f"target {', '.join(f'{n}={full[n]:.3f}' for n in via)} rad in the sensor's blind zone: "
                    f"via {', '.join(f'{n}={e:.3f}' for n, e in via.items())} rad, where the camera sees it",
-                   "info", t_start)
+                   "info", t_start, kind="waypoint")
         legs = dict(full, **via)
         rested = 0
         while True:
@@ -626,7 +635,8 @@ class ServoLoop:
         for n in via if rested >= self.anchor_frames else ():  # timed out moving: no anchor
             d = self.anchor(n)
             if d is not None:
-                self.event(f"joint {n}: static map anchored at {via[n]:.3f} rad (offset {d:+.4f} rad)", "info", fl.t)
+                self.event(f"joint {n}: static map anchored at {via[n]:.3f} rad (offset {d:+.4f} rad)", "info", fl.t,
+                           kind="anchor")
 
     def _to_target(self, result: LoopResult, timeout: float) -> None:
         """Frames toward the result's targets until converged or ``timeout`` s from its start."""
@@ -646,7 +656,7 @@ class ServoLoop:
                 result.reached, result.reached_at = True, fl.t
                 break
             if fl.t - t_start >= timeout:
-                self.event(f"target not reached in {timeout:g} s", "warn", fl.t)
+                self.event(f"target not reached in {timeout:g} s", "warn", fl.t, kind="timeout")
                 break
 
     def timing(self) -> dict:

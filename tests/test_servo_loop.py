@@ -326,3 +326,43 @@ def test_a_target_the_camera_cannot_see_is_placed_from_the_zone_edge():
     est_map = loop.maps["b"].estimate
     assert loop.law.joints["b"].plant.offset == pytest.approx(est_map[0], abs=1e-9)
     assert offset_anchored != pytest.approx(est_map[0], abs=1e-6)
+
+
+def test_the_event_log_keeps_the_newest_events_and_counts_every_one():
+    from controller.event_log import EVENT_CAP, EventLog
+
+    log = EventLog()
+    assert log.cap == EVENT_CAP == 1000
+    n = EVENT_CAP + 1500
+    for k in range(n):
+        log.add(0.1 * k, "warn" if k % 3 == 0 else "info", f"event {k}", "clip" if k % 3 == 0 else "target")
+    assert len(log) == EVENT_CAP and log.total == n and log.dropped == n - EVENT_CAP
+    assert [e["text"] for e in log[:2]] == ["event 1500", "event 1501"] and log[-1]["text"] == f"event {n - 1}"
+    c = log.counts()
+    assert c["by_kind"] == {"clip": (n + 2) // 3, "target": n - (n + 2) // 3}
+    assert c["by_level"] == {"info": n - (n + 2) // 3, "warn": (n + 2) // 3}
+    assert (c["total"], c["kept"], c["dropped"]) == (n, EVENT_CAP, n - EVENT_CAP)
+    with pytest.raises(ValueError, match="cap"):
+        EventLog(0)
+
+
+def test_the_loop_caps_its_event_list_while_the_recording_keeps_every_event(sensor, tmp_path):
+    from controller.event_log import EventLog
+    from rig.telemetry import Recorder, read_recording
+
+    path = tmp_path / "run.rrd"
+    targets = ({"a": 10.6, "b": 2.5}, {"a": 9.9, "b": -2.0}, {"a": 10.4, "b": 1.0}, {"a": 10.0, "b": -1.0})
+    with _rig() as rig, Recorder(path, joints=rig.joints) as rec:
+        loop = build_loop(rig, sensor, recorder=rec)
+        loop.events = EventLog(cap=3)  # a small cap, so that a short run passes it
+        for t in targets:
+            loop.run(t, timeout=5.0)
+        log = loop.events
+    assert len(log) == 3 and log.total > 3 and log.dropped == log.total - 3
+    assert log.by_kind["target"] == len(targets)
+    assert sum(log.by_kind.values()) == sum(log.by_level.values()) == log.total
+    ev = read_recording(path)["events"]
+    # the gate's rejections go to the recording alone (level DEBUG), not to the loop's list
+    recorded = [(str(lv), str(tx)) for lv, tx in zip(ev.levels, ev.values) if str(lv).lower() != "debug"]
+    assert len(recorded) == log.total  # every event, the dropped ones too
+    assert [tx for _lv, tx in recorded[-3:]] == [e["text"] for e in log]
