@@ -74,6 +74,14 @@ def test_a_short_soak_reports_every_target_and_names_the_missed_ones():
     out = soak(rig="hil", minutes=0.1)
     assert out["targets"] >= 2
     assert out["reached"] + out["stopped"] + len(out["missed"]) >= out["targets"]  # a stopped run may also have arrived
-    assert all(m["ended"] in ("timed out", "off target") for m in out["missed"])
+    from controller.bench_soak import CAUSES, STACK, TIMED_OUT
+
+    assert all(m["ended"] in CAUSES for m in out["missed"])
+    assert sum(out["missed_by_cause"].values()) == len(out["missed"])
+    assert out["stack_failures"] == out["missed_by_cause"][TIMED_OUT] + out["missed_by_cause"][STACK]
     assert out["per_minute"] and out["per_minute"][0]["rss_mb"] > 0
     assert out["every_target_reached_or_stopped_safely"] == (not out["missed"])
+    # the event list's figures: each target said once, every event counted
+    ev = out["event_counts"]
+    assert ev["by_kind"]["target"] >= out["targets"] and sum(ev["by_kind"].values()) == ev["total"]
+    assert ev["kept"] + ev["dropped"] == ev["total"] == out["per_minute"][-1]["events_logged"]

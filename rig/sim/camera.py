@@ -94,10 +94,15 @@ class SimCamera(Camera):
                 break
             due = (self._ready[0][1] if self._ready else self._exposure_time(self._k - 1)) + self.latency
             self.clock.sleep_until(max(due, now))
-        rng = np.random.default_rng([self.seed, k]) if (self.randomize or self.noise > 0) else None
-        img = render(q, self.width, self.height, randomize=self.randomize, rng=rng, noise=self.noise, params=self.params)
+        img = self.image_at(q, k)
         self.stats["delivered"] += 1
         return Frame(image=img, t=t, index=k)
+
+    def image_at(self, q: dict[str, float], k: int = 0) -> np.ndarray:
+        """The image [H, W, 3] BGR uint8 this camera takes of the arm at joint values ``q`` (rad) as
+        its frame ``k`` (which seeds randomisation and noise): a picture at a known true pose."""
+        rng = np.random.default_rng([self.seed, k]) if (self.randomize or self.noise > 0) else None
+        return render(q, self.width, self.height, randomize=self.randomize, rng=rng, noise=self.noise, params=self.params)
 
     def close(self) -> None:
         self._closed = True
