@@ -111,7 +111,9 @@ def soak(rig: str = "hil", minutes: float = 10.0, model: str = "sim", seed: int 
 
 def event_counts(logs) -> dict:
     """The counts of several loops' ``controller.event_log.EventLog`` s, summed."""
-    out = {"total": 0, "kept": 0, "dropped": 0, "by_kind": {}, "by_level": {}}
+    from controller.event_log import EVENT_CAP
+
+    out = {"total": 0, "kept": 0, "dropped": 0, "cap": EVENT_CAP, "by_kind": {}, "by_level": {}}
     for log in logs:
         c = log.counts()
         for k in ("total", "kept", "dropped"):
@@ -124,7 +126,8 @@ def event_counts(logs) -> dict:
 
 def miss_cause(sensor, camera, res, truth: dict | None) -> dict:
     """Why a target the loop did not stop on was missed (see the module docstring): ``{"ended":
-    one of CAUSES, "reading_error": {joint: {"error", "sigma"}} (rad) of the joints off target}``.
+    one of CAUSES, "reading_error": {joint: {"error", "sigma", "within_2sigma"}} (rad; whether the
+    served σ flagged the error) of the joints off target}``.
     ``sensor``: the ``JointSensor``; ``camera``: the rig's (a simulated one renders the truth)."""
     if not res.reached:
         return {"ended": TIMED_OUT}
@@ -134,7 +137,8 @@ def miss_cause(sensor, camera, res, truth: dict | None) -> dict:
 
     off = [n for n in res.targets if abs(truth[n] - res.targets[n]) > TOL]
     seen = reading_error(sensor, camera, truth)
-    out = {"reading_error": {n: seen[n] for n in off if n in seen}}
+    out = {"reading_error": {n: {**seen[n], "within_2sigma": abs(seen[n]["error"]) <= 2.0 * seen[n]["sigma"]}
+                             for n in off if n in seen}}
     causes = set()
     for n in off:
         if in_blind_zone(sensor, n, res.targets[n]):

@@ -63,6 +63,8 @@ def test_a_missed_target_is_put_down_to_its_cause(sensor):
         near = {"a": 10.6, "b": 3.0 + TOL + 0.5 * abs(e)}
         out = miss_cause(sensor, cam, _result(near), truth)
         assert out["ended"] == SENSOR and out["reading_error"]["b"]["error"] == pytest.approx(e)
+        s = out["reading_error"]["b"]["sigma"]
+        assert out["reading_error"]["b"]["within_2sigma"] == (abs(e) <= 2 * s)
         # seen, but further off than the sensor's error explains → the stack's
         far = {"a": 10.6, "b": 3.0 + TOL + abs(e) + 0.02}
         assert miss_cause(sensor, cam, _result(far), truth)["ended"] == STACK
