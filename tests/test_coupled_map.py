@@ -146,3 +146,18 @@ def test_coupled_map_command_fits_reports_held_out_figures_and_refits_in_place(t
     assert main(["coupled-map", "--model", str(base), "--data", str(data), "--out", str(tmp_path / "c.pt"),
                  "--joint", "c"]) != 0
     assert "need two different joints" in capsys.readouterr().err
+
+
+def test_the_applied_map_is_the_basis_the_fit_solves_in():
+    """apply_coupled_map gathers four corners; the fit works in the dense basis: the same numbers,
+    inside the knots, at their edges and beyond them (held at the edge)."""
+    from i2j.sensor.coupled_map import basis
+
+    rng = np.random.default_rng(3)
+    ko, k = np.sort(rng.uniform(-2, 2, 7)), np.sort(rng.uniform(-3, 1, 9))
+    c = rng.normal(0, 0.1, (len(ko), len(k)))
+    other = np.concatenate([rng.uniform(-3, 3, 500), ko, [ko[0] - 5, ko[-1] + 5]])
+    own = np.concatenate([rng.uniform(-4, 2, 500), k[:7], [k[-1] + 5, k[0] - 5]])
+    dense = own + basis(other, own, ko, k) @ c.ravel()
+    np.testing.assert_allclose(apply_coupled_map(own, other, ko, k, c), dense, rtol=0, atol=1e-12)
+    assert np.isnan(apply_coupled_map(np.array([np.nan]), np.array([0.0]), ko, k, c)).all()

@@ -146,3 +146,26 @@ def test_resume_refuses_other_slack_zones(tmp_path):
         train(ds, range(30), range(30, 56), other, tmp_path / "m.pt", progress=False, resume=True)
     res = train(ds, range(30), range(30, 56), cfg, tmp_path / "m.pt", progress=False, resume=True)
     assert len(res.history) == 2
+
+
+def test_the_posterior_is_the_normalised_weights_mean_and_spread():
+    """slack._posterior (worked in place, normalised through the sums) against the formula written
+    plainly, with and without a prior, for readings inside, beside and far from the zones."""
+    from i2j.sensor.slack import _grid, _posterior
+
+    rng = np.random.default_rng(4)
+    v = np.concatenate([rng.uniform(-6, 4, 300), [-3.6, 0.0, 30.0]])
+    s = np.concatenate([np.exp(rng.normal(-3, 1, 300)), [1e-9, 0.5, 0.05]])
+    for weight in (1.0, 0.3):
+        q, vq, logprior = _grid(SIM, (-6.0, 3.0), 2048, weight)
+        logl = -0.5 * ((v[:, None] - vq[None, :]) / np.maximum(s, 1e-6)[:, None]) ** 2
+        if logprior is not None:
+            logl = logl + logprior[None, :]
+        w = np.exp(logl - logl.max(axis=1, keepdims=True))
+        w /= w.sum(axis=1, keepdims=True)
+        mean = w @ q
+        sd = np.sqrt(np.maximum(w @ (q * q) - mean * mean, 0.0) + ((q[-1] - q[0]) / len(q)) ** 2)
+        for q2 in (None, q * q):
+            m, sg = _posterior(v, s, q, vq, logprior, q2)
+            np.testing.assert_allclose(m, mean, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(sg, sd, rtol=1e-9, atol=1e-12)

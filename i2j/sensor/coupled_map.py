@@ -31,8 +31,8 @@ from i2j.errors import CheckpointError
 
 def _hat(x: np.ndarray, knots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Left knot index [N] and weight of the right knot [N] of each ``x`` (clamped to the knots)."""
-    x = np.clip(x, knots[0], knots[-1])
-    i = np.clip(np.searchsorted(knots, x) - 1, 0, len(knots) - 2)
+    x = np.minimum(np.maximum(x, knots[0]), knots[-1])  # np.clip's dispatch is most of the cost at N = 1
+    i = np.minimum(np.maximum(np.searchsorted(knots, x) - 1, 0), len(knots) - 2)
     return i, (x - knots[i]) / (knots[i + 1] - knots[i])
 
 
@@ -71,6 +71,12 @@ def check_coupled_map(cmap: dict, joints: list[str], what: str = "coupled_map") 
 
 
 def apply_coupled_map(own: np.ndarray, other: np.ndarray, ko: np.ndarray, k: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Readings ``own [N]`` (rad) corrected by the map at (``other [N]``, ``own``)."""
+    """Readings ``own [N]`` (rad) corrected by the map at (``other [N]``, ``own``): the
+    :func:`basis` row times ``c``, computed from its four non-zero weights (the sensor runs this
+    on every frame; building the dense basis cost ~8× as much at N = 1)."""
     own = np.asarray(own, dtype=np.float64)
-    return own + basis(np.asarray(other, dtype=np.float64), own, ko, k) @ np.asarray(c).ravel()
+    io, wo = _hat(np.asarray(other, dtype=np.float64), ko)
+    i, w = _hat(own, k)
+    c = np.asarray(c, dtype=np.float64)
+    return own + ((1 - wo) * ((1 - w) * c[io, i] + w * c[io, i + 1])
+                  + wo * ((1 - w) * c[io + 1, i] + w * c[io + 1, i + 1]))

@@ -67,16 +67,23 @@ def _grid(zones, span, points: int, zone_weight: float):
     return q, visible(q, zones), logprior
 
 
-def _posterior(v, sigma_v, q, vq, logprior) -> tuple[np.ndarray, np.ndarray]:
+def _posterior(v, sigma_v, q, vq, logprior, q2=None) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and σ [N] of q on the grid given readings ``v`` [N] with σ ``sigma_v`` [N]; ``q2``:
+    ``q * q``, where the caller keeps it. One [N, points] array, worked in place (every frame
+    pays for this), the weights normalised through their sums rather than divided each."""
     v = np.asarray(v, float).ravel()
     s = np.maximum(np.asarray(sigma_v, float).ravel(), 1e-6)
-    logl = -0.5 * ((v[:, None] - vq[None, :]) / s[:, None]) ** 2
+    logl = v[:, None] - vq[None, :]
+    logl /= s[:, None]
+    np.square(logl, out=logl)
+    logl *= -0.5
     if logprior is not None:
-        logl = logl + logprior[None, :]
-    w = np.exp(logl - logl.max(axis=1, keepdims=True))
-    w /= w.sum(axis=1, keepdims=True)
-    mean = w @ q
-    var = np.maximum(w @ (q * q) - mean * mean, 0.0)
+        logl += logprior[None, :]
+    logl -= logl.max(axis=1, keepdims=True)
+    w = np.exp(logl, out=logl)
+    total = w.sum(axis=1)
+    mean = (w @ q) / total
+    var = np.maximum((w @ (q * q if q2 is None else q2)) / total - mean * mean, 0.0)
     # never surer than the reading itself, nor than the grid can resolve
     return mean, np.sqrt(var + ((q[-1] - q[0]) / len(q)) ** 2)
 
@@ -112,7 +119,8 @@ class SlackReader:
         self.scale = float(cal["sigma_scale_v"])
         zones = [tuple(z) for z in cal["zones"]]
         self.zones = [(float(lo), float(hi)) for lo, hi in zones]
-        self._grid = _grid(zones, tuple(cal["span"]), GRID_POINTS, float(cal.get("zone_weight", 1.0)))
+        q, vq, logprior = _grid(zones, tuple(cal["span"]), GRID_POINTS, float(cal.get("zone_weight", 1.0)))
+        self._grid = (q, vq, logprior, q * q)
 
     def __call__(self, v_raw: np.ndarray, sigma_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         vv = apply_value_map(np.asarray(v_raw, float), self.x, self.y)
