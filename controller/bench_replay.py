@@ -119,7 +119,8 @@ def _in_process(path, sensor, repeats: int, cases: dict) -> dict:
                   "sensor_s": med("sensor_s"), "loop_s": med("loop_s"), "filter_s": med("filter_s"),
                   "cpu_s": med("cpu_s"), "recording_s": rs[0]["recording_s"], "frames": rs[0]["frames"]}
         if kw.get("model") is not None:
-            out[k].update(prefetch=[r["sensor_prefetch"] for r in rs], threads=rs[0]["sensor_threads"],
+            out[k].update(prefetch=[r["sensor_prefetch"] for r in rs], workers=[r["sensor_workers"] for r in rs],
+                          threads=rs[0]["sensor_threads"],
                           engine=kw["model"].engine)
     out["load_average"] = {"min": min(load), "max": max(load)}
     return out

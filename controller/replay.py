@@ -208,6 +208,13 @@ class ReplayRig:
             s.close()
 
 
+def usable_cores() -> int:
+    """The cores this process may run on."""
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def free_core() -> bool:
     """Whether the machine has a core to spare for a decode worker: the 1-minute load average
     (runnable threads, this process's among them) below the usable cores less one, the one the
@@ -215,8 +222,7 @@ def free_core() -> bool:
     import os
 
     try:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        return os.getloadavg()[0] < cores - 1
+        return os.getloadavg()[0] < usable_cores() - 1
     except OSError:
         return False
 
@@ -228,34 +234,36 @@ class BatchedReplayCamera:
     Every ``read()`` returns the next recorded frame (``rig.Frame``: decoded BGR image, recorded
     ``time`` and ``frame`` number), first letting ``clock`` run to its time. With a ``sensor``
     (an ``i2j.JointSensor``) it decodes ``batch`` frames at a time, prepares them for the network
-    (``sensor.preprocess.batch_uint8``) and runs ``sensor.predict_prepared`` on them together
-    (several times faster per frame than one at a time), and files each reading under its frame
-    number in ``readings``, which a :class:`RecordedSensor` then serves to the loop. With
-    ``prefetch`` ``workers`` threads (default 1; with more, each takes a slice) decode and
-    prepare the *next* batch while the network and the loop work on this one (OpenCV releases the
-    GIL); the batches, and so the readings, are bit for bit those without it. That can gain only
-    where a core is free; on cores busy with other work it measured slower than without
-    (docs/replay.md), so ``prefetch=None`` (default) turns it on only where the 1-minute load
-    average leaves a core free for the worker (:func:`free_core`). A frame
-    that does not decode raises ``rig.errors.RecordingError`` naming its row, frame number and
-    time, at the same ``read()`` with or without prefetch.
+    (``sensor.preprocess.batch_uint8``) and runs ``sensor.predict_prepared`` on them together,
+    and files each reading under its frame number in ``readings``, which a
+    :class:`RecordedSensor` then serves to the loop. With ``prefetch``, ``workers`` threads each
+    take a whole batch ahead — decode, preparation and the network (OpenCV and the engines release
+    the GIL) — while this thread runs the loop on the current one: up to ``workers`` batches in
+    flight, so on 2 cores the network runs on both while the loop runs too. Every batch holds the
+    same frames as without prefetch and goes through the same call, so the readings are bit for
+    bit those of the sequential path. Threads gain only where cores are free; on cores busy with
+    other work the worker measured slower than without (docs/journal/replay.md), so
+    ``prefetch=None`` (default) turns it on only where the 1-minute load average leaves a core
+    free (:func:`free_core`), and ``workers=None`` (default) is the usable cores. A frame that
+    does not decode raises ``rig.errors.RecordingError`` naming its row, frame number and time, at
+    the same ``read()`` with or without prefetch.
     Without a sensor the readings are the recorded ones (``readings`` given) and the images are
     not decoded (``Frame.image`` is an empty array): nothing looks at them.
     Raises ``rig.errors.CameraError`` at the end of the recording, as ``ReplayCamera`` does.
-    ``close()`` stops the worker.
+    ``close()`` stops the workers.
 
-    Timing (s): ``sensor_s`` the time ``read()`` spent on the sensor (waiting for a prepared
-    batch, or preparing it, and the network); ``prepare_s`` the time spent decoding and
-    preparing, in whichever thread did it, ``prepare_cpu_s`` the CPU time that took.
+    Timing (s): ``sensor_s`` the time ``read()`` spent on the sensor (waiting for a batch's
+    readings, or making them); ``prepare_s`` the time spent decoding and preparing, in whichever
+    thread did it, ``prepare_cpu_s`` the CPU time that took.
     """
 
     def __init__(self, stream, clock, joints: list[str], readings: dict, sensor=None, batch: int = 32,
                  latency: float | None = None, truncated: bool = False, prefetch: bool | None = None,
-                 workers: int = 1) -> None:
+                 workers: int | None = None) -> None:
         self.stream, self.clock, self.joints, self.readings = stream, clock, list(joints), readings
         self.sensor, self.batch = sensor, max(1, int(batch))
         self.prefetch = (free_core() if prefetch is None else bool(prefetch)) and sensor is not None
-        self.workers = max(1, int(workers))
+        self.workers = max(1, int(workers if workers is not None else usable_cores()))
         self.latency = latency  # s, the live camera's (for the loop's design); None: unknown
         self.fps = 30.0
         self.truncated = truncated
@@ -266,12 +274,12 @@ class BatchedReplayCamera:
         self.prepare_cpu_s = 0.0
         self._empty = np.zeros((0, 0, 3), np.uint8)
         self._pool = None            # concurrent.futures executor, made on first use
-        self._ahead = None           # (lo, hi, [Future per slice]) of the batch being prepared ahead
+        self._ahead: list = []       # [(lo, hi, Future)] of the batches in flight, in row order
         self._closed = False
 
-    def _prepare(self, lo: int, hi: int) -> tuple[list, np.ndarray, float, float]:
-        """Rows ``lo..hi-1``: the decoded BGR frames, the network's uint8 input [n, h, w, 3], the
-        seconds it took and this thread's CPU seconds."""
+    def _sense(self, lo: int, hi: int) -> tuple[list, np.ndarray, np.ndarray, float, float]:
+        """Rows ``lo..hi-1``: the decoded BGR frames, the sensor's ``(values, sigma)`` of them, and
+        the seconds decoding and preparing took with this thread's CPU seconds."""
         from rig.errors import RecordingError
 
         t0, c0 = time.perf_counter(), time.thread_time()
@@ -283,41 +291,38 @@ class BatchedReplayCamera:
                 raise RecordingError(f"{e} (frame {int(s.frames[i])}, t = {float(s.times[i]):.3f} s): the recording is "
                                      "damaged there; replay without --model uses its recorded readings") from e
         x = self.sensor.preprocess.batch_uint8(ims)
-        return ims, x, time.perf_counter() - t0, time.thread_time() - c0
+        dt, dc = time.perf_counter() - t0, time.thread_time() - c0
+        v, sg = self.sensor.predict_prepared(x)
+        return ims, v, sg, dt, dc
 
-    def _take(self, lo: int, hi: int) -> tuple[list, np.ndarray]:
-        """Rows ``lo..hi-1`` prepared: the worker's result where it was asked ahead (its error,
-        a frame that does not decode, is raised here, as the sequential path raises it), else
-        made here; then the worker is asked for the batch after."""
-        ahead, self._ahead = self._ahead, None
-        if ahead is not None and ahead[:2] == (lo, hi):
-            parts = [f.result() for f in ahead[2]]  # in row order: the first bad frame is the one named
-            ims = [im for p in parts for im in p[0]]
-            x = parts[0][1] if len(parts) == 1 else np.concatenate([p[1] for p in parts])
-            self.prepare_s += sum(p[2] for p in parts)
-            self.prepare_cpu_s += sum(p[3] for p in parts)
+    def _take(self, lo: int, hi: int) -> tuple[list, np.ndarray, np.ndarray]:
+        """Rows ``lo..hi-1`` sensed: a worker's result where it was asked ahead (its error, a frame
+        that does not decode, is raised here, as the sequential path raises it), else made here;
+        then the workers are asked for the batches after, up to ``workers`` in flight."""
+        if self._ahead and self._ahead[0][:2] == (lo, hi):
+            ims, v, sg, dt, dc = self._ahead.pop(0)[2].result()
         else:
-            self._cancel(ahead)
-            ims, x, dt, dc = self._prepare(lo, hi)
-            self.prepare_s += dt
-            self.prepare_cpu_s += dc
+            self._cancel()
+            ims, v, sg, dt, dc = self._sense(lo, hi)
+        self.prepare_s += dt
+        self.prepare_cpu_s += dc
         n = len(self.stream)
-        if self.prefetch and not self._closed and hi < n:
+        if self.prefetch and not self._closed:
             if self._pool is None:
                 from concurrent.futures import ThreadPoolExecutor
 
                 self._pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="replay-decode")
-            nhi = min(n, hi + self.batch)
-            # the next batch in `workers` consecutive slices, one per worker (per-frame work: the
-            # slices stacked are the batch prepared in one piece, bit for bit)
-            cuts = np.linspace(hi, nhi, min(self.workers, nhi - hi) + 1).round().astype(int)
-            self._ahead = (hi, nhi, [self._pool.submit(self._prepare, int(a), int(b)) for a, b in zip(cuts[:-1], cuts[1:])])
-        return ims, x
+            nxt = self._ahead[-1][1] if self._ahead else hi
+            while len(self._ahead) < self.workers and nxt < n:
+                nhi = min(n, nxt + self.batch)  # the sequential path's batches, so its readings
+                self._ahead.append((nxt, nhi, self._pool.submit(self._sense, nxt, nhi)))
+                nxt = nhi
+        return ims, v, sg
 
-    @staticmethod
-    def _cancel(ahead) -> None:
-        for f in (ahead[2] if ahead is not None else ()):
-            f.cancel()
+    def _cancel(self) -> None:
+        ahead, self._ahead = self._ahead, []
+        for f in ahead:
+            f[2].cancel()
 
     def _fill(self) -> None:
         from rig.frame import Frame
@@ -328,8 +333,7 @@ class BatchedReplayCamera:
             self._buf = [Frame(self._empty, float(s.times[i]), int(s.frames[i])) for i in range(lo, hi)]
             return
         t0 = time.perf_counter()
-        ims, x = self._take(lo, hi)
-        v, sg = self.sensor.predict_prepared(x)
+        ims, v, sg = self._take(lo, hi)
         col = [self.sensor.joints.index(j) for j in self.joints]
         for k, i in enumerate(range(lo, hi)):
             f = int(s.frames[i])
@@ -353,11 +357,10 @@ class BatchedReplayCamera:
         return frame
 
     def close(self) -> None:
-        """Drop the buffered frames and stop the worker (waits for a batch it is decoding, < 0.1 s)."""
+        """Drop the buffered frames and stop the workers (waits for the batches they are on, ~0.1 s)."""
         self._closed = True
         self._buf = []
-        ahead, self._ahead = self._ahead, None
-        self._cancel(ahead)
+        self._cancel()
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
@@ -365,7 +368,7 @@ class BatchedReplayCamera:
 
 def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dict | None = None,
            batch: int = 32, camera_latency: float | None = None, progress=None, prefetch: bool | None = None,
-           workers: int = 1, threads: int | None = 1) -> ReplayResult:
+           workers: int | None = None, threads: int | None = 1) -> ReplayResult:
     """Replay the recording at ``path`` (see the module docstring).
 
     Args:
@@ -376,16 +379,16 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         batch: images per sensor batch.
         camera_latency: s, the live camera's latency the loop was designed for (default: 0 for
             the simulated rig's camera, else unknown: one frame period, as ``build_loop`` assumes).
-        prefetch: with ``model``, decode and prepare the next batch of images in a worker thread
-            while the network runs on this one (same readings; False: one after the other; None,
-            the default: where a core is free, :func:`free_core`).
-        workers: decode threads for ``prefetch``.
+        prefetch: with ``model``, worker threads decode, prepare and run the network on the
+            next batches while the loop runs on this one (same readings, bit for bit; False: one
+            after the other in this thread; None, the default: where a core is free,
+            :func:`free_core`).
+        workers: threads for ``prefetch``, each on a whole batch (None: the usable cores).
         threads: with ``model``, the network's intra-op threads during the replay (default 1, as
-            the live loop runs it; restored afterwards); None: the sensor's setting as it is.
-            With the shipped 3-member ensemble on `bench replay`'s recording, torch engine (2
-            cores, load 0.6; docs/journal/replay.md): 1 thread with prefetch 14.8× real time,
-            2 threads sequential 13.6×, 1 thread sequential 10.4×.
-            The thread count changes the network's float32 rounding (~1e-7 rad), prefetch does not.
+            the live loop runs it: the cores go to the workers, each a batch; restored
+            afterwards); None: the sensor's setting as it is. The thread count may change the
+            network's float32 rounding (~1e-7 rad; on ONNX Runtime here it did not), prefetch
+            does not.
     """
     from controller.calibration import load_calibration
     from controller.rig_sensor import ignored_note
@@ -549,7 +552,7 @@ def _replay_loop(rec, img, frames, t, joints, cfg, calib, recorded, sensor, tg, 
     t_warm = 0.0
     if sensor is not None:
         # one network thread, as the live loop (servo_loop.loop_threads): a 2-thread intra-op region
-        # stalls whenever the other core is busy, and here the decode worker keeps it busy
+        # stalls whenever the other core is busy, and here the workers (a batch each) keep it busy
         threads_before = sensor.threads
         if threads is not None:
             sensor.set_threads(int(threads))
@@ -664,6 +667,7 @@ def _timing(t: np.ndarray, wall: float, cpu: float, t_load: float, t_read: float
             "model_load_s": t_load, "cpu_s": cpu, "read_s": t_read, "sensor_s": cam.sensor_s,
             "sensor_prepare_s": cam.prepare_s,
             "sensor_prepare_cpu_s": cam.prepare_cpu_s, "sensor_prefetch": cam.prefetch,
+            "sensor_workers": cam.workers if cam.prefetch else 0,
             "sensor_threads": lr["net_threads"],
             "filter_s": t_filter, "loop_s": lr["t_loop"], "loop_build_s": lr["t_build"],
             "loop_compute_p50_ms": lr["loop"].timing().get("compute", {}).get("p50_ms"),
