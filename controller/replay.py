@@ -40,7 +40,7 @@ import numpy as np
 
 from rig.servo import Servo
 
-__all__ = ["RecordingServo", "RecordedSensor", "BatchedReplayCamera", "free_core", "MemoryRecorder", "ReplayRig", "replay", "ReplayResult"]
+__all__ = ["RecordingServo", "RecordedSensor", "BatchedReplayCamera", "MemoryRecorder", "ReplayRig", "replay", "ReplayResult"]
 
 
 class RecordingServo(Servo):
@@ -208,25 +208,6 @@ class ReplayRig:
             s.close()
 
 
-def usable_cores() -> int:
-    """The cores this process may run on."""
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
-def free_core() -> bool:
-    """Whether the machine has a core to spare for a decode worker: the 1-minute load average
-    (runnable threads, this process's among them) below the usable cores less one, the one the
-    replay's own thread takes. False where the load average is not known."""
-    import os
-
-    try:
-        return os.getloadavg()[0] < usable_cores() - 1
-    except OSError:
-        return False
-
-
 class BatchedReplayCamera:
     """The recorded image stream as camera frames, on a simulated clock that follows the recorded
     image times, with the sensor run ahead in batches.
@@ -244,7 +225,7 @@ class BatchedReplayCamera:
     bit those of the sequential path. Threads gain only where cores are free; on cores busy with
     other work the worker measured slower than without (docs/journal/replay.md), so
     ``prefetch=None`` (default) turns it on only where the 1-minute load average leaves a core
-    free (:func:`free_core`), and ``workers=None`` (default) is the usable cores. A frame that
+    free (:func:`i2j.sensor.engine.free_core`), and ``workers=None`` (default) is the usable cores. A frame that
     does not decode raises ``rig.errors.RecordingError`` naming its row, frame number and time, at
     the same ``read()`` with or without prefetch.
     Without a sensor the readings are the recorded ones (``readings`` given) and the images are
@@ -261,6 +242,8 @@ class BatchedReplayCamera:
                  latency: float | None = None, truncated: bool = False, prefetch: bool | None = None,
                  workers: int | None = None) -> None:
         self.stream, self.clock, self.joints, self.readings = stream, clock, list(joints), readings
+        from i2j.sensor.engine import free_core, usable_cores
+
         self.sensor, self.batch = sensor, max(1, int(batch))
         self.prefetch = (free_core() if prefetch is None else bool(prefetch)) and sensor is not None
         self.workers = max(1, int(workers if workers is not None else usable_cores()))
@@ -382,7 +365,7 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
         prefetch: with ``model``, worker threads decode, prepare and run the network on the
             next batches while the loop runs on this one (same readings, bit for bit; False: one
             after the other in this thread; None, the default: where a core is free,
-            :func:`free_core`).
+            :func:`i2j.sensor.engine.free_core`).
         workers: threads for ``prefetch``, each on a whole batch (None: the usable cores).
         threads: with ``model``, the network's intra-op threads during the replay (default 1, as
             the live loop runs it: the cores go to the workers, each a batch; restored

@@ -87,6 +87,30 @@ def test_perturbed_figures_do_not_depend_on_batch_size_and_are_seeded(data, mode
     assert c["perturbed"]["occlusion"]["overall"]["mae"] != pytest.approx(b["perturbed"]["occlusion"]["overall"]["mae"], rel=1e-9)
 
 
+def test_batches_on_worker_threads_give_the_sequential_readings(data, model, tmp_path):
+    """predict_conditions with workers (each a whole batch: read, perturb, predict) against one
+    batch after the other: the same readings bit for bit, and a damaged image raised at its turn."""
+    import shutil
+    import threading
+
+    from i2j.learn.data import predict_conditions
+    from rig.errors import DatasetError
+
+    conds = [None, "impulse", "occlusion"]
+    seq = predict_conditions(model.sensor, data, range(N), conds, batch=4, workers=0)
+    for w in (1, 3):
+        par = predict_conditions(model.sensor, data, range(N), conds, batch=4, workers=w)
+        for c in ("clean", "impulse", "occlusion"):
+            assert np.array_equal(par[c]["pred"], seq[c]["pred"]) and np.array_equal(par[c]["sigma"], seq[c]["sigma"])
+    assert not [t for t in threading.enumerate() if t.name.startswith("predict-batch")]  # the threads are gone
+    bad = tmp_path / "bad"
+    shutil.copytree(data.root, bad)
+    victim = bad / Dataset(bad).samples[29].file
+    victim.write_bytes(b"not a jpeg")
+    with pytest.raises(DatasetError, match="unreadable"):
+        predict_conditions(model.sensor, Dataset(bad), range(N), batch=4, workers=3)
+
+
 def test_refusals(data, model, tmp_path):
     from i2j.errors import EvaluationError
     from i2j.evaluate.evaluation import evaluate

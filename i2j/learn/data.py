@@ -93,11 +93,17 @@ def _progress(total: int, desc: str, enabled: bool):
 
 
 def predict_conditions(sensor, ds, indices: Sequence[int], conditions: Sequence[str | None] = (None,),
-                       batch: int = 32, seed: int = 0, progress: bool = False) -> dict[str, dict[str, Any]]:
+                       batch: int = 32, seed: int = 0, progress: bool = False,
+                       workers: int | None = None) -> dict[str, dict[str, Any]]:
     """Predict every sample of ``indices`` under each condition (None: the clean image).
 
     Each image is read once and perturbed for every condition. Returns per condition name
     (``"clean"`` for None) ``{"pred": [N,J], "sigma": [N,J], "seconds": total predict time}``.
+    ``workers``: threads that each take a whole batch (read, perturb, predict; OpenCV and the
+    engines release the GIL) while the next are read, at most ``workers`` batches in flight; 0:
+    one batch after the other in this thread; None (default): the usable cores where a core is
+    free (:func:`i2j.sensor.engine.free_core`), else 0. The batches are the same either way, so
+    are the readings, bit for bit.
     """
     names = [CLEAN if c is None else c for c in conditions]
     for c in names:
@@ -106,24 +112,15 @@ def predict_conditions(sensor, ds, indices: Sequence[int], conditions: Sequence[
     idx = [int(i) for i in indices]
     out = {c: {"pred": [], "sigma": [], "seconds": 0.0} for c in names}
     bar = _progress(len(idx) * len(names), "evaluate", progress)
+    chunks = [idx[b0 : b0 + batch] for b0 in range(0, len(idx), batch)]
     try:
-        for b0 in range(0, len(idx), batch):
-            chunk = idx[b0 : b0 + batch]
-            images = [ds.image(i) for i in chunk]
-            for c in names:
-                if c == CLEAN:
-                    batch_imgs = images
-                else:
-                    k = PERTURBATIONS.index(c)
-                    batch_imgs = [apply_perturbation(im, c, np.random.default_rng([seed, k, i]))
-                                  for im, i in zip(images, chunk)]
-                t0 = time.perf_counter()
-                v, s = sensor.predict(batch_imgs)
-                out[c]["seconds"] += time.perf_counter() - t0
+        for chunk, got in _batches(lambda ch: _predict_chunk(sensor, ds, ch, names, seed), chunks, workers):
+            for c, (v, s, dt) in got.items():
+                out[c]["seconds"] += dt
                 out[c]["pred"].append(np.asarray(v, dtype=np.float64))
                 out[c]["sigma"].append(None if s is None else np.asarray(s, dtype=np.float64))
-                if bar is not None:
-                    bar.update(len(chunk))
+            if bar is not None:
+                bar.update(len(chunk) * len(names))
     finally:
         if bar is not None:
             bar.close()
@@ -134,3 +131,44 @@ def predict_conditions(sensor, ds, indices: Sequence[int], conditions: Sequence[
         out[c]["pred"] = np.concatenate(preds) if preds else np.zeros((0, j))
         out[c]["sigma"] = None if (not sig or any(s is None for s in sig)) else np.concatenate(sig)
     return out
+
+
+def _predict_chunk(sensor, ds, chunk: list[int], names: list[str], seed: int) -> dict[str, tuple]:
+    """One batch's ``{condition: (values, sigma, predict seconds)}``: its images read once."""
+    images = [ds.image(i) for i in chunk]
+    got = {}
+    for c in names:
+        if c == CLEAN:
+            batch_imgs = images
+        else:
+            k = PERTURBATIONS.index(c)
+            batch_imgs = [apply_perturbation(im, c, np.random.default_rng([seed, k, i])) for im, i in zip(images, chunk)]
+        t0 = time.perf_counter()
+        v, s = sensor.predict(batch_imgs)
+        got[c] = (v, s, time.perf_counter() - t0)
+    return got
+
+
+def _batches(work, chunks: list, workers: int | None):
+    """``(chunk, work(chunk))`` in order; with ``workers`` (None: see :func:`predict_conditions`)
+    threads, up to that many chunks in flight. A chunk's error is raised at its turn."""
+    from i2j.sensor.engine import free_core, usable_cores
+
+    n = (usable_cores() if free_core() else 0) if workers is None else max(0, int(workers))
+    if n == 0 or len(chunks) < 2:
+        for ch in chunks:
+            yield ch, work(ch)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=n, thread_name_prefix="predict-batch") as pool:
+        ahead = [pool.submit(work, ch) for ch in chunks[:n]]
+        try:
+            for k, ch in enumerate(chunks):
+                got = ahead.pop(0).result()
+                if k + n < len(chunks):
+                    ahead.append(pool.submit(work, chunks[k + n]))
+                yield ch, got
+        finally:
+            for f in ahead:
+                f.cancel()

@@ -47,6 +47,23 @@ def exporter_available() -> bool:
     return True
 
 
+def usable_cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def free_core() -> bool:
+    """Whether the machine has a core to spare for a worker thread beside this one (a replay's or
+    an evaluation's read-ahead): the 1-minute load average (runnable threads, this process's among
+    them) below the usable cores less one, the one the calling thread takes. False where the load
+    average is not known. On cores busy with other work such a worker measured slower than none
+    (docs/journal/replay.md)."""
+    try:
+        return os.getloadavg()[0] < usable_cores() - 1
+    except OSError:
+        return False
+
+
 def check_engine(engine: str) -> str:
     """``engine`` if it is one of :data:`ENGINES`, else :class:`SensorError` saying what to pass."""
     if engine not in ENGINES:
