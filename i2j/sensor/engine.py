@@ -12,9 +12,12 @@ log_sigma [N, J])`` as float32 numpy arrays; everything after it is :mod:`i2j.se
 ``engine="auto"`` (the default of :meth:`i2j.sensor.JointSensor.load`) picks ``onnx`` where
 ``onnxruntime`` imports (``pip install -e ".[fast]"``) and ``torch`` otherwise.
 ``threads``: intra-op threads of the network. ONNX Runtime's default here is 1, what the live
-loop runs on a small CPU, where a 2-thread region stalls whenever the other core is busy
-(:func:`controller.servo_loop.loop_threads`); torch's default is torch's own setting
-(process-wide), as before.
+loop runs on a small CPU: the camera's thread (and the recorder's) run beside the sensor, and a
+2-thread region stalls whenever one of them holds the other core
+(:func:`controller.servo_loop.loop_threads`); 2 threads are faster only on a free core
+(docs/journal/sensor.md, 2026-12-18). torch's default is torch's own setting (process-wide), as
+before. Batch work (replay, evaluation) uses the cores through whole batches on worker threads
+instead, where :func:`free_core` says a core is free.
 """
 
 from __future__ import annotations
