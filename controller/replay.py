@@ -238,7 +238,7 @@ class BatchedReplayCamera:
     thread did it, ``prepare_cpu_s`` the CPU time that took.
     """
 
-    def __init__(self, stream, clock, joints: list[str], readings: dict, sensor=None, batch: int = 32,
+    def __init__(self, stream, clock, joints: list[str], readings: dict, sensor=None, batch: int = 16,
                  latency: float | None = None, truncated: bool = False, prefetch: bool | None = None,
                  workers: int | None = None) -> None:
         self.stream, self.clock, self.joints, self.readings = stream, clock, list(joints), readings
@@ -282,25 +282,33 @@ class BatchedReplayCamera:
         """Rows ``lo..hi-1`` sensed: a worker's result where it was asked ahead (its error, a frame
         that does not decode, is raised here, as the sequential path raises it), else made here;
         then the workers are asked for the batches after, up to ``workers`` in flight."""
+        if not (self._ahead and self._ahead[0][:2] == (lo, hi)):
+            self._cancel()
+        if self.prefetch and not self._closed:
+            self._ask(lo)  # this batch too, where nothing was asked yet: the workers start together
         if self._ahead and self._ahead[0][:2] == (lo, hi):
             ims, v, sg, dt, dc = self._ahead.pop(0)[2].result()
         else:
-            self._cancel()
             ims, v, sg, dt, dc = self._sense(lo, hi)
         self.prepare_s += dt
         self.prepare_cpu_s += dc
-        n = len(self.stream)
         if self.prefetch and not self._closed:
-            if self._pool is None:
-                from concurrent.futures import ThreadPoolExecutor
-
-                self._pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="replay-decode")
-            nxt = self._ahead[-1][1] if self._ahead else hi
-            while len(self._ahead) < self.workers and nxt < n:
-                nhi = min(n, nxt + self.batch)  # the sequential path's batches, so its readings
-                self._ahead.append((nxt, nhi, self._pool.submit(self._sense, nxt, nhi)))
-                nxt = nhi
+            self._ask(hi)
         return ims, v, sg
+
+    def _ask(self, lo: int) -> None:
+        """Ask the workers for the batches from row ``lo`` (or after those in flight), up to
+        ``workers`` of them in flight."""
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="replay-decode")
+        n = len(self.stream)
+        nxt = self._ahead[-1][1] if self._ahead else lo
+        while len(self._ahead) < self.workers and nxt < n:
+            nhi = min(n, nxt + self.batch)  # the sequential path's batches, so its readings
+            self._ahead.append((nxt, nhi, self._pool.submit(self._sense, nxt, nhi)))
+            nxt = nhi
 
     def _cancel(self) -> None:
         ahead, self._ahead = self._ahead, []
@@ -350,7 +358,7 @@ class BatchedReplayCamera:
 
 
 def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dict | None = None,
-           batch: int = 32, camera_latency: float | None = None, progress=None, prefetch: bool | None = None,
+           batch: int = 16, camera_latency: float | None = None, progress=None, prefetch: bool | None = None,
            workers: int | None = None, threads: int | None = 1) -> ReplayResult:
     """Replay the recording at ``path`` (see the module docstring).
 
@@ -359,7 +367,9 @@ def replay(path, *, model: str | None = None, rig: str = "sim", calib: str | dic
             ``i2j.JointSensor``; None: the recorded readings.
         rig: the rig file (or ``"sim"``) the run was made on: joint limits and nominal plants of the loop.
         calib: a ``CALIB.toml`` path or loaded dict: the filter's and the loop's process model.
-        batch: images per sensor batch.
+        batch: images per sensor batch (16: on ONNX Runtime as cheap per frame as 32, 2.43 against
+            2.42 ms of CPU, and twice as many batches to share among the workers; a recording of
+            20 frames is then two batches, not one).
         camera_latency: s, the live camera's latency the loop was designed for (default: 0 for
             the simulated rig's camera, else unknown: one frame period, as ``build_loop`` assumes).
         prefetch: with ``model``, worker threads decode, prepare and run the network on the
