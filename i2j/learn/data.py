@@ -98,8 +98,9 @@ def predict_conditions(sensor, ds, indices: Sequence[int], conditions: Sequence[
     """Predict every sample of ``indices`` under each condition (None: the clean image).
 
     Each image is read once and perturbed for every condition. Returns per condition name
-    (``"clean"`` for None) ``{"pred": [N,J], "sigma": [N,J], "seconds": total predict time}``.
-    ``workers``: threads that each take a whole batch (read, perturb, predict; OpenCV and the
+    (``"clean"`` for None) ``{"pred": [N,J], "sigma": [N,J], "seconds": total predict time}``
+    (the batches' predict times summed: with workers they overlap, so it is compute per image,
+    not the wall time). ``workers``: threads that each take a whole batch (read, perturb, predict; OpenCV and the
     engines release the GIL) while the next are read, at most ``workers`` batches in flight; 0:
     one batch after the other in this thread; None (default): the usable cores where a core is
     free (:func:`i2j.sensor.engine.free_core`), else 0. The batches are the same either way, so
