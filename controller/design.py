@@ -16,6 +16,10 @@ margin) or are given and checked; a design below the stated bounds is refused wi
 :class:`DesignError`.
 
 python-control 0.10 has no ``pid`` helper; the controller is built from ``control.tf('s')``.
+python-control is imported inside the functions that design (it costs ~1.5 s of a start): a
+:class:`Design` read back from ``controller.design_cache`` carries its figures without it, and
+makes its transfer functions only when they are asked for. The law's discrete parts
+(:func:`pid_discrete_parts`) are closed-form numpy, tested equal to ``control.c2d``'s.
 """
 
 from __future__ import annotations
@@ -25,11 +29,14 @@ import functools
 import math
 import warnings
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-import control
 import numpy as np
 
 from controller.plant import ServoPlant
+
+if TYPE_CHECKING:
+    import control
 
 # Bounds below which a design is refused (classical robustness floor), and the targets the
 # automatic design aims for (margin for model error: tau, dead time and latency are estimates).
@@ -53,10 +60,14 @@ class Design:
         joint: joint name.
         kp (rad/rad), ki (1/s), kd (s), tf (s): continuous gains ``Kp + Ki/s + Kd·s/(Tf·s+1)``.
         dt: loop period, s.  loop_delay: total transport delay in the loop, s.
-        controller: ``C(z)``; plant: ``P(z)``; loop: ``C(z)·P(z)`` (python-control, dt = ``dt``).
         gm_db, pm_deg: gain margin (dB; inf when the phase never crosses −180°), phase margin (°).
         wcg, wcp: phase- and gain-crossover frequencies, rad/s.
         closed_loop_poles: poles of ``L/(1+L)`` (all inside the unit circle for a stable loop).
+        servo: the plant designed for; extra_delay: the loop's delay besides its dead time, s.
+
+    Properties ``controller`` (``C(z)``), ``plant`` (``P(z)``) and ``loop`` (``C(z)·P(z)``):
+    python-control transfer functions at ``dt``, made on first use where the design was read
+    from the cache.
     """
 
     joint: str
@@ -66,15 +77,32 @@ class Design:
     tf: float
     dt: float
     loop_delay: float
-    controller: control.TransferFunction = field(repr=False)
-    plant: control.TransferFunction = field(repr=False)
-    loop: control.TransferFunction = field(repr=False)
     gm_db: float = math.nan
     pm_deg: float = math.nan
     wcg: float = math.nan
     wcp: float = math.nan
     closed_loop_poles: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
     bounds: dict = field(default_factory=dict)
+    servo: ServoPlant | None = field(default=None, repr=False)
+    extra_delay: float = 0.0
+    _tf: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def _transfer(self, which: str) -> control.TransferFunction:
+        if not self._tf:
+            self._tf.update(evaluate(self.servo, self.dt, self.extra_delay, self.kp, self.ki, self.kd, self.tf)._tf)
+        return self._tf[which]
+
+    @property
+    def controller(self) -> control.TransferFunction:
+        return self._transfer("controller")
+
+    @property
+    def plant(self) -> control.TransferFunction:
+        return self._transfer("plant")
+
+    @property
+    def loop(self) -> control.TransferFunction:
+        return self._transfer("loop")
 
     @property
     def stable(self) -> bool:
@@ -106,6 +134,8 @@ class Design:
 
 def pid_continuous(kp: float, ki: float, kd: float = 0.0, tf: float = 0.01) -> control.TransferFunction:
     """``Kp + Ki/s + Kd·s/(Tf·s + 1)`` built from ``control.tf('s')``."""
+    import control
+
     s = control.tf("s")
     c = kp + 0 * s
     if ki:
@@ -116,20 +146,21 @@ def pid_continuous(kp: float, ki: float, kd: float = 0.0, tf: float = 0.01) -> c
 
 
 def pid_discrete_parts(kp: float, ki: float, kd: float, tf: float, dt: float) -> dict:
-    """The discrete controller as the law runs it: each part sampled with ``control.c2d`` (ZOH).
+    """The discrete controller as the law runs it: each part's exact ZOH equivalent at ``dt`` (s),
+    closed form, in the state-space realisation ``control.c2d(control.ss(...), dt, "zoh")`` gives
+    (tested equal to it to 1e-12).
 
-    Returns ``{"kp", "i": (a, b, c), "d": (a, b, c, d) | None}``: the integral part is
-    ``x⁺ = x + (ki·dt)·e``, output ``x`` (ZOH of ``Ki/s``); the derivative part, when ``kd``,
-    the first-order discrete system of ``c2d(Kd·s/(Tf·s+1))`` as scalars (a, b, c, d).
+    Returns ``{"kp", "i": (a, b, c) | None, "d": (a, b, c, d) | None}`` for ``x⁺ = a·x + b·e``,
+    ``y = c·x (+ d·e)``: the integral part ``Ki/s`` is ``(1, dt, Ki)``; the derivative part
+    ``Kd·s/(Tf·s+1) = Kd/Tf − (Kd/Tf²)/(s + 1/Tf)``, with ``a = e^{−dt/Tf}``, is
+    ``(a, Tf·(1 − a), −Kd/Tf², Kd/Tf)``.
     """
-    s = control.tf("s")
     out: dict = {"kp": float(kp), "i": None, "d": None}
     if ki:
-        si = control.ss(control.c2d(control.ss(ki / s), dt, "zoh"))
-        out["i"] = (float(si.A[0, 0]), float(si.B[0, 0]), float(si.C[0, 0]))
+        out["i"] = (1.0, float(dt), float(ki))
     if kd:
-        sd = control.ss(control.c2d(control.ss(kd * s / (tf * s + 1)), dt, "zoh"))
-        out["d"] = (float(sd.A[0, 0]), float(sd.B[0, 0]), float(sd.C[0, 0]), float(sd.D[0, 0]))
+        a = math.exp(-dt / tf)
+        out["d"] = (a, -tf * math.expm1(-dt / tf), -kd / tf ** 2, kd / tf)
     return out
 
 
@@ -140,6 +171,8 @@ def evaluate(plant: ServoPlant, dt: float, loop_delay: float, kp: float, ki: flo
     ``loop_delay`` (s) is the delay *besides* the plant's dead time: the camera's latency plus the
     computing time from image to command.
     """
+    import control
+
     Pz = plant.discrete(dt, loop_delay)
     s = control.tf("s")
     Cz = control.c2d(kp + 0 * s, dt, "zoh") if not (ki or kd) else control.c2d(pid_continuous(kp, ki, kd, tf), dt, "zoh")
@@ -151,8 +184,8 @@ def evaluate(plant: ServoPlant, dt: float, loop_delay: float, kp: float, ki: flo
     cl = control.feedback(Lz, 1)
     poles = np.asarray(control.poles(cl))
     return Design(joint=plant.name, kp=float(kp), ki=float(ki), kd=float(kd), tf=float(tf), dt=float(dt),
-                  loop_delay=float(plant.dead_time + loop_delay), controller=Cz, plant=Pz, loop=Lz,
-                  gm_db=float(gm_db), pm_deg=float(pm) if pm is not None and math.isfinite(pm) else math.inf,
+                  loop_delay=float(plant.dead_time + loop_delay), servo=plant, extra_delay=float(loop_delay),
+                  _tf={"controller": Cz, "plant": Pz, "loop": Lz}, gm_db=float(gm_db), pm_deg=float(pm) if pm is not None and math.isfinite(pm) else math.inf,
                   wcg=float(wcg) if wcg is not None else math.nan, wcp=float(wcp) if wcp is not None else math.nan,
                   closed_loop_poles=poles)
 
@@ -163,6 +196,8 @@ def _ok(d: Design, pm: float, gm_db: float) -> bool:
 
 def _loop_poly(plant_z: control.TransferFunction, kp: float, ki: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Numerator and denominator of C(z)·P(z) for the PI ``kp + ki·dt/(z − 1)`` (ZOH of Ki/s)."""
+    import control
+
     num_p, den_p = (np.atleast_1d(np.squeeze(x)) for x in control.tfdata(plant_z))
     num_c, den_c = np.array([kp, ki * dt - kp]), np.array([1.0, -1.0])
     return np.polymul(num_c, num_p), np.polymul(den_c, den_p)

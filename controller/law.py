@@ -34,7 +34,8 @@ from dataclasses import dataclass, field, replace
 from typing import Callable, Mapping
 
 from controller.blind import FEEDBACK_SIGMA
-from controller.design import Design, design_pid
+from controller.design import Design, pid_discrete_parts
+from controller.design_cache import cached_design_pid
 from controller.plant import NominalServo, ServoPlant
 
 # Feed-forward: (joint target rad, previous command rad) -> command rad.
@@ -95,8 +96,6 @@ class JointLaw:
         self.x_d = 0.0  # derivative filter state
         self._a_d = self._b_d = self._c_d = self._d_d = 0.0
         if design.kd:
-            from controller.design import pid_discrete_parts
-
             self._a_d, self._b_d, self._c_d, self._d_d = pid_discrete_parts(
                 design.kp, design.ki, design.kd, design.tf, design.dt)["d"]
         self.u_prev: float | None = None
@@ -242,12 +241,13 @@ class ControlLaw:
     def build(cls, plants: Mapping[str, ServoPlant], limits: Mapping[str, tuple[float, float]], *,
               dt: float = 1 / 30, loop_delay: float = 0.05, gains: Mapping[str, Mapping[str, float]] | None = None,
               feedforward: Mapping[str, FeedForward] | None = None, **law_kw) -> "ControlLaw":
-        """Design each joint's gains (``design_pid``; or check the given ``gains[joint]`` =
-        {kp, ki[, kd, tf]}) and build its law. Refuses a design below the margin bounds."""
+        """Design each joint's gains (``design_pid``, through ``design_cache``: a plant designed at an
+        earlier start is read back; or check the given ``gains[joint]`` = {kp, ki[, kd, tf]}) and
+        build its law. Refuses a design below the margin bounds."""
         laws = {}
         for name, plant in plants.items():
             g = dict((gains or {}).get(name, {}))
-            design = design_pid(plant, dt, loop_delay, **g)
+            design = cached_design_pid(plant, dt, loop_delay, **g)
             lo, hi = limits[name]
             laws[name] = JointLaw(plant, design, lo, hi, feedforward=(feedforward or {}).get(name), **law_kw)
         return cls(laws)

@@ -26,12 +26,14 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, replace
-from typing import Mapping
+from typing import TYPE_CHECKING, Mapping
 
-import control
 import numpy as np
 
 from controller.servo_response import advance
+
+if TYPE_CHECKING:  # python-control is imported where a transfer function is made (it costs ~1.5 s)
+    import control
 
 # AX-12A: about 59 rpm unloaded at 12 V, i.e. 6.2 rad/s at the horn; 1024 steps over 300°.
 AX12A_SPEED = 6.2  # rad/s at the servo horn
@@ -119,12 +121,16 @@ class ServoPlant:
 
     def continuous(self) -> control.TransferFunction:
         """``gain / (tau·s + 1)``: the lag without its delay (rad per rad)."""
+        import control
+
         s = control.tf("s")
         return self.gain / (self.tau * s + 1)
 
     def pade_continuous(self, extra_delay: float = 0.0, order: int = 3) -> control.TransferFunction:
         """The lag with its delay (dead time + ``extra_delay``, s) as a Padé approximant: for plots
         and cross-checks; the design uses the exact discrete delay of :meth:`discrete`."""
+        import control
+
         L = self.dead_time + extra_delay
         if L <= 0:
             return self.continuous()
@@ -151,6 +157,8 @@ class ServoPlant:
         den = np.polymul(np.r_[1.0, np.zeros(n + 1)], [1.0, -a])
         if abs(b2) < 1e-15:  # θ = 0: cancel the common z
             num, den = [self.gain * b1], np.polymul(np.r_[1.0, np.zeros(n)], [1.0, -a])
+        import control
+
         return control.tf(num, list(den), dt)
 
     def min_move_time(self, dq: float) -> float:

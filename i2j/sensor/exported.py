@@ -31,13 +31,13 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from i2j.cache_dir import BESIDE, CACHE_ENV  # noqa: F401  (BESIDE: this module's name for it too)
+from i2j.cache_dir import cache_dirs as shared_cache_dirs
 from i2j.errors import CheckpointError
 
 FORMAT = "i2j-exported"
 FORMAT_VERSION = 1
 OPSET = 17
-CACHE_ENV = "I2J_CACHE_DIR"
-BESIDE = ".i2j-cache"
 #: the checkpoint's keys that stay out of the sidecar: the weights are in the .onnx, the optimiser
 #: state serves only ``i2j train --resume``
 NOT_IN_SIDECAR = ("state_dict", "train_state")
@@ -68,18 +68,9 @@ def sha256(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def user_cache_dir() -> Path:
-    """``$XDG_CACHE_HOME/i2j`` (default ``~/.cache/i2j``)."""
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "i2j"
-
-
 def cache_dirs(checkpoint: str | os.PathLike) -> list[Path]:
-    """The folders an entry of ``checkpoint`` is looked for in, in order (see the module docstring)."""
-    env = os.environ.get(CACHE_ENV)
-    if env:
-        return [Path(env)]
-    return [Path(checkpoint).resolve().parent / BESIDE, user_cache_dir()]
+    """The folders an entry of ``checkpoint`` is looked for in, in order (``i2j.cache_dir``)."""
+    return shared_cache_dirs(Path(checkpoint).resolve().parent)
 
 
 def _stem(checkpoint: str | os.PathLike, digest: str) -> str:
