@@ -5,14 +5,15 @@
 Each command runs as a user runs it (``python -m i2j ...``, a fresh process), with the sensor's
 ``predict_prepared`` wrapped to note the wall-clock time when its first batch is read and then
 end the process; the figure is that time less the time the process was started (so the
-interpreter's own start is counted). Also noted: whether torch was imported by then, and the
-engine. A first run makes what is missing (a demo recording for ``replay``, a small simulated data
+interpreter's own start is counted). Also noted: the process's CPU time by then (user + system,
+all its threads: less hostage to a busy machine than the wall time), whether torch was imported by
+then, and the engine. A first run makes what is missing (a demo recording for ``replay``, a small simulated data
 set for ``evaluate``, the model's cached exported form, the gain design) and is not counted. The
 processes share one fresh cache folder (``$I2J_CACHE_DIR`` in the run's temporary folder): a warm
 start finds the exported network and the gain design there; with ``--cold`` the gain designs
 (``design-*.json``) are removed before each counted run, so every start designs with
-python-control (the exported network is kept). Prints one JSON object: per command the median and
-each run (s), with the load average before each run.
+python-control (the exported network is kept). Prints one JSON object: per command the medians
+(wall and CPU) and each run (s), with the load average before each run.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -58,13 +60,17 @@ def _env(engine: str | None, cache: Path | None = None) -> dict:
 
 def first_frame(argv: list[str], cwd: str, engine: str | None = None, cache: Path | None = None) -> dict:
     """One fresh process of ``i2j argv``: seconds from its start to its first frame read."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.time()
     r = subprocess.run([sys.executable, "-c", WRAPPER, *argv], capture_output=True, text=True, cwd=cwd,
                        env=_env(engine, cache), timeout=600)
     for line in r.stderr.splitlines():
         if line.startswith("I2J_FIRST_FRAME "):
             _, t, torch_loaded, eng = line.split()
-            return {"s": float(t) - t0, "torch_imported": torch_loaded == "True", "engine": eng}
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+            return {"s": float(t) - t0, "cpu_s": round(cpu, 3), "torch_imported": torch_loaded == "True",
+                    "engine": eng}
     raise SystemExit(f"i2j {' '.join(argv)} read no frame (exit {r.returncode}):\n{r.stderr[-2000:]}")
 
 
@@ -102,7 +108,8 @@ def main() -> None:
                     f.unlink()
                 load = os.getloadavg()[0]
                 runs.append(dict(first_frame(argv, tmp, a.engine, cache), load=round(load, 2)))
-            out[name] = {"median_s": statistics.median(r["s"] for r in runs), "runs": runs}
+            out[name] = {"median_s": statistics.median(r["s"] for r in runs),
+                         "median_cpu_s": statistics.median(r["cpu_s"] for r in runs), "runs": runs}
     print(json.dumps(out))
 
 
