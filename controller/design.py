@@ -185,7 +185,8 @@ def evaluate(plant: ServoPlant, dt: float, loop_delay: float, kp: float, ki: flo
     poles = np.asarray(control.poles(cl))
     return Design(joint=plant.name, kp=float(kp), ki=float(ki), kd=float(kd), tf=float(tf), dt=float(dt),
                   loop_delay=float(plant.dead_time + loop_delay), servo=plant, extra_delay=float(loop_delay),
-                  _tf={"controller": Cz, "plant": Pz, "loop": Lz}, gm_db=float(gm_db), pm_deg=float(pm) if pm is not None and math.isfinite(pm) else math.inf,
+                  _tf={"controller": Cz, "plant": Pz, "loop": Lz},
+                  gm_db=float(gm_db), pm_deg=float(pm) if pm is not None and math.isfinite(pm) else math.inf,
                   wcg=float(wcg) if wcg is not None else math.nan, wcp=float(wcp) if wcp is not None else math.nan,
                   closed_loop_poles=poles)
 
