@@ -152,6 +152,8 @@ class TrainConfig:
                 base["width"], base["height"] = recipe["input_size"]
             if "crop" in recipe:
                 base["crop"] = list(recipe["crop"])
+            if "equalize" in recipe:
+                base["equalize"] = bool(recipe["equalize"])
             kw["input"] = Preprocess.from_dict(base).to_dict()
         names = {f.name for f in fields(cls)}
         bad = [k for k in kw if k not in names]

@@ -1,7 +1,9 @@
 """From a camera frame to the network's input tensor, with the settings the checkpoint carries.
 
 A frame of any size is accepted: an optional crop (fractions of the frame, so it means the same
-region at 480×330 and at 1080×720), then a resize to the model's input size, then ``/ 255`` and
+region at 480×330 and at 1080×720), then a resize to the model's input size, then, optionally
+(``equalize``), each channel replaced by its pixels' ranks (:func:`rank_equalize`: any increasing
+intensity map, a gamma change among them, then gives nearly the same input), then ``/ 255`` and
 an optional per-channel mean/std. The paper's setting is the whole frame, 300×300,
 nearest-neighbour, ``/ 255``, RGB.
 
@@ -34,6 +36,9 @@ class Preprocess:
             the whole frame.
         color: channel order fed to the network, ``rgb`` or ``bgr``.
         mean, std: per-channel normalisation applied after ``/ 255`` (None: none).
+        equalize: :func:`rank_equalize` the resized image before ``/ 255`` (False: as checkpoints
+            made before the option; the training cache and :meth:`batch_uint8` hold the image
+            before it, so that an augmentation perturbs it first, as the camera would).
     """
 
     width: int = 300
@@ -43,6 +48,7 @@ class Preprocess:
     color: str = "rgb"
     mean: tuple[float, float, float] | None = None
     std: tuple[float, float, float] | None = None
+    equalize: bool = False
 
     def __post_init__(self) -> None:
         if self.width < 8 or self.height < 8:
@@ -69,6 +75,7 @@ class Preprocess:
         for k in ("crop", "mean", "std"):
             if d.get(k) is not None:
                 d[k] = tuple(float(v) for v in d[k])
+        d["equalize"] = bool(d.get("equalize", False))
         return cls(**d)
 
     # ---------------------------------------------------------------------------------------
@@ -95,6 +102,8 @@ class Preprocess:
 
     def array(self, batch_uint8: np.ndarray) -> np.ndarray:
         """uint8 [N, H, W, 3] → float32 [N, 3, H, W] (C-contiguous), normalised: the engines' input."""
+        if self.equalize:
+            batch_uint8 = rank_equalize(batch_uint8)
         x = np.ascontiguousarray(batch_uint8.transpose(0, 3, 1, 2), dtype=np.float32)
         x *= np.float32(1.0 / 255.0)
         if self.mean is not None:
@@ -108,6 +117,8 @@ class Preprocess:
         memory), normalised (training's end; the sensor serves :meth:`array`)."""
         import torch
 
+        if self.equalize:
+            batch_uint8 = rank_equalize(np.asarray(batch_uint8))
         x = torch.as_tensor(batch_uint8)
         x = x.permute(0, 3, 1, 2).float().mul_(1.0 / 255.0)
         if self.mean is not None:
@@ -119,6 +130,22 @@ class Preprocess:
     def __call__(self, images: Sequence[np.ndarray]):
         """Frames → :meth:`tensor` (torch)."""
         return self.tensor(self.batch_uint8(images))
+
+
+def rank_equalize(batch_uint8: np.ndarray) -> np.ndarray:
+    """uint8 [N, H, W, 3] → uint8 [N, H, W, 3]: in each image, each channel's pixels replaced by
+    their mid-rank in that channel, ``(below + ties / 2) / (H·W) · 255`` (ties share one value), so
+    an increasing map of the intensities leaves the result unchanged wherever it keeps levels apart."""
+    b = np.asarray(batch_uint8, np.uint8)
+    n, h, w, c = b.shape
+    if n == 0:
+        return b.copy()
+    planes = b.transpose(0, 3, 1, 2).reshape(n * c, h * w)
+    keys = planes + (np.arange(n * c, dtype=np.int64) * 256)[:, None]
+    hist = np.bincount(keys.ravel(), minlength=n * c * 256).reshape(n * c, 256)
+    lut = np.rint((2 * np.cumsum(hist, 1) - hist) * (127.5 / (h * w))).clip(0, 255).astype(np.uint8)
+    out = np.take_along_axis(lut, planes.astype(np.int64), 1)
+    return np.ascontiguousarray(out.reshape(n, c, h, w).transpose(0, 2, 3, 1))
 
 
 PAPER = Preprocess(300, 300, "nearest", None, "rgb")
