@@ -153,7 +153,7 @@ class TrainConfig:
             if "crop" in recipe:
                 base["crop"] = list(recipe["crop"])
             if "equalize" in recipe:
-                base["equalize"] = bool(recipe["equalize"])
+                base["equalize"] = str(recipe["equalize"])
             kw["input"] = Preprocess.from_dict(base).to_dict()
         names = {f.name for f in fields(cls)}
         bad = [k for k in kw if k not in names]

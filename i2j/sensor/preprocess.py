@@ -1,10 +1,11 @@
 """From a camera frame to the network's input tensor, with the settings the checkpoint carries.
 
 A frame of any size is accepted: an optional crop (fractions of the frame, so it means the same
-region at 480×330 and at 1080×720), then a resize to the model's input size, then, optionally
-(``equalize``), each channel replaced by its pixels' ranks (:func:`rank_equalize`: any increasing
-intensity map, a gamma change among them, then gives nearly the same input), then ``/ 255`` and
-an optional per-channel mean/std. The paper's setting is the whole frame, 300×300,
+region at 480×330 and at 1080×720), then a resize to the model's input size, then ``/ 255`` — or, with ``equalize``, an intensity map fitted to each image,
+so that a change of exposure gives nearly the same input: ``"rank"`` (:func:`rank_equalize`, each
+channel's pixels replaced by their ranks: invariant to any increasing map) or ``"gamma"``
+(:func:`auto_gamma`, each channel raised to the power that puts its median at 0.5: invariant to
+a power law, the paper's gamma change) — then an optional per-channel mean/std. The paper's setting is the whole frame, 300×300,
 nearest-neighbour, ``/ 255``, RGB.
 
 Two ends to one computation: :meth:`Preprocess.array` (numpy, what the sensor serves on either
@@ -36,9 +37,10 @@ class Preprocess:
             the whole frame.
         color: channel order fed to the network, ``rgb`` or ``bgr``.
         mean, std: per-channel normalisation applied after ``/ 255`` (None: none).
-        equalize: :func:`rank_equalize` the resized image before ``/ 255`` (False: as checkpoints
-            made before the option; the training cache and :meth:`batch_uint8` hold the image
-            before it, so that an augmentation perturbs it first, as the camera would).
+        equalize: ``"none"``, ``"rank"`` or ``"gamma"``: the intensity map in place of ``/ 255``
+            (``"none"`` for checkpoints made before the option; the training cache and
+            :meth:`batch_uint8` hold the image before it, so an augmentation perturbs it first,
+            as the camera would).
     """
 
     width: int = 300
@@ -48,13 +50,15 @@ class Preprocess:
     color: str = "rgb"
     mean: tuple[float, float, float] | None = None
     std: tuple[float, float, float] | None = None
-    equalize: bool = False
+    equalize: str = "none"
 
     def __post_init__(self) -> None:
         if self.width < 8 or self.height < 8:
             raise ValueError(f"input size {self.width}x{self.height} is too small (at least 8x8)")
         if self.interpolation not in _INTERP:
             raise ValueError(f"interpolation {self.interpolation!r}: use one of {sorted(_INTERP)}")
+        if self.equalize not in EQUALIZE:
+            raise ValueError(f"equalize {self.equalize!r}: use one of {', '.join(EQUALIZE)}")
         if self.color not in ("rgb", "bgr"):
             raise ValueError(f"color {self.color!r}: use 'rgb' or 'bgr'")
         if self.crop is not None:
@@ -75,7 +79,7 @@ class Preprocess:
         for k in ("crop", "mean", "std"):
             if d.get(k) is not None:
                 d[k] = tuple(float(v) for v in d[k])
-        d["equalize"] = bool(d.get("equalize", False))
+        d["equalize"] = str(d.get("equalize", "none"))
         return cls(**d)
 
     # ---------------------------------------------------------------------------------------
@@ -102,14 +106,22 @@ class Preprocess:
 
     def array(self, batch_uint8: np.ndarray) -> np.ndarray:
         """uint8 [N, H, W, 3] → float32 [N, 3, H, W] (C-contiguous), normalised: the engines' input."""
-        if self.equalize:
-            batch_uint8 = rank_equalize(batch_uint8)
-        x = np.ascontiguousarray(batch_uint8.transpose(0, 3, 1, 2), dtype=np.float32)
-        x *= np.float32(1.0 / 255.0)
+        x = self.unit(batch_uint8)
         if self.mean is not None:
             x -= np.asarray(self.mean, np.float32).reshape(1, 3, 1, 1)
         if self.std is not None:
             x /= np.asarray(self.std, np.float32).reshape(1, 3, 1, 1)
+        return x
+
+    def unit(self, batch_uint8: np.ndarray) -> np.ndarray:
+        """uint8 [N, H, W, 3] → float32 [N, 3, H, W] in [0, 1]: ``/ 255`` or the ``equalize`` map."""
+        b = batch_uint8
+        if self.equalize == "gamma":
+            return np.ascontiguousarray(auto_gamma(b).transpose(0, 3, 1, 2))
+        if self.equalize == "rank":
+            b = rank_equalize(b)
+        x = np.ascontiguousarray(b.transpose(0, 3, 1, 2), dtype=np.float32)
+        x *= np.float32(1.0 / 255.0)
         return x
 
     def tensor(self, batch_uint8):
@@ -117,10 +129,10 @@ class Preprocess:
         memory), normalised (training's end; the sensor serves :meth:`array`)."""
         import torch
 
-        if self.equalize:
-            batch_uint8 = rank_equalize(np.asarray(batch_uint8))
-        x = torch.as_tensor(batch_uint8)
-        x = x.permute(0, 3, 1, 2).float().mul_(1.0 / 255.0)
+        if self.equalize != "none":
+            x = torch.from_numpy(self.unit(np.asarray(batch_uint8)))
+        else:
+            x = torch.as_tensor(batch_uint8).permute(0, 3, 1, 2).float().mul_(1.0 / 255.0)
         if self.mean is not None:
             x = x - torch.tensor(self.mean).view(1, 3, 1, 1)
         if self.std is not None:
@@ -130,6 +142,29 @@ class Preprocess:
     def __call__(self, images: Sequence[np.ndarray]):
         """Frames → :meth:`tensor` (torch)."""
         return self.tensor(self.batch_uint8(images))
+
+
+#: the intensity maps of :attr:`Preprocess.equalize`
+EQUALIZE = ("none", "rank", "gamma")
+#: where :func:`auto_gamma` puts each channel's median (on the 0…1 scale)
+GAMMA_MEDIAN = 0.5
+
+
+def auto_gamma(batch_uint8: np.ndarray, median: float = GAMMA_MEDIAN) -> np.ndarray:
+    """uint8 [N, H, W, 3] → float32 [N, H, W, 3] in [0, 1]: each channel of each image ``(v / 255) ** p``
+    with ``p`` putting its lower median level ``m`` at ``median`` (``m`` held to 1…254). A power law
+    ``255 (v / 255) ** k`` moves ``m`` by the same law, so the result is unchanged but for rounding."""
+    b = np.asarray(batch_uint8, np.uint8)
+    n, h, w, c = b.shape
+    out = np.empty(b.shape, np.float32)
+    if n == 0:
+        return out
+    planes = b.transpose(0, 3, 1, 2).reshape(n * c, h * w)
+    m = np.partition(planes, (h * w - 1) // 2, axis=1)[:, (h * w - 1) // 2].astype(np.float64)
+    p = np.log(median) / np.log(np.clip(m, 1, 254) / 255.0)
+    lut = ((np.arange(256) / 255.0)[None, :] ** p[:, None]).astype(np.float32)
+    x = np.take_along_axis(lut, planes.astype(np.int64), 1)
+    return np.ascontiguousarray(x.reshape(n, c, h, w).transpose(0, 2, 3, 1))
 
 
 def rank_equalize(batch_uint8: np.ndarray) -> np.ndarray:
