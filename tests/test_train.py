@@ -466,3 +466,32 @@ def test_shipped_presets_resolve_to_the_shipped_flags(preset):
     over = train_config(ap.parse_args(base + ["--preset", preset, "--epochs", "3", "--input", "32x24"]), ["a", "b"])
     assert over.epochs == 3 and (over.input["width"], over.input["height"]) == (32, 24)
     assert over.input["crop"] == by_preset["input"]["crop"]
+
+
+def test_the_robust_preset_is_ccr_real_with_the_gamma_map_and_occlusions():
+    from i2j.cli import build_parser
+    from i2j.cli.train import train_config
+
+    ap = build_parser()
+    base = ["train", "--data", "D", "--out", "M.pt"]
+    flags = SHIPPED_FLAGS["ccr-real"].replace("--augment none", "--augment occlusion --augment-p 0.5") + " --equalize gamma"
+    by_flags = train_config(ap.parse_args(base + flags.split()), ["a", "b"]).to_dict()
+    by_preset = train_config(ap.parse_args(base + ["--preset", "ccr-robust"]), ["a", "b"]).to_dict()
+    assert by_flags.pop("preset") == "default" and by_preset.pop("preset") == "ccr-robust"
+    assert by_preset == by_flags and by_preset["input"]["equalize"] == "gamma" and by_preset["augment_p"] == 0.5
+    with pytest.raises(TrainError, match="--augment-p 1.5: give a probability"):
+        train_config(ap.parse_args(base + ["--augment-p", "1.5"]), ["a", "b"])
+
+
+def test_an_occlusion_drawn_on_a_crop_covers_the_share_the_papers_covers_of_the_frame():
+    from i2j.learn.train import occlusion_side_on_input
+    from i2j.perturb import occlusion_side
+    from i2j.sensor.preprocess import Preprocess
+
+    whole = Preprocess(64, 48, "area", None, "bgr")
+    assert occlusion_side(64, 48, occlusion_side_on_input(whole)) == occlusion_side(64, 48)  # no crop: the paper's
+    crop = Preprocess(64, 48, "area", (0.25, 0.0, 1.0, 0.8), "bgr")
+    # the paper's square on a 480×330 frame is 90 px; over the crop's 360×264 px it covers 8.5 %
+    share_frame = occlusion_side(480, 330) ** 2 / (360 * 264)
+    side = occlusion_side(64, 48, occlusion_side_on_input(crop))
+    assert side == 16 and abs(side ** 2 / (64 * 48) - share_frame) < 0.01  # 13 px (5.5 %) without the crop counted

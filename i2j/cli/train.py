@@ -33,9 +33,11 @@ def register(sub) -> None:
     a.add_argument("--batch-size", type=int, help="samples per step")
     a.add_argument("--lr", type=float, help="learning rate of the first stage")
     a.add_argument("--augment", help="'all', 'none' or a comma list of perturbations")
+    a.add_argument("--augment-p", type=float, help="probability that a training sample gets one of the --augment perturbations")
     a.add_argument("--halflife", type=float, help="recency weighting half-life in samples (0: uniform)")
     a.add_argument("--input", help="input size WIDTHxHEIGHT (default: the preset's, else the architecture's)")
     a.add_argument("--crop", help="crop X0,Y0,X1,Y1 as fractions of the frame (default: the preset's, else whole frame)")
+    a.add_argument("--equalize", choices=["none", "rank", "gamma"], help="intensity map of the input, fitted to each image: none (/ 255), rank (each channel's ranks) or gamma (each channel's median put at 0.5; the paper's gamma change leaves it nearly unchanged)")
     a.add_argument("--labels", choices=["label", "true"], help="train on the commanded labels (default) or the true values (simulation)")
     a.add_argument("--forward-block", type=int, help="drift extrapolation: fit the drift over the newest N training samples on a forward split (0: off)")
     a.add_argument("--forward-correction", choices=["line", "sides"], help="with --forward-block, the drift fitted there: line (default: gain and offset) or sides (an offset each side of a split: each tendon drifts on its own)")
@@ -69,13 +71,15 @@ def _overrides(args: argparse.Namespace, joints: list[str], preset_options: dict
     if args.arch:
         over["arch"] = "knn" if args.arch.lower() == "knn" else canonical_arch(args.arch)
     for k in ("epochs", "seed", "weights", "batch_size", "lr", "threads", "labels", "forward_block", "forward_sigma",
-              "forward_correction", "jitter", "sigma_bins", "value_loss", "value_map"):
+              "forward_correction", "jitter", "sigma_bins", "value_loss", "value_map", "augment_p"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     if getattr(args, "slack", None):
         over["slack"] = {n: [list(z) for z in zs] for n, zs in parse_slack(args.slack, joints).items()}
     if getattr(args, "augment", None) is not None:
         over["augment"] = [] if args.augment in ("", "none") else (None if args.augment == "all" else args.augment.split(","))
+    if getattr(args, "augment_p", None) is not None and not 0.0 <= args.augment_p <= 1.0:
+        raise TrainError(f"--augment-p {args.augment_p}: give a probability in [0, 1]")
     if getattr(args, "halflife", None) is not None:
         over["recency_halflife"] = None if args.halflife <= 0 else args.halflife
     if getattr(args, "members", None) is not None:
@@ -101,7 +105,7 @@ def train_config(args: argparse.Namespace, joints: list[str]):
     cfg = TrainConfig.from_preset(preset, joints=joints, **over)
     if getattr(args, "dropout", None) is not None and cfg.arch not in ("fast", "fast_ensemble"):
         raise TrainError(f"--dropout is an option of the fast models, not of --arch {cfg.arch}")
-    if getattr(args, "input", None) or getattr(args, "crop", None):
+    if getattr(args, "input", None) or getattr(args, "crop", None) or getattr(args, "equalize", None):
         base = dict(cfg.input) if cfg.input else default_preprocess(cfg.arch).to_dict()
         if args.input:
             base["width"], base["height"] = _size(args.input)
@@ -111,6 +115,8 @@ def train_config(args: argparse.Namespace, joints: list[str]):
                 assert len(base["crop"]) == 4
             except (ValueError, AssertionError):
                 raise TrainError(f"--crop {args.crop!r} is not X0,Y0,X1,Y1 (fractions of the frame)") from None
+        if getattr(args, "equalize", None):
+            base["equalize"] = args.equalize
         cfg.input = Preprocess.from_dict(base).to_dict()
     return cfg
 

@@ -2,8 +2,9 @@
 
 Each preset names the :class:`i2j.learn.train.TrainConfig` fields it sets (the rest keep the
 dataclass defaults), plus two recipe keys resolved when the config is made: ``input_size``
-(``(width, height)`` px, with ``crop``: ``[x0, y0, x1, y1]`` fractions of the frame, on the
-architecture's own input settings) and ``slack`` (``"sim"``: the simulated arm's slack zones,
+(``(width, height)`` px, with ``crop``: ``[x0, y0, x1, y1]`` fractions of the frame, and
+``equalize``: each channel of the crop histogram-equalised, on the architecture's own input
+settings) and ``slack`` (``"sim"``: the simulated arm's slack zones,
 ``rig.sim.slack_zones()``). Options given on the command line override a preset's values.
 
 - ``paper``: the CRV 2024 paper's recipe — VGG-16, frozen convolutions then fine-tuning, MSE,
@@ -14,6 +15,12 @@ architecture's own input settings) and ``slack`` (``"sim"``: the simulated arm's
   augmentation, 30 epochs, one thread, trained on the newest 100 samples only with their labels
   de-drifted (each side of b moved to the rig's state now), σ scaled so that 2σ holds 97 % of
   the forward errors at 4 pseudo-origins 50 apart (its weights are reproducible bit for bit).
+- ``ccr-robust``: ``ccr-real`` made robust to the paper's perturbations — each channel of the
+  input raised to the power that puts its median at 0.5 (``equalize = "gamma"``: a gamma change
+  leaves it nearly unchanged) and half the training samples occluded by the paper's square. On the
+  backtest its MAE moves at most 1.2× under noise, γ 2 and occlusion at 500 and 700 and its 2σ
+  holds ≥ 89 % under every perturbation at every origin, but it reads the clean photographs worse at 500
+  and 700 than ``ccr-real`` and γ 0.2 and occlusion still cost 2.1× and 1.65× at 600 (docs/sensor.md).
 - ``knn``: the nearest-neighbour reader (``arch = "knn"``) chosen on the backtest — 3-NN over the
   newest 100, labels de-drifted over 5 a side, σ on forward errors at 4 pseudo-origins 50 apart;
   adapted by moving the bank to the new frames' state.
@@ -44,6 +51,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "ccr-real": dict(_DEFAULT, input_size=(64, 48), crop=[0.25, 0.0, 1.0, 0.8], recency_halflife=None, augment=[],
                      jitter=0.0, epochs=30, threads=1, seed=0, window=100, dedrift=5, sigma_calib=50, sigma_history=4,
                      sigma_cover=0.97),
+    "ccr-robust": dict(_DEFAULT, input_size=(64, 48), crop=[0.25, 0.0, 1.0, 0.8], equalize="gamma",
+                       recency_halflife=None, augment=["occlusion"], augment_p=0.5, jitter=0.0, epochs=30, threads=1,
+                       seed=0, window=100, dedrift=5, sigma_calib=50, sigma_history=4, sigma_cover=0.97),
     "knn": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=5, calib=50, history=4, adapt="shift")),
     "knn-trim": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=5, calib=50, history=4, adapt="shift",
                                                     trim=0.1)),
@@ -61,7 +71,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 DATA_KEYS = ("window", "dedrift", "sigma_calib", "sigma_history", "sigma_cover")
 #: keys of a preset that are not TrainConfig fields but resolved into them (or, DATA_KEYS, read by
 #: the recipe around the training)
-RECIPE_KEYS = ("input_size", "crop") + DATA_KEYS
+RECIPE_KEYS = ("input_size", "crop", "equalize") + DATA_KEYS
 
 
 def data_options(preset: str) -> dict[str, float]:

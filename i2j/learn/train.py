@@ -224,6 +224,18 @@ def _perturb_fn(names: list[str] | None) -> tuple[Callable | None, list[str]]:
     return P.perturb, chosen
 
 
+def occlusion_side_on_input(pre: Preprocess) -> float:
+    """The occlusion's side (px at 1080×720, :data:`i2j.perturb.PARAMS`) that, drawn on the network's
+    input, covers the share of it that the paper's square covers of the whole frame when the input
+    is a crop of ``crop_area`` of that frame: the paper's 200 px over √(crop area)."""
+    from i2j.perturb import PAPER_OCCLUSION_PX
+
+    if pre.crop is None:
+        return float(PAPER_OCCLUSION_PX)
+    x0, y0, x1, y1 = pre.crop
+    return float(PAPER_OCCLUSION_PX / math.sqrt((x1 - x0) * (y1 - y0)))
+
+
 def jitter(x: torch.Tensor, g: torch.Generator, strength: float) -> torch.Tensor:
     """Photometric jitter and small shifts, on a float batch [N,3,H,W] in [0,1]."""
     n = x.shape[0]
@@ -416,6 +428,7 @@ class _Batches:
         self.net, self.pre, self.X, self.config = net, pre, X, config
         self.scale_t = model.out_scale.clone()
         self.pfn, self.pnames = _perturb_fn(config.augment)
+        self.params = {"occlusion": {"side_at_1080x720": occlusion_side_on_input(pre)}}
         self.Yt = torch.as_tensor(Y, dtype=torch.float32)
 
     def inputs(self, idx: np.ndarray, g: torch.Generator, rng: np.random.Generator) -> torch.Tensor:
@@ -425,7 +438,8 @@ class _Batches:
             xb = xb.copy()
             for k in range(len(xb)):
                 if rng.random() < config.augment_p:
-                    xb[k] = self.pfn(xb[k], self.pnames[int(rng.integers(len(self.pnames)))], rng)
+                    name = self.pnames[int(rng.integers(len(self.pnames)))]
+                    xb[k] = self.pfn(xb[k], name, rng, **self.params.get(name, {}))
         x = self.pre.tensor(xb)
         if config.jitter > 0 and self.pre.mean is None and self.pre.std is None:  # jitter works on [0, 1] images
             x = jitter(x, g, config.jitter).contiguous(memory_format=torch.channels_last)
