@@ -18,9 +18,10 @@ settings) and ``slack`` (``"sim"``: the simulated arm's slack zones,
 - ``ccr-robust``: ``ccr-real`` made robust to the paper's perturbations — each channel of the
   input raised to the power that puts its median at 0.5 (``equalize = "gamma"``: a gamma change
   leaves it nearly unchanged) and half the training samples occluded by the paper's square. On the
-  backtest its MAE moves at most 1.2× under noise, γ 2 and occlusion at 500 and 700 and its 2σ
-  holds ≥ 89 % under every perturbation at every origin, but it reads the clean photographs worse at 500
-  and 700 than ``ccr-real`` and γ 0.2 and occlusion still cost 2.1× and 1.65× at 600 (docs/sensor.md).
+  backtest its MAE moves at most 1.22× under any of the paper's perturbations at origins 500 and
+  700 and its 2σ holds ≥ 89 % under each at every origin, but it reads the clean photographs worse
+  than ``ccr-real`` at 500 and 700 (0.91× the baseline at 700), and γ 0.2 and occlusion still
+  cost 2.11× and 1.65× at 600 (docs/sensor.md). Not shipped: train it on your own photographs.
 - ``knn``: the nearest-neighbour reader (``arch = "knn"``) chosen on the backtest — 3-NN over the
   newest 100, labels de-drifted over 5 a side, σ on forward errors at 4 pseudo-origins 50 apart;
   adapted by moving the bank to the new frames' state.
