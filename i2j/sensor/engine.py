@@ -12,9 +12,12 @@ log_sigma [N, J])`` as float32 numpy arrays; everything after it is :mod:`i2j.se
 ``engine="auto"`` (the default of :meth:`i2j.sensor.JointSensor.load`) picks ``onnx`` where
 ``onnxruntime`` imports (``pip install -e ".[fast]"``) and ``torch`` otherwise.
 ``threads``: intra-op threads of the network. ONNX Runtime's default here is 1, what the live
-loop runs on a small CPU, where a 2-thread region stalls whenever the other core is busy
-(:func:`controller.servo_loop.loop_threads`); torch's default is torch's own setting
-(process-wide), as before.
+loop runs on a small CPU: the camera's thread (and the recorder's) run beside the sensor, and a
+2-thread region stalls whenever one of them holds the other core
+(:func:`controller.servo_loop.loop_threads`); 2 threads are faster only on a free core
+(docs/journal/sensor.md, 2026-12-18). torch's default is torch's own setting (process-wide), as
+before. Batch work (replay, evaluation) uses the cores through whole batches on worker threads
+instead, where :func:`free_core` says a core is free.
 """
 
 from __future__ import annotations
@@ -45,6 +48,23 @@ def exporter_available() -> bool:
     except Exception:
         return False
     return True
+
+
+def usable_cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def free_core() -> bool:
+    """Whether the machine has a core to spare for a worker thread beside this one (a replay's or
+    an evaluation's read-ahead): the 1-minute load average (runnable threads, this process's among
+    them) below the usable cores less one, the one the calling thread takes. False where the load
+    average is not known. On cores busy with other work such a worker measured slower than none
+    (docs/journal/replay.md)."""
+    try:
+        return os.getloadavg()[0] < usable_cores() - 1
+    except OSError:
+        return False
 
 
 def check_engine(engine: str) -> str:
