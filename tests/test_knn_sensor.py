@@ -101,3 +101,21 @@ def test_the_backtest_command_gives_the_recipe_beside_the_baseline(sim_data, tmp
     md = (rep / "backtest.md").read_text()
     assert "| knn | 120 | 120–159 |" in md and "baseline" in md and "| occlusion |" in md
     assert main(["backtest", "--data", str(sim_data), "--origins", "260", "--no-progress"]) == 2  # nothing after it to score
+
+
+def test_input_and_crop_set_the_knn_thumbnail_and_equalize_is_refused(sim_data, tmp_path, capsys):
+    from i2j.sensor.checkpoint import read_checkpoint
+
+    path = tmp_path / "knn-small.pt"
+    assert main(["train", "--preset", "knn-trim", "--data", str(sim_data), "--out", str(path), "--train-range",
+                 "0:220", "--input", "16x12", "--crop", "0,0.1,0.9,1", "--no-progress", "--json"]) == 0
+    d = read_checkpoint(path)
+    assert (d["preprocess"]["width"], d["preprocess"]["height"]) == (16, 12)
+    assert d["preprocess"]["crop"] == [0.0, 0.1, 0.9, 1.0]
+    assert d["config"]["knn"]["trim"] == 0.1  # the preset's own options kept
+    assert d["knn"]["bank"].shape[-1] == 16 * 12
+    capsys.readouterr()
+    assert main(["train", "--arch", "knn", "--data", str(sim_data), "--out", str(tmp_path / "x.pt"),
+                 "--equalize", "rank", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "--equalize" in err and "Traceback" not in err and not (tmp_path / "x.pt").exists()

@@ -107,19 +107,54 @@ def train_config(args: argparse.Namespace, joints: list[str]):
     cfg = TrainConfig.from_preset(preset, joints=joints, **over)
     if getattr(args, "dropout", None) is not None and cfg.arch not in ("fast", "fast_ensemble"):
         raise TrainError(f"--dropout is an option of the fast models, not of --arch {cfg.arch}")
+    if cfg.arch == "knn":
+        return _knn_features(cfg, args)
     if getattr(args, "input", None) or getattr(args, "crop", None) or getattr(args, "equalize", None):
         base = dict(cfg.input) if cfg.input else default_preprocess(cfg.arch).to_dict()
         if args.input:
             base["width"], base["height"] = _size(args.input)
         if args.crop:
-            try:
-                base["crop"] = [float(v) for v in args.crop.split(",")]
-                assert len(base["crop"]) == 4
-            except (ValueError, AssertionError):
-                raise TrainError(f"--crop {args.crop!r} is not X0,Y0,X1,Y1 (fractions of the frame)") from None
+            base["crop"] = _crop(args.crop)
         if getattr(args, "equalize", None):
             base["equalize"] = args.equalize
         cfg.input = Preprocess.from_dict(base).to_dict()
+    return cfg
+
+
+def _crop(text: str) -> list[float]:
+    """``X0,Y0,X1,Y1`` → four fractions of the frame, or a TrainError naming ``--crop``."""
+    from i2j.errors import TrainError
+    try:
+        crop = [float(v) for v in text.split(",")]
+        assert len(crop) == 4
+    except (ValueError, AssertionError):
+        raise TrainError(f"--crop {text!r} is not X0,Y0,X1,Y1 (fractions of the frame)") from None
+    return crop
+
+
+def _knn_features(cfg, args: argparse.Namespace):
+    """A nearest-neighbour recipe: ``cfg.model_options`` become its options (the preset's where it
+    is a knn preset, else the ``knn`` preset's), with ``--input`` and ``--crop`` setting its
+    thumbnail's size and crop (``features``); ``--equalize`` is refused (the features are zero-mean,
+    unit-norm)."""
+    from i2j.errors import TrainError
+    from i2j.learn.presets import PRESETS
+
+    if getattr(args, "equalize", None):
+        raise TrainError("--equalize is an option of the network models; the nearest-neighbour reader's "
+                         "features are already zero-mean and unit-norm (drop --equalize)")
+    preset = PRESETS.get(cfg.preset) or {}
+    options = dict((preset if preset.get("arch") == "knn" else PRESETS["knn"])["model_options"])
+    if getattr(args, "input", None) or getattr(args, "crop", None):
+        from i2j.learn.knn_fit import knn_options
+
+        features = dict(knn_options(options)["features"])
+        if args.input:
+            features["size"] = list(_size(args.input))
+        if args.crop:
+            features["crop"] = _crop(args.crop)
+        options["features"] = features
+    cfg.model_options = options
     return cfg
 
 
@@ -137,8 +172,7 @@ def train(args: argparse.Namespace) -> dict:
         held = set(va or [])
         tr = [i for i in range(n) if i not in held]
     cfg = train_config(args, list(ds.joints))
-    preset = PRESETS.get(cfg.preset) or {}
-    knn = (preset.get("model_options") if preset.get("arch") == "knn" else PRESETS["knn"]["model_options"])
+    knn = cfg.model_options if cfg.arch == "knn" else None
     res = train_preset(ds, tr, va, cfg, WindowFit(**data_options(cfg.preset)), args.out,
                        progress=not getattr(args, "no_progress", False), resume=args.resume, knn_options=knn)
     return {"checkpoint": str(res.checkpoint_path), "arch": cfg.arch, "preset": cfg.preset, "epochs": len(res.history),
