@@ -172,7 +172,8 @@ def acquire(rig, out: str | Path, n: int, *, seed: int = 0, targets: Targets | N
 # The command line's data-set makers (i2j dataset simulate | acquire).
 
 
-def _size(text: str) -> tuple[int, int]:
+def parse_size(text: str) -> tuple[int, int]:
+    """``WIDTHxHEIGHT`` (a data set's image size, px) → ``(width, height)``, or a DatasetError naming ``--size``."""
     try:
         w, h = (int(x) for x in text.lower().split("x"))
     except ValueError:
@@ -206,7 +207,7 @@ def simulate_dataset(out: str | Path, n: int, *, seed: int = 0, randomize: bool 
     from rig.sim.arm import A_SETPOINTS, ArmParams
     from rig.sim.default import default_rig
 
-    w, h = _size(size or "480x330")
+    w, h = parse_size(size or "480x330")
     cfg = default_rig()
     cfg.camera.width, cfg.camera.height = w, h
     setpoints = {"a": A_SETPOINTS} if setpoints else None

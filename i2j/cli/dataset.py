@@ -45,14 +45,14 @@ def register(sub) -> None:
 
 
 def simulate(args: argparse.Namespace) -> dict:
-    from rig.acquisition import _size, simulate_dataset
+    from rig.acquisition import parse_size, simulate_dataset
     from rig.sim.arm import A_SETPOINTS
     from rig.sim.look_dataset import simulate_look_dataset
 
     if getattr(args, "look", "default") != "default":
         return simulate_look_dataset(args.out, args.n, look=args.look, seed=args.seed, block=args.block,
                                      randomize=args.randomize, a_values=A_SETPOINTS if args.setpoints else None,
-                                     size=_size(args.size))
+                                     size=parse_size(args.size))
 
     return simulate_dataset(args.out, args.n, seed=args.seed, randomize=args.randomize,
                             size=getattr(args, "size", "480x330"), setpoints=getattr(args, "setpoints", False),
