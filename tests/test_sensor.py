@@ -119,6 +119,9 @@ def test_bench_sensor_reports_both_models():
     assert r["engine"] == f["engine"] == v["engine"] and r["models"]["vgg16_torch"]["engine"] == "torch"
     assert 0 < f["p50_ms"] <= f["p99_ms"] and 0 < v["p50_ms"]
     assert r["speedup_vs_vgg16"] == pytest.approx(v["p50_ms"] / f["p50_ms"])
+    ft, same = r["models"]["fast_threads"], r["same_threads"]
+    assert ft["threads"] == v["threads"] == same["threads"] == r["threads"]
+    assert same["speedup_vs_vgg16"] == pytest.approx(v["p50_ms"] / ft["p50_ms"])
 
 
 def test_shipped_ccr_real_model_on_real_photographs(ccr_real):

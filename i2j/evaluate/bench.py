@@ -79,8 +79,10 @@ def bench_sensor(quick: bool = False, threads: int = 2, model: str | None = None
     """``model``: a checkpoint path or shipped name to time as the default (None: shipped ``sim``).
 
     ``models``: ``fast`` (the default as loaded: 1 thread), ``fast_threads`` (on ``threads``),
-    ``vgg16`` (the default's engine), ``vgg16_torch``; ``speedup_vs_vgg16`` is VGG-16's p50 on
-    the default's engine over the default's."""
+    ``vgg16`` (the default's engine, on ``threads``), ``vgg16_torch``; ``speedup_vs_vgg16`` is
+    VGG-16's p50 on the default's engine over the default's as loaded (1 thread: VGG-16 is given
+    the cores, the default one); ``same_threads`` is the default and VGG-16 both on ``threads``
+    threads: their p50 ratio and whether the default meets the targets there."""
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, (330, 480, 3), dtype=np.uint8) for _ in range(8)]
     load0 = os.getloadavg()[0]
@@ -103,7 +105,12 @@ def bench_sensor(quick: bool = False, threads: int = 2, model: str | None = None
     out = {k: _figures(s, ts[k], src if k.startswith("fast") else "untrained (same architecture and input size)")
            for k, s in cases.items()}
     speed = out["vgg16"]["p50_ms"] / out["fast"]["p50_ms"]
+    same = out["vgg16"]["p50_ms"] / out["fast_threads"]["p50_ms"]
     return {"engine": fast.engine, "models": out, "speedup_vs_vgg16": speed,
+            "same_threads": {"threads": threads, "speedup_vs_vgg16": same,
+                             "met": bool(out["fast_threads"]["p50_ms"] <= TARGETS["p50_ms"]
+                                         and out["fast_threads"]["p99_ms"] <= TARGETS["p99_ms"]
+                                         and same >= TARGETS["speedup_vs_vgg16"])},
             "speedup_vs_vgg16_torch": out["vgg16_torch"]["p50_ms"] / out["fast"]["p50_ms"],
             "frame": [480, 330], "threads": threads, "quick": quick, "targets": TARGETS,
             "met": bool(out["fast"]["p50_ms"] <= TARGETS["p50_ms"] and out["fast"]["p99_ms"] <= TARGETS["p99_ms"]
