@@ -235,3 +235,33 @@ def test_without_onnx_to_export_torch_serves(tmp_path, cache):
     assert r.returncode == 0, r.stderr
     lines = r.stdout.strip().splitlines()
     assert lines[0] == "torch" and "making one needs the onnx package" in lines[1]
+
+
+def test_free_core_sees_another_process_busy_but_not_its_own_threads():
+    """A busy process beside this one takes the spare core; this process's own spinning threads do not."""
+    import subprocess
+    import sys
+    import threading
+
+    from i2j.sensor.engine import free_core, others_running, usable_cores
+
+    if not os.path.exists("/proc/loadavg") or usable_cores() != 2:
+        pytest.skip("needs Linux /proc and exactly 2 usable cores (the check's arithmetic is per core)")
+    if others_running() != 0:
+        pytest.skip("another process is running now: the quiet case cannot be checked")
+    stop = threading.Event()
+    spinner = threading.Thread(target=lambda: [None for _ in iter(stop.is_set, True)], daemon=True)
+    spinner.start()
+    try:
+        assert others_running(samples=9) == 0  # our own runnable thread is not another's load
+    finally:
+        stop.set()
+        spinner.join()
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        import time
+        time.sleep(0.3)
+        assert others_running(samples=9) >= 1 and not free_core()
+    finally:
+        hog.kill()
+        hog.wait()

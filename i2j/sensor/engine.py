@@ -23,6 +23,7 @@ instead, where :func:`free_core` says a core is free.
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -55,12 +56,46 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
+def _own_running() -> int:
+    """This process's threads in state R (runnable), from ``/proc/self/task/*/stat``."""
+    n = 0
+    for task in os.scandir("/proc/self/task"):
+        try:
+            with open(os.path.join(task.path, "stat")) as f:
+                n += f.read().rsplit(")", 1)[1].split()[0] == "R"
+        except (OSError, IndexError):
+            pass
+    return n
+
+
+def others_running(samples: int = 5, every: float = 0.004) -> float | None:
+    """How many threads of other processes are runnable now: the median over ``samples`` looks,
+    ``every`` s apart, of ``/proc/loadavg``'s instantaneous count of runnable threads less this
+    process's own (a library's spinning worker threads are not another's load); None where
+    ``/proc`` is not readable."""
+    counts = []
+    for i in range(samples):
+        try:
+            with open("/proc/loadavg") as f:
+                counts.append(int(f.read().split()[3].split("/")[0]) - _own_running())
+        except (OSError, ValueError, IndexError):
+            return None
+        if i + 1 < samples:
+            time.sleep(every)
+    return float(np.median(counts))
+
+
 def free_core() -> bool:
     """Whether the machine has a core to spare for a worker thread beside this one (a replay's or
-    an evaluation's read-ahead): the 1-minute load average (runnable threads, this process's among
-    them) below the usable cores less one, the one the calling thread takes. False where the load
-    average is not known. On cores busy with other work such a worker measured slower than none
+    an evaluation's read-ahead): the other runnable threads now (:func:`others_running`, a median
+    of a few looks over 16 ms) leave at least one usable core beside the calling thread's. Where
+    ``/proc/loadavg``'s instantaneous count is not readable, the 1-minute load average below the
+    usable cores less one (that average counts this process's own recent work, so it errs towards
+    no worker). On cores busy with other work such a worker measured slower than none
     (docs/journal/replay.md)."""
+    others = others_running()
+    if others is not None:
+        return usable_cores() - 1 - max(others, 0.0) >= 1
     try:
         return os.getloadavg()[0] < usable_cores() - 1
     except OSError:
