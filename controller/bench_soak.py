@@ -70,7 +70,7 @@ def soak(rig: str = "hil", minutes: float = 10.0, model: str = "sim", seed: int 
         t0 = opened.clock.now()
         while opened.clock.now() - t0 < 60.0 * minutes:
             m = {"minute": len(per_minute) + 1, "targets": 0, "reached": 0, "stopped": 0}
-            n0, over0 = len(loop.timer.compute), replaced["overruns"] + loop.faults()["overruns"]
+            n0, over0 = len(loop.timer.compute) + loop.timer.dropped, replaced["overruns"] + loop.faults()["overruns"]
             loop.max_streak = 0
             streak = 0
             while opened.clock.now() - t0 < 60.0 * min(m["minute"], minutes):
@@ -93,7 +93,7 @@ def soak(rig: str = "hil", minutes: float = 10.0, model: str = "sim", seed: int 
                     timer = loop.timer
                     loop = build_loop(opened, sensor)
                     loop.timer = timer
-            comp = np.asarray(loop.timer.compute[n0:]) * 1e3
+            comp = np.asarray(loop.timer.compute[max(0, n0 - loop.timer.dropped):]) * 1e3  # this minute's frames
             m.update(rss_mb=rss_mb(), events=len(loop.events),
                      events_logged=sum(e.total for e in events + [loop.events]),
                      overruns=replaced["overruns"] + loop.faults()["overruns"] - over0,

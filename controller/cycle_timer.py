@@ -5,7 +5,9 @@ simulated clock.
   brings its own (``rig.sim.SimClock``, ``realtime = False``).
 - :class:`SectionTimer`: durations per named section (camera wait, sensor, filter, control, servo
   I/O, telemetry) and per frame the *compute* (sensor + filter + control + telemetry); its
-  ``summary()`` gives p50 / p99 / mean in ms.
+  ``summary()`` gives p50 / p99 / mean in ms. Samples are kept as 8-byte doubles
+  (``array('d')``, not Python floats: 56 bytes a frame, not about 270), the newest
+  :data:`MAX_SAMPLES` of each section (2.4 hours at 30 fps; at most about 15 MB for the seven).
 - :func:`compute_latency_for` / :func:`charge`: with a simulated clock the loop charges a
   sensing-to-command latency between the image and the command, a fixed number of seconds (the
   design's compute budget by default, so results do not depend on what else the machine runs) or
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import math
 import time
+from array import array
 
 import numpy as np
 
@@ -62,15 +65,27 @@ def _percentiles(a: np.ndarray) -> dict:
     return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "mean_ms": float(a.mean())}
 
 
-class SectionTimer:
-    """Durations per named section (s); ``summary()`` gives p50/p99 in ms."""
+#: samples kept per section (the newest; the oldest half is dropped when full): 2.4 h at 30 fps, 2 MB a section
+MAX_SAMPLES = 1 << 18
 
-    def __init__(self, sections=SECTIONS) -> None:
-        self.samples: dict[str, list[float]] = {s: [] for s in sections}
-        self.compute: list[float] = []
+
+class SectionTimer:
+    """Durations per named section (s); ``summary()`` gives p50/p99 in ms over the samples kept
+    (the newest :data:`MAX_SAMPLES` of each; ``dropped`` counts the frames' compute samples let go)."""
+
+    def __init__(self, sections=SECTIONS, max_samples: int = MAX_SAMPLES) -> None:
+        self.max_samples = max(2, int(max_samples))
+        self.samples: dict[str, array] = {s: array("d") for s in sections}
+        self.compute = array("d")
+        self.dropped = 0
+
+    def _keep(self, a: array, seconds: float) -> None:
+        a.append(seconds)
+        if len(a) > self.max_samples:
+            del a[: len(a) // 2]
 
     def add(self, section: str, seconds: float) -> None:
-        self.samples.setdefault(section, []).append(seconds)
+        self._keep(self.samples.setdefault(section, array("d")), seconds)
 
     def add_frame(self, sensor: float, filter: float, control: float, telemetry: float) -> None:
         """One frame's compute sections (s) and their sum, the frame's compute."""
@@ -78,7 +93,9 @@ class SectionTimer:
         self.add("filter", filter)
         self.add("control", control)
         self.add("telemetry", telemetry)
-        self.compute.append(sensor + filter + control + telemetry)
+        n = len(self.compute)
+        self._keep(self.compute, sensor + filter + control + telemetry)
+        self.dropped += n + 1 - len(self.compute)
 
     def summary(self) -> dict:
         out = {}

@@ -366,3 +366,19 @@ def test_the_loop_caps_its_event_list_while_the_recording_keeps_every_event(sens
     recorded = [(str(lv), str(tx)) for lv, tx in zip(ev.levels, ev.values) if str(lv).lower() != "debug"]
     assert len(recorded) == log.total  # every event, the dropped ones too
     assert [tx for _lv, tx in recorded[-3:]] == [e["text"] for e in log]
+
+
+def test_section_timer_keeps_the_newest_samples_within_its_cap():
+    """A loop that runs for hours keeps a bounded timing record: the oldest half goes when full,
+    the summary is over the newest, and the dropped frames are counted."""
+    from controller.cycle_timer import SectionTimer
+
+    t = SectionTimer(max_samples=8)
+    for i in range(20):
+        t.add("camera", i * 1e-3)
+        t.add_frame(i * 1e-3, 0.0, 0.0, 0.0)
+    assert len(t.compute) <= 8 and len(t.samples["camera"]) <= 8
+    assert t.dropped + len(t.compute) == 20
+    assert t.compute[-1] == pytest.approx(19e-3) and t.compute[0] == pytest.approx((20 - len(t.compute)) * 1e-3)
+    s = t.summary()
+    assert s["compute"]["p50_ms"] > 10 and s["compute"]["mean_ms"] == pytest.approx(np.mean(t.compute) * 1e3)
