@@ -250,7 +250,12 @@ def test_free_core_sees_another_process_busy_but_not_its_own_threads():
     if others_running() != 0:
         pytest.skip("another process is running now: the quiet case cannot be checked")
     stop = threading.Event()
-    spinner = threading.Thread(target=lambda: [None for _ in iter(stop.is_set, True)], daemon=True)
+
+    def spin():
+        while not stop.is_set():
+            pass
+
+    spinner = threading.Thread(target=spin, daemon=True)
     spinner.start()
     try:
         assert others_running(samples=9) == 0  # our own runnable thread is not another's load
