@@ -44,6 +44,12 @@ SEEN_SIGMA_CEILING = 0.5
 __all__ = ["BLIND_SIGMA", "FEEDBACK_SIGMA", "SEEN_SIGMA", "SEEN_SIGMA_CEILING", "BlindZones", "blind_sigma"]
 
 
+def zone_holding(zones, name: str, q: float) -> tuple[float, float] | None:
+    """The zone of joint ``name`` in ``zones`` (``{joint: [(lo, hi), ...]}``, rad, as a sensor's
+    ``blind_zones``; None: none) that holds ``q`` (rad), or None."""
+    return next(((lo, hi) for lo, hi in (zones or {}).get(name, ()) if lo <= q <= hi), None)
+
+
 def blind_sigma(sensor) -> float:
     """The σ (rad) above which ``sensor``'s readings say it is blind: its ``blind_sigma`` (from its
     checkpoint) where it has one, else :data:`BLIND_SIGMA`."""
@@ -121,7 +127,7 @@ class BlindZones:
 
     def zone_of(self, name: str, q: float) -> tuple[float, float] | None:
         """The blind zone of joint ``name`` that holds ``q`` (rad), or None."""
-        return next(((lo, hi) for lo, hi in self.zones.get(name, ()) if lo <= q <= hi), None)
+        return zone_holding(self.zones, name, q)
 
     def unanchor(self, q_now: Mapping[str, float], targets: Mapping[str, float], laws, maps) -> None:
         """Back to the online map's global fit (``maps``: ``{joint: StaticMapEstimator}``, into

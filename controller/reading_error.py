@@ -19,10 +19,12 @@ from typing import Mapping
 
 import numpy as np
 
+from controller.blind import zone_holding
+
 
 def in_blind_zone(sensor, joint: str, q: float) -> bool:
     """Whether ``q`` (rad) lies in one of the sensor's blind zones of ``joint``."""
-    return any(lo <= q <= hi for lo, hi in (getattr(sensor, "blind_zones", None) or {}).get(joint, []))
+    return zone_holding(getattr(sensor, "blind_zones", None), joint, q) is not None
 
 
 def _read(sensor, camera, poses: list[dict[str, float]]) -> tuple[np.ndarray, np.ndarray]:
