@@ -72,6 +72,7 @@ from controller.law import ControlLaw
 from controller.limits import JointLimits, as_limits, check_targets
 from controller.loop_parts import loop_parts
 from controller.rig_sensor import check_sensor_joints
+from rig.camera import takes_timeout
 
 __all__ = ["FrameLog", "LoopResult", "LoopStopped", "ServoLoop", "build_loop", "calibrated_loop_options",
            "loop_threads"]
@@ -229,7 +230,7 @@ class ServoLoop:
         self._streak = 0           # overruns in a row
         self.max_streak = 0        # the longest run of overruns in a row so far
         self._last_frame = None    # (t, index) of the last frame read
-        self._read_timeout = _takes_timeout(camera) and self.realtime
+        self._read_timeout = takes_timeout(camera) and self.realtime
         self.timer = SectionTimer()
         self.frames = 0  # frames processed since the loop was built (the recording's frame count)
         self.events = EventLog()  # the newest EVENT_CAP in memory, every one counted (controller.event_log)
@@ -661,14 +662,6 @@ class ServoLoop:
 
     def timing(self) -> dict:
         return self.timer.summary()
-
-
-def _takes_timeout(camera) -> bool:
-    """Whether ``camera.read`` takes a ``timeout`` (s): the loop then bounds its own wait."""
-    try:
-        return "timeout" in inspect.signature(camera.read).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 def _recorder_keywords(recorder) -> set[str]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from abc import ABC, abstractmethod
 
 from rig.frame import Frame
@@ -27,6 +28,14 @@ class Camera(ABC):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def takes_timeout(camera) -> bool:
+    """Whether ``camera.read`` takes a ``timeout`` (s), so that a reader can bound its wait."""
+    try:
+        return "timeout" in inspect.signature(camera.read).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 class OpenCVCamera(Camera):

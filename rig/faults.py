@@ -32,6 +32,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from rig.camera import takes_timeout
 from rig.errors import FaultError, FrameTimeout
 
 log = logging.getLogger(__name__)
@@ -204,6 +205,7 @@ class FaultyCamera:
 
     def __init__(self, camera, schedule: FaultSchedule) -> None:
         self.camera, self.schedule = camera, schedule
+        self._timeout_ok = takes_timeout(camera)  # whether the reader's timeout can be passed on
         self._last = None
         self.stats = {"stalled_reads": 0, "frozen_frames": 0}
 
@@ -212,7 +214,7 @@ class FaultyCamera:
 
     def read(self, timeout: float | None = None):
         start = time.monotonic()
-        stall = self.schedule.active(CAMERA_KINDS[:1])
+        stall = self.schedule.active(("stall",))
         if stall is not None:
             end = self.schedule.origin + stall.window()[1]
             wait = end - start if timeout is None else min(end - start, float(timeout))
@@ -220,8 +222,11 @@ class FaultyCamera:
             if time.monotonic() < end - 1e-4:
                 self.stats["stalled_reads"] += 1
                 raise FrameTimeout(f"camera: no frame for {time.monotonic() - start:.3f} s (stalled)")
-        frame = _read(self.camera, None if timeout is None else max(0.0, timeout - (time.monotonic() - start)))
-        if self.schedule.active(CAMERA_KINDS[1:]) is not None and self._last is not None:
+        if timeout is None or not self._timeout_ok:
+            frame = self.camera.read()
+        else:
+            frame = self.camera.read(timeout=max(0.0, timeout - (time.monotonic() - start)))
+        if self.schedule.active(("frozen",)) is not None and self._last is not None:
             self.stats["frozen_frames"] += 1
             return self._last  # the same frame again, paced by the camera's own rate
         self._last = frame
@@ -235,15 +240,6 @@ class FaultyCamera:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def _read(camera, timeout: float | None):
-    if timeout is None:
-        return camera.read()
-    try:
-        return camera.read(timeout=timeout)
-    except TypeError:  # a camera without a reader's timeout
-        return camera.read()
 
 
 _ACTIVE: list[FaultPlan] = []
