@@ -13,7 +13,6 @@ def register(sub) -> None:
     rsub.required = True
     p = add_command(rsub, "check", check, "find and report every part of a rig")
     p.add_argument("--rig", required=True, help="rig file (TOML), 'sim' or 'hil'")
-    add_inject(p)
     p = add_command(rsub, "move", move, "move one joint open loop, within its limits")
     p.add_argument("--rig", required=True, help="rig file (TOML), 'sim' or 'hil'")
     add_inject(p)
