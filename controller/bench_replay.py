@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from i2j.sensor.engine import usable_cores
+
 #: what ``i2j replay RUN.rrd --model MODEL`` should reach on a 2-core CPU: marginal speed (× real
 #: time) and start-up (s)
 TARGET = 20.0
@@ -151,5 +153,5 @@ def run_bench(model: str = "sim", targets: int = 20, repeats: int = 3, seed: int
                  "targets": {"marginal_speedup": TARGET, "startup_s": TARGET_STARTUP_S}}
     out["speedup_vs_vgg16"] = out["model"]["speedup"] / out["vgg16"]["speedup"]
     out["meets_target"] = bool(whole["speedup"] >= TARGET and whole["startup_s"] <= TARGET_STARTUP_S)
-    out["cpus"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    out["cpus"] = usable_cores()
     return out

@@ -245,7 +245,7 @@ class BatchedReplayCamera:
         from i2j.sensor.engine import free_core, usable_cores
 
         self.sensor, self.batch = sensor, max(1, int(batch))
-        self.prefetch = (free_core() if prefetch is None else bool(prefetch)) and sensor is not None
+        self.prefetch = sensor is not None and (free_core() if prefetch is None else bool(prefetch))
         self.workers = max(1, int(workers if workers is not None else usable_cores()))
         self.latency = latency  # s, the live camera's (for the loop's design); None: unknown
         self.fps = 30.0

@@ -28,8 +28,8 @@ from i2j.cli import adapt, backtest, bench, calibrate, coupled_map, dataset, eva
 from i2j.cli.common import finite, print_text
 from i2j.cli.signals import Stopped, stop_on_signals
 
-#: the commands that can move a servo: they run under stop_on_signals
-MOVING = ("servo", "demo", "calibrate", "dataset acquire", "rig move", "bench")
+#: the commands that can move a servo: they run under stop_on_signals (and every ``bench``)
+MOVING = ("servo", "demo", "calibrate", "dataset acquire", "rig move")
 
 #: the command groups, in the order ``i2j --help`` lists them
 GROUPS = (servo.register_demo, dataset, train, evaluate, adapt, coupled_map, servo.register_servo, calibrate,

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from i2j.sensor import WEIGHTS_DIR, JointSensor
+from i2j.sensor.engine import usable_cores
 
 #: the issue's targets for the default, one frame end to end: p50, p99 (ms), speed-up over VGG-16
 TARGETS = {"p50_ms": 2.5, "p99_ms": 5.0, "speedup_vs_vgg16": 80.0}
@@ -116,4 +117,4 @@ def bench_sensor(quick: bool = False, threads: int = 2, model: str | None = None
             "met": bool(out["fast"]["p50_ms"] <= TARGETS["p50_ms"] and out["fast"]["p99_ms"] <= TARGETS["p99_ms"]
                         and speed >= TARGETS["speedup_vs_vgg16"]),
             "load_average": {"before": load0, "after": os.getloadavg()[0]},
-            "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()}
+            "cpus": usable_cores()}

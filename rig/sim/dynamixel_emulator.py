@@ -369,7 +369,6 @@ class DynamixelEmulator(PtyDevice):
         self._lock = threading.RLock()
         self.packets = 0            # instruction packets received
         self.bad_packets = 0        # instruction packets with a wrong checksum
-        self.unplugged_at: float | None = None
         self._record_path = os.environ.get("I2J_HIL_RECORD") or None
         super().__init__("dxl-emulator")
         for srv in self.servos.values():
@@ -391,7 +390,6 @@ class DynamixelEmulator(PtyDevice):
 
     def unplug(self) -> None:
         """The adapter pulled out: the pseudo-terminal hangs up (its master end is closed) and is gone."""
-        self.unplugged_at = time.monotonic()
         self.record(fault="unplug")
         self.hang_up()  # the hang-up first (the driver sees it at once), then the answering thread goes
         self.close()

@@ -20,12 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from rig.sim.arm import A_SETPOINTS
+from rig.sim.default import LIMITS  # the draws' joint limits, rad (the real labels' ranges)
 from rig.sim.render import look_of, render
 
 #: Half-widths (rad) of the uniform draws around the look's slack parameters, per block.
 SLACK_SPREAD = {"b_zero": 0.35, "b_slack": 0.75, "b_limit": 0.6}
-#: Joint limits of the draws, rad (the real labels' ranges).
-LIMITS = {"a": (9.4, 11.2), "b": (-5.24, 5.24)}
 
 
 def block_params(look, seed: int, block: int):
