@@ -95,3 +95,16 @@ def test_a_backtest_recipe_starts_every_training_from_init(sim_data, tmp_path, c
     assert main(["backtest", "--data", str(sim_data), "--origins", "100", "--horizon", "20", "--preset", "knn",
                  "--init", str(pre), "--no-progress"]) == 2
     assert "no network weights" in capsys.readouterr().err
+
+
+def test_backtest_threads_reach_a_preset_that_sets_its_own(sim_data, tmp_path):
+    """`i2j backtest --threads N` trains with N threads even where the preset names its own (ccr-real: 1)."""
+    from pathlib import Path
+
+    from i2j.sensor.checkpoint import read_checkpoint
+
+    work = tmp_path / "work"
+    assert main(["backtest", "--data", str(sim_data), "--origins", "100", "--horizon", "20", "--preset", "ccr-real",
+                 "--window", "30", "--threads", "2", "--workdir", str(work), "--no-progress", "--json"]) == 0
+    cks = sorted(Path(work).rglob("*.pt"))
+    assert cks and all(read_checkpoint(p)["config"]["threads"] == 2 for p in cks)

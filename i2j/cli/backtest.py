@@ -49,7 +49,8 @@ def _run(args, ds, origins, perturb, workdir):
     if data and data["window"] < 0:
         raise EvaluationError(f"--window {args.window}: give a count of samples ≥ 0 (0: all before the origin)")
     try:
-        recipe = preset_recipe(args.preset, workdir, init=getattr(args, "init", None), data=data)
+        recipe = preset_recipe(args.preset, workdir, init=getattr(args, "init", None), data=data,
+                               config={"threads": max(1, args.threads)})  # over a preset's own threads
     except ValueError as e:
         raise EvaluationError(f"--preset {args.preset}: {e}") from None
     bar = tqdm(total=2 * len(origins), desc="backtest", unit="origin", file=sys.stderr, disable=args.no_progress)
