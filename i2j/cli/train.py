@@ -172,9 +172,8 @@ def train(args: argparse.Namespace) -> dict:
         held = set(va or [])
         tr = [i for i in range(n) if i not in held]
     cfg = train_config(args, list(ds.joints))
-    knn = cfg.model_options if cfg.arch == "knn" else None
     res = train_preset(ds, tr, va, cfg, WindowFit(**data_options(cfg.preset)), args.out,
-                       progress=not getattr(args, "no_progress", False), resume=args.resume, knn_options=knn)
+                       progress=not getattr(args, "no_progress", False), resume=args.resume)
     return {"checkpoint": str(res.checkpoint_path), "arch": cfg.arch, "preset": cfg.preset, "epochs": len(res.history),
             "train_range": index_ranges(tr), "val_range": index_ranges(va or []), "seconds": round(res.seconds, 1),
             "joints": {j: {"val_mae": c.get("mae"), "sigma_scale": c["sigma_scale"], "cover_2s": c.get("cover_2s"),

@@ -121,8 +121,7 @@ def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: Windo
 
 
 def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: TrainConfig, how: WindowFit,
-                 out: str | os.PathLike | None, progress: bool = True, resume: bool = False,
-                 knn_options: dict | None = None) -> TrainResult:
+                 out: str | os.PathLike | None, progress: bool = True, resume: bool = False) -> TrainResult:
     """The whole recipe: a nearest-neighbour reader (``config.arch == "knn"``), a plain
     :func:`i2j.learn.train.train` (no data keys), or the window, de-drifted labels and σ on
     forward errors. The checkpoint records the data keys under ``provenance.recipe``."""
@@ -136,7 +135,7 @@ def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, co
 
         raise TrainError(f"--init {config.init}: the nearest-neighbour reader (arch knn) has no network weights to start from")
     if config.arch == KNN_ARCH:
-        d, _ = train_knn(ds, train_idx, knn_options if knn_options is not None else config.model_options, out, progress)
+        d, _ = train_knn(ds, train_idx, config.model_options, out, progress)
         return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), [], d["calibration"],
                            time.time() - t0)
     if not (how.window or how.dedrift or how.sigma_history):
