@@ -123,51 +123,58 @@ def _check_sim(cfg: RigConfig) -> dict:
 
 
 def _check_hil(cfg: RigConfig) -> dict:
-    """A hardware-in-the-loop rig: its emulated buses opened, every emulated servo found through the
-    real driver (ping, model number, position), the simulated camera filming the emulated joints."""
+    """A hardware-in-the-loop rig: its emulated buses opened, every emulated servo (and any real
+    Dynamixel one) found through the real driver (ping, model number, position); the camera
+    checked as :func:`_camera_report` does, a simulated one filming the emulated joints."""
     from rig.dynamixel_tables import model_spec
-    from rig.sim.camera import SimCamera
-    from rig.sim.clock import SimClock
     from rig.sim.hil import EmulatedJoints
 
     emulated = EmulatedJoints([j for j in cfg.joints if j.servo == "emulated"])
     try:
-        found = _check_dynamixel(emulated.configs)
+        found = _check_dynamixel(emulated.configs + [j for j in cfg.joints if j.servo == "dynamixel"])
         for j in cfg.joints:
-            if j.name in found:
+            if j.servo == "emulated" and j.name in found:
                 spec = model_spec(j.model)
                 found[j.name].update(servo="emulated", protocol=spec.protocol,
                                      mode="joint (300°)" if spec.protocol == 1.0 else "extended position (multi-turn)")
-        cam = SimCamera(emulated.truth, SimClock(realtime=True), cfg.camera.width, cfg.camera.height, cfg.camera.fps)
-        f = cam.read()
-        camera = {"source": "sim", "ok": True, "width": int(f.image.shape[1]), "height": int(f.image.shape[0])}
+        camera = _camera_report(cfg, emulated.truth)
     finally:
         emulated.close()
-    out = {"joints": {}, "camera": camera}
-    for j in cfg.joints:
-        out["joints"][j.name] = found.get(j.name) or {"servo": j.servo, "model_number": None, "present": True,
-                                                       "position": None}
-    return out
+    return {"joints": {j.name: found[j.name] if j.name in found else _sim_joint() for j in cfg.joints},
+            "camera": camera}
+
+
+def _sim_joint() -> dict:
+    return {"servo": "sim", "model_number": None, "present": True, "position": None}
+
+
+def _camera_report(cfg: RigConfig, truth=None) -> dict:
+    """The camera of a rig with Dynamixel or emulated joints: a real one through :func:`_check_camera`;
+    ``"sim"`` films the emulated joints (``truth``: their true positions) when every joint is
+    emulated or simulated, and is a missing camera beside a real Dynamixel joint."""
+    if cfg.camera.source != "sim":
+        return _check_camera(cfg)
+    if truth is None or any(j.servo == "dynamixel" for j in cfg.joints):
+        return {"source": "sim", "ok": False, "width": None, "height": None,
+                "error": "camera \"sim\" films the simulated arm only; this rig has Dynamixel joints"}
+    from rig.sim.camera import SimCamera
+    from rig.sim.clock import SimClock
+
+    f = SimCamera(truth, SimClock(realtime=True), cfg.camera.width, cfg.camera.height, cfg.camera.fps).read()
+    return {"source": "sim", "ok": True, "width": int(f.image.shape[1]), "height": int(f.image.shape[0])}
 
 
 def check_rig(cfg: RigConfig) -> dict:
     """Report every part of ``cfg``: ``{"joints": {...}, "camera": {...}, ["gripper": {...}], "missing": [...]}``."""
     if cfg.is_sim:
         out = _check_sim(cfg)
-    elif cfg.is_hil and cfg.camera.source == "sim":
+    elif cfg.is_hil:
         out = _check_hil(cfg)
     else:
-        out = {"joints": {}, "camera": None}
         hw = [j for j in cfg.joints if j.servo == "dynamixel"]
         found = _check_dynamixel(hw) if hw else {}
-        for j in cfg.joints:
-            if j.servo == "sim":
-                out["joints"][j.name] = {"servo": "sim", "model_number": None, "present": True, "position": None}
-            else:
-                out["joints"][j.name] = found[j.name]
-        out["camera"] = ({"source": "sim", "ok": False, "width": None, "height": None,
-                          "error": "camera \"sim\" films the simulated arm only; this rig has Dynamixel joints"}
-                         if cfg.camera.source == "sim" else _check_camera(cfg))
+        out = {"joints": {j.name: found[j.name] if j.servo != "sim" else _sim_joint() for j in cfg.joints},
+               "camera": _camera_report(cfg)}
     if cfg.gripper is not None:
         out["gripper"] = _check_gripper(cfg)
     missing = [f"joint {n}" for n, r in out["joints"].items() if not r["present"]]

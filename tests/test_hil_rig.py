@@ -42,6 +42,20 @@ def test_rig_check_finds_every_emulated_servo_through_the_real_driver():
     assert r["camera"]["ok"] and (r["camera"]["width"], r["camera"]["height"]) == (480, 330)
 
 
+def test_rig_check_of_emulated_servos_beside_a_real_camera_reports_the_camera(tmp_path):
+    """Emulated joints with a camera that is not "sim" (here a video file that is not there): the
+    servos are found through the driver and the camera is reported missing (it was a KeyError)."""
+    import dataclasses
+
+    from rig.tools import check_rig
+
+    cfg = load_rig("hil")
+    cfg = dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, source=str(tmp_path / "none.mp4")))
+    r = check_rig(cfg)
+    assert r["joints"]["a"]["present"] and r["joints"]["b"]["present"]
+    assert r["joints"]["b"]["servo"] == "emulated" and not r["camera"]["ok"] and r["missing"] == ["camera"]
+
+
 def test_rig_move_on_the_hil_rig_reaches_the_target_in_real_time():
     from rig.tools import move_joint
 
