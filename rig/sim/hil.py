@@ -25,10 +25,12 @@ import copy
 import dataclasses
 import time
 
-from rig.rigfile import CameraConfig, JointConfig, RigConfig
+from rig.rigfile import MODEL_TICKS, CameraConfig, JointConfig, RigConfig
 
-HIL_SERVOS = {"a": {"model": "ax-12a", "id": 1, "rad_per_tick": 0.005113, "zero_tick": -1502},
-              "b": {"model": "xm430", "id": 2, "rad_per_tick": 2 * 3.141592653589793 / 4096, "zero_tick": 2048}}
+# each joint's servo: its model's tick (MODEL_TICKS), a's zero moved so that its limits fit 0..1023
+HIL_SERVOS = {"a": {"model": "ax-12a", "id": 1, "rad_per_tick": MODEL_TICKS["ax-12a"][0], "zero_tick": -1502},
+              "b": {"model": "xm430", "id": 2, "rad_per_tick": MODEL_TICKS["xm430"][0],
+                    "zero_tick": MODEL_TICKS["xm430"][1]}}
 
 
 def hil_rig() -> RigConfig:
