@@ -87,15 +87,16 @@ class SectionTimer:
     def add(self, section: str, seconds: float) -> None:
         self._keep(self.samples.setdefault(section, array("d")), seconds)
 
-    def add_frame(self, sensor: float, filter: float, control: float, telemetry: float) -> None:
-        """One frame's compute sections (s) and their sum, the frame's compute."""
+    def add_frame(self, sensor: float, filter: float, control: float, telemetry: float) -> float:
+        """One frame's compute sections (s) and their sum, the frame's compute (returned, s)."""
         self.add("sensor", sensor)
         self.add("filter", filter)
         self.add("control", control)
         self.add("telemetry", telemetry)
-        n = len(self.compute)
-        self._keep(self.compute, sensor + filter + control + telemetry)
+        n, compute = len(self.compute), sensor + filter + control + telemetry
+        self._keep(self.compute, compute)
         self.dropped += n + 1 - len(self.compute)
+        return compute
 
     def summary(self) -> dict:
         out = {}

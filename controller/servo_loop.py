@@ -508,9 +508,9 @@ class ServoLoop:
         if self.recorder is not None:
             self._record(frame, m, q, qd, targets, cmd, enc, truth, accepted)
         t3 = time.perf_counter()
-        self.timer.add_frame(dt_sensor, dt_filter, t1 - t0, t3 - t2)
+        compute = self.timer.add_frame(dt_sensor, dt_filter, t1 - t0, t3 - t2)
         self.frames += 1
-        self._check_overrun(dt_sensor + dt_filter + (t1 - t0) + (t3 - t2), now)
+        self._check_overrun(compute, now)
         return FrameLog(self.frames - 1, now, dict(q), dict(cmd), dict(truth) if truth else None)
 
     def _check_overrun(self, compute: float, now: float) -> None:
