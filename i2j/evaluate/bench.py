@@ -92,7 +92,7 @@ def bench_sensor(quick: bool = False, threads: int = 2, model: str | None = None
         fast_t = JointSensor.load(fast.path, engine="auto", threads=threads)  # the default on `threads` threads
         # VGG-16 on the default's engine (a nearest-neighbour default has none: the auto engine)
         vgg = untrained_sensor("vgg16", Path(tmp), fast.engine if fast.engine != "numpy" else "auto", threads)
-        vgg_torch = vgg if vgg.engine == "torch" else untrained_sensor("vgg16", Path(tmp), "torch", threads)
+        vgg_torch = vgg if vgg.engine == "torch" else JointSensor.load(vgg.path, engine="torch", threads=threads)
         cases = {"fast": fast, "fast_threads": fast_t, "vgg16": vgg, "vgg16_torch": vgg_torch}
         n = {"fast": 40 if quick else 400, "fast_threads": 20 if quick else 200, "vgg16": 3 if quick else 16,
              "vgg16_torch": 2 if quick else 16}
