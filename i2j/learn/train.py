@@ -39,7 +39,7 @@ from i2j.learn.presets import PRESETS, RECIPE_KEYS
 from i2j.learn.sigma_fit import calibrate
 from i2j.learn.slack_fit import check_zones, fit_slack, parse_slack, visible_labels
 from i2j.learn.value_map_fit import fit_value_map
-from i2j.sensor.checkpoint import model_from_checkpoint, read_checkpoint, save_checkpoint
+from i2j.sensor.checkpoint import model_from_checkpoint, nonfinite_tensors, read_checkpoint, save_checkpoint
 from i2j.sensor.models import JointNet, build_model, canonical_arch, default_preprocess
 from i2j.sensor.preprocess import Preprocess
 from i2j.sensor.readout import SIGMA_FLOOR_RAD, ReadOut
@@ -609,7 +609,7 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
 def _check_finite(model: JointNet, pre: Preprocess, X: np.ndarray, config: TrainConfig) -> None:
     """Refuse a diverged training (non-finite weights or readings on its own inputs) with one line,
     before σ's calibration would fail on it."""
-    bad = [k for k, v in model.state_dict().items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    bad = nonfinite_tensors(model.state_dict())
     v, s = predict_arrays(model, pre, X[:256])
     if bad or not (np.isfinite(v).all() and np.isfinite(s).all()):
         raise TrainError(f"the training diverged (non-finite {'weights ' + bad[0] if bad else 'readings'} after "

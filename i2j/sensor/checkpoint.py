@@ -99,7 +99,7 @@ def model_from_checkpoint(d: dict, path: str = "checkpoint", arch: str | None = 
         k = wrong[0]
         raise CheckpointError(f"{path}: {k} has shape {tuple(sd[k].shape)}, the {stored!r} model expects "
                               f"{tuple(own[k].shape)}")
-    bad = [k for k in own if sd[k].is_floating_point() and not bool(sd[k].isfinite().all())]
+    bad = nonfinite_tensors({k: sd[k] for k in own})
     if bad:
         # a NaN weight makes every reading NaN: refuse the file, never run it
         raise CheckpointError(f"{path}: {len(bad)} weight tensor(s) hold NaN or infinite values (first: {bad[0]}); "
@@ -132,3 +132,9 @@ def strip_training_state(src: str | os.PathLike, dst: str | os.PathLike) -> Path
     for k in ("format", "format_version", "saved"):
         d.pop(k, None)
     return save_checkpoint(dst, d)
+
+
+def nonfinite_tensors(tensors) -> list[str]:
+    """The names of the floating-point tensors in ``tensors`` (``{name: torch.Tensor}``, e.g. a
+    state dict) holding a NaN or an infinite value."""
+    return [k for k, v in tensors.items() if v.is_floating_point() and not bool(v.isfinite().all())]
