@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from i2j.errors import TrainError
+from i2j.errors import CheckpointError, TrainError
 from i2j.learn.data import index_ranges, load_inputs
 from i2j.learn.drift import apply_sides, fit_affine, fit_offset, fit_sides
 from i2j.learn.presets import PRESETS, RECIPE_KEYS
@@ -655,8 +655,6 @@ def init_weights(model: JointNet, config: TrainConfig, joints: list[str], pre: P
     model options, joints (names, in order) and input size (width × height, colour) as this run;
     its crop, interpolation and normalisation may differ (what the weights see is still an image
     of that size). The training state, calibration and value maps are not taken over."""
-    from i2j.errors import CheckpointError
-
     from i2j.sensor.joint_sensor import resolve_model_path
 
     src = str(config.init)
