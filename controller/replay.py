@@ -563,6 +563,13 @@ def _replay_loop(rec, img, frames, t, joints, cfg, calib, recorded, sensor, tg, 
             "t_build": t_build, "t_warm": t_warm, "start_frames": start_frames, "net_threads": net_threads}
 
 
+def _held(v: np.ndarray) -> np.ndarray:
+    """``v`` [N] with each NaN (or inf) replaced by the last finite value before it (NaN before the first)."""
+    v = np.asarray(v, dtype=float)
+    last = np.maximum.accumulate(np.where(np.isfinite(v), np.arange(len(v)), -1))
+    return np.where(last >= 0, v[np.maximum(last, 0)], np.nan)
+
+
 def _drive(loop, cam, frames, joints: list[str], tg: dict) -> tuple[list[str], int]:
     """Start ``loop`` and step it to the recorded targets ``tg`` (per joint at the image frames,
     rad; held where missing) until the replay camera runs out. Returns the events that ended or interrupted it and the frames it took to
@@ -571,6 +578,7 @@ def _drive(loop, cam, frames, joints: list[str], tg: dict) -> tuple[list[str], i
     from rig.errors import CameraError
 
     limits = loop.limits
+    held = {n: _held(tg[n]) for n in joints}  # the recorded target in force at each frame (NaN before the first)
     events, start_frames = [], 0
     try:
         loop.start()
@@ -579,12 +587,8 @@ def _drive(loop, cam, frames, joints: list[str], tg: dict) -> tuple[list[str], i
             try:
                 # the target in force at the next frame: the recorded one (held where missing)
                 i = min(len(frames) - 1, cam.count)
-                targets = {}
-                for n in joints:
-                    v = tg[n][: i + 1]
-                    v = v[np.isfinite(v)]
-                    targets[n] = float(v[-1]) if len(v) else float(loop.filter.state[0][n])
-                targets = {n: limits[n].clip(v) for n, v in targets.items()}
+                targets = {n: limits[n].clip(float(held[n][i]) if np.isfinite(held[n][i])
+                                             else float(loop.filter.state[0][n])) for n in joints}
                 loop.step(targets)
             except LoopStopped as e:
                 if e.reason == "camera":
