@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from i2j.evaluate.backtest import (CachedImages, Recipe, backtest, baseline, check_origins, knn_recipe, meets_targets,
+from i2j.evaluate.backtest import (CachedImages, Recipe, backtest, baseline, check_origins, knn_recipe, meets_targets, over_seeds,
                                    ratios, table)
 from i2j.learn.knn_fit import adapt_knn, dedrift_labels, fit_knn, fit_sigma, running_mean
 from i2j.sensor.knn import KnnFeatures, feature, features, knn_values, neighbours
@@ -219,6 +219,38 @@ def test_ratios_table_and_targets():
     other = backtest(ds, knn_recipe(), origins=(150,), horizon=50)
     with pytest.raises(ValueError, match="differ"):
         ratios(other, base)
+
+
+def test_over_seeds_is_the_mean_of_each_seeds_figures_clean_and_perturbed():
+    ds = CachedImages(SynthDataset(260, seed=5))
+
+    class Offset:
+        def __init__(self, value):
+            self.value = value
+
+        def predict(self, images):
+            n = len(images)
+            return np.tile(self.value, (n, 1)), np.full((n, 2), 0.1)
+
+    def recipe(offset):
+        return Recipe("offset", lambda d, idx: Offset(d.labels()[idx].mean(0) + offset))
+
+    runs = [backtest(ds, recipe(o), origins=(100, 200), horizon=50, perturb=("gaussian",)) for o in (0.0, 0.3)]
+    both = over_seeds(runs, [7, 8])
+    assert both["seeds"] == [7, 8] and [p["origin"] for p in both["origins"]] == [100, 200]
+    for i, p in enumerate(both["origins"]):
+        maes = [r["origins"][i]["joints"]["b"]["mae"] for r in runs]
+        assert p["seed_mae"]["b"] == maes and p["joints"]["b"]["mae"] == pytest.approx(np.mean(maes))
+        assert p["joints"]["b"]["cover_2s"] == pytest.approx(np.mean([r["origins"][i]["joints"]["b"]["cover_2s"]
+                                                                       for r in runs]))
+        assert p["perturbed"]["gaussian"]["b"]["mae"] == pytest.approx(
+            np.mean([r["origins"][i]["perturbed"]["gaussian"]["b"]["mae"] for r in runs]))
+    assert both["mean"]["b"]["mae"] == pytest.approx(np.mean([r["mean"]["b"]["mae"] for r in runs]))
+    assert "gaussian" in both["mean_perturbed"]
+    with pytest.raises(ValueError, match="one result per seed"):
+        over_seeds(runs, [7])
+    with pytest.raises(ValueError, match="different protocols"):
+        over_seeds([runs[0], backtest(ds, recipe(0.0), origins=(100,), horizon=50)], [7, 8])
 
 
 def test_origins_are_checked():

@@ -97,14 +97,22 @@ def test_a_backtest_recipe_starts_every_training_from_init(sim_data, tmp_path, c
     assert "no network weights" in capsys.readouterr().err
 
 
-def test_backtest_threads_reach_a_preset_that_sets_its_own(sim_data, tmp_path):
-    """`i2j backtest --threads N` trains with N threads even where the preset names its own (ccr-real: 1)."""
+def test_backtest_threads_and_seeds_reach_a_preset_that_sets_its_own(sim_data, tmp_path, capsys):
+    """`i2j backtest --threads N --seeds S,T` trains with N threads and each seed even where the
+    preset names its own (ccr-real: 1 thread, seed 0); the figures are the seeds' mean."""
+    import json
     from pathlib import Path
 
     from i2j.sensor.checkpoint import read_checkpoint
 
     work = tmp_path / "work"
     assert main(["backtest", "--data", str(sim_data), "--origins", "100", "--horizon", "20", "--preset", "ccr-real",
-                 "--window", "30", "--threads", "2", "--workdir", str(work), "--no-progress", "--json"]) == 0
+                 "--window", "30", "--threads", "2", "--seeds", "3,4", "--workdir", str(work), "--no-progress",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
     cks = sorted(Path(work).rglob("*.pt"))
     assert cks and all(read_checkpoint(p)["config"]["threads"] == 2 for p in cks)
+    assert {read_checkpoint(p)["config"]["seed"] for p in cks} == {3, 4}
+    assert out["seeds"] == [3, 4]
+    row = out["joints"]["b"]["per_origin"][0]
+    assert len(row["seed_mae"]) == 2 and row["mae"] == pytest.approx(np.mean(row["seed_mae"]))

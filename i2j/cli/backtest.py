@@ -25,6 +25,8 @@ def register(sub) -> None:
     p.add_argument("--perturb", help="also read the test blocks under the paper's perturbations: 'all' or a comma list")
     p.add_argument("--report", help="folder for backtest.md, backtest.json and backtest.png")
     p.add_argument("--workdir", help="where a network recipe's checkpoints go (default: a temporary folder)")
+    p.add_argument("--seeds", help="a network recipe trained with each of these seeds (comma list, e.g. 0,1,2): "
+                                   "the figures are their mean, each seed's MAE beside it (default: the preset's seed)")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads of a network recipe (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
@@ -38,22 +40,53 @@ def _origins(text: str) -> list[int]:
         raise EvaluationError(f"--origins {text!r} is not a comma list of sample indices (e.g. 500,600,700)") from None
 
 
-def _run(args, ds, origins, perturb, workdir):
-    from tqdm import tqdm
-
-    from i2j.evaluate.backtest import backtest as run, baseline, preset_recipe
-
+def _seeds(args) -> list[int] | None:
+    """``--seeds`` as ints (None: not given); refused for a recipe without training seeds."""
     from i2j.errors import EvaluationError
+    from i2j.learn.presets import PRESETS
+
+    if not getattr(args, "seeds", None):
+        return None
+    try:
+        seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
+    except ValueError:
+        raise EvaluationError(f"--seeds {args.seeds!r} is not a comma list of integers (e.g. 0,1,2)") from None
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise EvaluationError(f"--seeds {args.seeds!r}: give one or more different integers (e.g. 0,1,2)")
+    if PRESETS[args.preset].get("arch") == "knn":
+        raise EvaluationError(f"--seeds: preset {args.preset!r} is a nearest-neighbour reader, the same for any seed; "
+                              "give --seeds to a network preset")
+    return seeds
+
+
+def _recipes(args, workdir, seeds):
+    """The recipe of each seed (one recipe, the preset's seed, without ``--seeds``)."""
+    from i2j.errors import EvaluationError
+    from i2j.evaluate.backtest import preset_recipe
 
     data = {} if getattr(args, "window", None) is None else {"window": int(args.window)}
     if data and data["window"] < 0:
         raise EvaluationError(f"--window {args.window}: give a count of samples ≥ 0 (0: all before the origin)")
-    try:
-        recipe = preset_recipe(args.preset, workdir, init=getattr(args, "init", None), data=data,
-                               config={"threads": max(1, args.threads)})  # over a preset's own threads
-    except ValueError as e:
-        raise EvaluationError(f"--preset {args.preset}: {e}") from None
-    bar = tqdm(total=2 * len(origins), desc="backtest", unit="origin", file=sys.stderr, disable=args.no_progress)
+    out = []
+    for seed in seeds or [None]:
+        config = {"threads": max(1, args.threads)} | ({} if seed is None else {"seed": seed})  # over the preset's
+        try:
+            out.append(preset_recipe(args.preset, workdir, init=getattr(args, "init", None), data=data,
+                                     config=config, label=None if seed is None else f"{args.preset} seed {seed}"))
+        except ValueError as e:
+            raise EvaluationError(f"--preset {args.preset}: {e}") from None
+    return out
+
+
+def _run(args, ds, origins, perturb, workdir):
+    from tqdm import tqdm
+
+    from i2j.evaluate.backtest import backtest as run, baseline, over_seeds
+
+    seeds = _seeds(args)
+    recipes = _recipes(args, workdir, seeds)
+    bar = tqdm(total=(1 + len(recipes)) * len(origins), desc="backtest", unit="origin", file=sys.stderr,
+               disable=args.no_progress)
 
     def tick(p):
         bar.set_postfix_str(f"origin {p['origin']}: b {p['joints'].get('b', next(iter(p['joints'].values())))['mae']:.3f}")
@@ -61,13 +94,17 @@ def _run(args, ds, origins, perturb, workdir):
 
     try:
         base = run(ds, baseline(), origins, args.horizon, args.adapt, on_origin=tick)
-        res = base if args.preset == "baseline" and not perturb else run(
-            ds, recipe, origins, args.horizon, args.adapt, perturb=perturb, on_origin=tick)
-        if res is base:
+        if args.preset == "baseline" and not perturb:
             bar.update(len(origins))
+            return base, base
+        res = [run(ds, r, origins, args.horizon, args.adapt, perturb=perturb, on_origin=tick) for r in recipes]
     finally:
         bar.close()
-    return res, base
+    if seeds is None:
+        return res[0], base
+    combined = over_seeds(res, seeds)
+    combined["recipe"] = f"{args.preset} (mean of seeds {', '.join(map(str, seeds))})"
+    return combined, base
 
 
 def backtest(args: argparse.Namespace) -> dict:
@@ -96,7 +133,8 @@ def backtest(args: argparse.Namespace) -> dict:
     command = ("i2j backtest --data DATA --origins " + ",".join(map(str, origins)) + f" --preset {args.preset}"
                + (f" --init {args.init}" if getattr(args, "init", None) else "")
                + (f" --window {args.window}" if getattr(args, "window", None) is not None else "")
-               + (f" --adapt {args.adapt}" if args.adapt else "") + (f" --perturb {args.perturb}" if perturb else ""))
+               + (f" --adapt {args.adapt}" if args.adapt else "") + (f" --perturb {args.perturb}" if perturb else "")
+               + (f" --seeds {args.seeds}" if getattr(args, "seeds", None) else ""))
     s = write_report(args.report, res, base, joints, command) if args.report else summary(res, base, joints)
     if not args.json:
         print(markdown(res, base, joints, command))

@@ -140,13 +140,48 @@ def backtest(ds, recipe: Recipe, origins: Sequence[int] = (500, 600, 700), horiz
         per.append(run_origin(ds, recipe, o, horizon, adapt, start, perturb))
         if on_origin is not None:
             on_origin(per[-1])
-    joints = list(ds.joints)
-    mean = {j: {k: float(np.mean([p["joints"][j][k] for p in per])) for k in KEYS} for j in joints}
-    out = {"recipe": recipe.name, "adapt": adapt, "horizon": horizon, "origins": per, "mean": mean}
-    if perturb:
-        out["mean_perturbed"] = {c: {j: {k: float(np.mean([p["perturbed"][c][j][k] for p in per])) for k in KEYS}
-                                     for j in joints} for c in perturb}
+    return _with_means({"recipe": recipe.name, "adapt": adapt, "horizon": horizon, "origins": per})
+
+
+def _with_means(out: dict) -> dict:
+    """``out`` with ``"mean"`` (per joint, :data:`KEYS` over its origins) and, where the origins
+    were read perturbed, ``"mean_perturbed"`` (per perturbation, the same)."""
+    per = out["origins"]
+    out["mean"] = _mean_figures([p["joints"] for p in per], KEYS)
+    if "perturbed" in per[0]:
+        out["mean_perturbed"] = {c: _mean_figures([p["perturbed"][c] for p in per], KEYS) for c in per[0]["perturbed"]}
     return out
+
+
+def _mean_figures(figs: Sequence[dict], keys: Sequence[str] | None = None) -> dict:
+    """``{joint: {key: mean over figs}}`` of several :func:`i2j.evaluate.metrics.per_joint` dicts
+    (every key of theirs, or ``keys``)."""
+    return {j: {k: float(np.mean([f[j][k] for f in figs])) for k in (keys or figs[0][j])} for j in figs[0]}
+
+
+def over_seeds(results: Sequence[dict], seeds: Sequence[int]) -> dict:
+    """One result from the same recipe's :func:`backtest` run with each training seed of ``seeds``
+    (same protocol): each origin's figures, clean and perturbed, are their mean over the seeds,
+    with ``"seed_mae": {joint: [MAE of each seed]}`` beside them; ``fit_s`` is the seeds' sum.
+    Ratios and targets taken on it are on the seeds' mean (one network on 100 photographs reads
+    the next block ±0.05–0.15 rad differently from seed to seed: one seed cannot choose a recipe)."""
+    if len(results) != len(seeds) or not results:
+        raise ValueError(f"{len(results)} results for seeds {list(seeds)}: give one result per seed")
+    tests = {tuple(tuple(p["test"]) for p in r["origins"]) for r in results}
+    if len(tests) != 1:
+        raise ValueError("the seeds' results were run on different protocols (origins, horizon or adapt)")
+    per = []
+    for ps in zip(*(r["origins"] for r in results)):
+        o = {k: ps[0][k] for k in ("origin", "train", "adapt", "test")}
+        o["joints"] = _mean_figures([p["joints"] for p in ps])
+        o["seed_mae"] = {j: [float(p["joints"][j]["mae"]) for p in ps] for j in ps[0]["joints"]}
+        o["fit_s"] = float(sum(p["fit_s"] for p in ps))
+        o["adapt_s"] = None if ps[0]["adapt_s"] is None else float(sum(p["adapt_s"] for p in ps))
+        if "perturbed" in ps[0]:
+            o["perturbed"] = {c: _mean_figures([p["perturbed"][c] for p in ps]) for c in ps[0]["perturbed"]}
+        per.append(o)
+    return _with_means({"recipe": results[0]["recipe"], "adapt": results[0]["adapt"],
+                        "horizon": results[0]["horizon"], "seeds": [int(s) for s in seeds], "origins": per})
 
 
 def ratios(result: dict, baseline: dict, joint: str = "b") -> list[float]:

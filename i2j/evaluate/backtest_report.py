@@ -27,7 +27,8 @@ FILES = ("backtest.json", "backtest.md", "backtest.png")
 def _origin_rows(res: dict, base: dict, joint: str) -> list[dict]:
     r = ratios(res, base, joint)
     return [dict({k: p["joints"][joint][k] for k in KEYS}, origin=p["origin"], test=p["test"],
-                 baseline_mae=q["joints"][joint]["mae"], ratio=x, fit_s=p["fit_s"] + (p["adapt_s"] or 0))
+                 baseline_mae=q["joints"][joint]["mae"], ratio=x, fit_s=p["fit_s"] + (p["adapt_s"] or 0),
+                 **({"seed_mae": p["seed_mae"][joint]} if "seed_mae" in p else {}))
             for p, q, x in zip(res["origins"], base["origins"], r)]
 
 
@@ -58,6 +59,8 @@ def summary(res: dict, base: dict, joints: Sequence[str]) -> dict:
     1.5× the clean one and 2σ holding ≥ 85 % under each, per origin)."""
     out = {"recipe": res["recipe"], "baseline": base["recipe"], "adapt": res["adapt"], "horizon": res["horizon"],
            "origins": [p["origin"] for p in res["origins"]], "joints": {}}
+    if "seeds" in res:
+        out["seeds"] = list(res["seeds"])
     for j in joints:
         rows = _origin_rows(res, base, j)
         out["joints"][j] = {"per_origin": rows,
@@ -97,12 +100,28 @@ def perturbed_table(res: dict, joint: str = "b") -> str:
     return "\n".join(lines)
 
 
+def seed_table(res: dict, base: dict, joint: str = "b") -> str:
+    """Markdown: per origin, each seed's MAE and its ratio to the baseline, and their spread."""
+    r0 = [q["joints"][joint]["mae"] for q in base["origins"]]
+    lines = [f"| {joint}: origin | " + " | ".join(f"seed {s}" for s in res["seeds"]) + " | mean | max − min |",
+             "|---" * (len(res["seeds"]) + 3) + "|"]
+    for p, m0 in zip(res["origins"], r0):
+        maes = p["seed_mae"][joint]
+        cells = " | ".join(f"{m:.3f} ({_over(m, m0):.2f})" for m in maes)
+        lines.append(f"| {p['origin']} | {cells} | {np.mean(maes):.3f} ({_over(float(np.mean(maes)), m0):.2f}) | "
+                     f"{max(maes) - min(maes):.3f} |")
+    return "\n".join(lines)
+
+
 def markdown(res: dict, base: dict, joints: Sequence[str], command: str | None = None) -> str:
     parts = [f"# Backtest: {res['recipe']} beside the 3-NN baseline", ""]
     if command:
         parts += ["    " + command, ""]
     for j in joints:
         parts += [table([base, res], base, j), ""]
+    if "seeds" in res:
+        parts += ["MAE of each seed (its ratio to the baseline's); the tables are their mean:", ""]
+        parts += [seed_table(res, base, j) + "\n" for j in joints]
     for j in joints:
         if "mean_perturbed" in res:
             parts += [perturbed_table(res, j), ""]
