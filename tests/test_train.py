@@ -224,6 +224,29 @@ def test_a_flat_validation_set_does_not_calibrate_sigma(tmp_path):
     assert res.calibration["b"]["on"] == "validation 40:60"
 
 
+def test_the_cover_scale_rule_is_half_the_cover_quantile_and_every_sigma_fit_gives_it():
+    from i2j.learn.adapt import _adapted_scale
+    from i2j.learn.knn_fit import fit_sigma
+    from i2j.learn.sigma_fit import SCALE_MIN, calibrate, cover_scale
+
+    z = np.arange(11.0)  # its 0.9 quantile is 9: 2σ holds 90 % at the scale 4.5
+    assert cover_scale(z, 0.9) == 4.5 and isinstance(cover_scale(z, 0.9), float)
+    assert cover_scale(np.full(5, 1e-6), 0.9) == SCALE_MIN
+    np.testing.assert_array_equal(cover_scale(np.stack([z, 2 * z], 1), 0.9, axis=0), [4.5, 9.0])
+    # the fits give the rule's value bit for bit as each wrote it before it was one function (a
+    # shipped checkpoint retrained must not move)
+    rng = np.random.default_rng(2)
+    pred, raw = rng.normal(0, 1, 200), rng.uniform(0.1, 0.3, 200)
+    truth = pred + rng.normal(0, 0.2, 200)
+    zz = np.abs(truth - pred) / raw
+    assert calibrate(pred[:, None], raw[:, None], truth[:, None], ["b"], cover=0.94)["b"]["sigma_scale"] == \
+        float(np.quantile(zz, 0.94) / 2.0)
+    a = np.abs(truth - pred)
+    assert fit_sigma(truth - pred, raw, 0.95)[0] == float(np.quantile(a / (2.0 * np.sqrt(raw ** 2 + np.median(a) ** 2)), 0.95))
+    assert _adapted_scale(a, raw, pred, None, None, 0.9) == float(np.quantile(zz, 0.9) / 2.0)
+    assert _adapted_scale(a, raw, pred, None, 50.0, 0.9) == 50.0  # adaptation never narrows σ
+
+
 def test_sigma_bands_widen_sigma_where_the_reading_is_ambiguous_and_narrow_it_elsewhere(bars, tmp_path):
     from i2j.sensor import JointSensor
     from i2j.learn.sigma_fit import calibrate

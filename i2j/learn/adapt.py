@@ -38,6 +38,7 @@ import torch
 from i2j.errors import TrainError
 from i2j.learn.data import index_ranges, load_inputs
 from i2j.learn.drift import apply_sides, fit_affine, fit_offset, fit_sides, loo_affine_residuals, loo_sides_residuals
+from i2j.learn.sigma_fit import cover_scale
 from i2j.learn.train import jitter, predict_arrays
 from i2j.sensor import resolve_model_path
 from i2j.sensor.checkpoint import load_checkpoint, save_checkpoint
@@ -233,10 +234,8 @@ def _adapted_scale(res: np.ndarray, sigma: np.ndarray, served: np.ndarray, bins:
     z = res / np.maximum(sigma, 1e-9)
     if bins:
         z = z / np.asarray(bins["factor"], float)[np.searchsorted(np.asarray(bins["edges"], float), served)]
-    s_new = float(np.quantile(z, cover) / 2.0)
-    if old is not None:
-        s_new = max(s_new, old)
-    return max(s_new, 1e-3)
+    s_new = cover_scale(z, cover)
+    return s_new if old is None else max(s_new, old)
 
 
 def _adapted_calibration(cal: dict, info: dict, joints: list[str], cfg: AdaptConfig, n: int,

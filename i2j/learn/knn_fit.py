@@ -12,6 +12,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from i2j.learn.sigma_fit import cover_scale
 from i2j.sensor.knn import KnnFeatures, KnnReader, knn_values, neighbours
 
 
@@ -24,8 +25,7 @@ def fit_sigma(err: np.ndarray, spread: np.ndarray, target: float = 0.95) -> tupl
     a = np.abs(np.asarray(err, np.float64))
     floor = max(float(np.median(a)), 1e-3)
     base = np.sqrt(np.asarray(spread, np.float64) ** 2 + floor ** 2)
-    scale = float(np.quantile(a / (2.0 * base), target))
-    return max(scale, 1e-3), floor
+    return cover_scale(a / base, target), floor
 
 
 def level_offsets(bank: np.ndarray, labels: np.ndarray, k: int, weighting: str, newest: int,

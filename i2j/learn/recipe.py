@@ -21,6 +21,7 @@ from typing import Sequence
 import numpy as np
 
 from i2j.learn.knn_fit import dedrift_labels, train_knn
+from i2j.learn.sigma_fit import cover_scale
 from i2j.learn.train import TrainConfig, TrainResult, train
 from i2j.sensor.checkpoint import read_checkpoint, save_checkpoint
 from i2j.sensor.knn import KNN_ARCH, KnnFeatures, features
@@ -115,7 +116,7 @@ def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: Windo
     if not z:
         return np.ones(len(ds.joints)), {"n": 0}, np.full((len(Z_SHARES), len(ds.joints)), np.nan)
     z, err = np.concatenate(z), np.concatenate(err)
-    factor = np.maximum(np.quantile(z, how.sigma_cover, axis=0) / 2.0, 1e-3)
+    factor = cover_scale(z, how.sigma_cover, axis=0)
     stats = {"n": len(z), "mae": err.mean(0), "cover_1s": (z <= factor).mean(0), "cover_2s": (z <= 2 * factor).mean(0)}
     return factor, stats, np.quantile(z, Z_SHARES, axis=0)
 
