@@ -6,7 +6,8 @@
 DATA: an i2j data set of the real photographs (``i2j dataset import --format ccr``). Each recipe's
 result goes to ``OUT/<recipe>[-adapt N].json`` (figures only) and its table, beside the 3-NN
 baseline on the same protocol, to stdout. ``list`` prints the recipe names. Trainings use one
-torch thread. The chosen recipe's table (docs/journal/backtest.md):
+torch thread. The recipe variants the library does not hold are in scripts/backtest_variants.py.
+The chosen recipe's table (docs/journal/backtest.md):
 
     python scripts/backtest_experiments.py DATA knn-dd5 --origins 500,600,700
     python scripts/backtest_experiments.py DATA knn-dd5-shift --origins 500,600,700,720 --adapt 20
@@ -25,9 +26,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from i2j.evaluate.backtest import (CachedImages, Recipe, backtest, baseline, cnn_recipe, dedrift_recipe, knn_recipe,  # noqa: E402
-                          level_recipe, mean_recipe, summary_table, table)
+from i2j.evaluate.backtest import CachedImages, Recipe, backtest, baseline, knn_recipe, table  # noqa: E402
 from i2j.sensor.knn import KnnFeatures  # noqa: E402
+from backtest_variants import cnn_recipe, dedrift_recipe, level_recipe, mean_recipe, summary_table  # noqa: E402
 
 
 def shipped_config(**over):
