@@ -303,7 +303,9 @@ def test_presets_and_bad_input(bars, tmp_path):
     assert w[-1] == 1.0 and abs(w[-101] - 0.5) < 1e-12
 
 
-def test_init_starts_from_a_checkpoints_weights_and_refuses_one_that_does_not_fit(bars, tmp_path):
+def test_init_starts_from_a_checkpoints_weights_and_refuses_one_that_does_not_fit(bars, tmp_path, monkeypatch):
+    import i2j.learn.train as train_module
+
     pre = tmp_path / "pre.pt"
     train(bars, range(24), None, TrainConfig.from_preset("default", epochs=20, seed=0, jitter=0.0, **SMALL), pre,
           progress=False)
@@ -314,9 +316,16 @@ def test_init_starts_from_a_checkpoints_weights_and_refuses_one_that_does_not_fi
     assert warm.history[0]["train_loss"] < 0.5 * scratch.history[0]["train_loss"]
     d = load_checkpoint(tmp_path / "warm.pt")[1]
     assert d["config"]["init"] == str(pre) and d["provenance"]["init"]["train_range"] == "0:24"
-    # zero epochs: the very weights of the checkpoint (the output map refitted to these labels)
+    assert d["provenance"]["init"]["checkpoint"] == "pre.pt" and d["provenance"]["init"]["dataset_name"] == bars.root.name
+    # zero epochs: the very weights of the checkpoint (the output map refitted to these labels);
+    # the --init file is read once (its weights and its provenance from the same read)
+    reads = []
+    real_read = train_module.read_checkpoint
+    monkeypatch.setattr(train_module, "read_checkpoint", lambda path: reads.append(str(path)) or real_read(path))
     same = train(bars, range(24, 32), None, replace(cfg, init=str(pre), epochs=0), tmp_path / "same.pt",
                  progress=False)
+    assert reads == [str(pre)]
+    monkeypatch.undo()
     w0, w1 = load_checkpoint(pre)[1]["state_dict"], load_checkpoint(tmp_path / "same.pt")[1]["state_dict"]
     assert same.history == [] and all(torch.equal(w0[k], w1[k]) for k in w0 if not k.startswith("out_"))
     other_input = dict(SMALL, input=dict(SMALL["input"], width=32, height=32))

@@ -564,14 +564,14 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     joints = list(ds.joints)
     pre = config.preprocess()
     out_path = Path(out) if out else None
-    model, state = _start_model(config, joints, pre, out_path, resume)
+    model, state, init = _start_model(config, joints, pre, out_path, resume)
     _check_recipe(config, val_idx)
     zones = check_zones(config.slack, ds.joints)
     config = replace(config, slack={n: [list(z) for z in zs] for n, zs in zones.items()})
     Y, Yv, X, Xv = _load_data(ds, config, train_idx, val_idx, pre, progress and rank == 0)
     provenance = _provenance(ds, train_idx, val_idx, Y, joints)
-    if config.init:
-        provenance["init"] = _init_provenance(config.init)
+    if init is not None:
+        provenance["init"] = init
 
     def on_epoch(entry, train_state):
         if out_path is not None:
@@ -618,9 +618,10 @@ def _check_finite(model: JointNet, pre: Preprocess, X: np.ndarray, config: Train
 
 
 def _start_model(config: TrainConfig, joints: list[str], pre: Preprocess, out_path: Path | None,
-                 resume: bool) -> tuple[JointNet, dict | None]:
+                 resume: bool) -> tuple[JointNet, dict | None, dict | None]:
     """The model to train, seeded by ``config.seed`` (with ``config.weights``: VGG-16's ImageNet
-    convolutions), or with ``resume`` the one in ``out_path`` → ``(model, train_state or None)``."""
+    convolutions; with ``config.init``: that checkpoint's weights), or with ``resume`` the one in
+    ``out_path`` → ``(model, train_state or None, provenance["init"] or None)``."""
     from i2j.sensor.models.vgg16 import VGG16Joints, load_imagenet_features
 
     torch.manual_seed(config.seed)
@@ -633,10 +634,9 @@ def _start_model(config: TrainConfig, joints: list[str], pre: Preprocess, out_pa
         raise TrainError("--resume works for single models; an ensemble trains its members in one run")
     if resume and config.init:
         raise TrainError("--init and --resume: a resumed run continues its own checkpoint; give one of them")
-    if config.init:
-        init_weights(model, config, joints, pre)
+    init = init_weights(model, config, joints, pre) if config.init else None
     if not resume:
-        return model, None
+        return model, None, init
     if out_path is None or not out_path.is_file():
         raise TrainError(f"--resume: no checkpoint at {out_path} to resume from")
     d = read_checkpoint(out_path)
@@ -645,11 +645,12 @@ def _start_model(config: TrainConfig, joints: list[str], pre: Preprocess, out_pa
     if d["arch"] != config.arch:
         raise TrainError(f"--resume: {out_path} holds a {d['arch']!r} model, the run asks for {config.arch!r}")
     _check_resumable(d, config, joints, pre, out_path)
-    return model_from_checkpoint(d, str(out_path)), d["train_state"]
+    return model_from_checkpoint(d, str(out_path)), d["train_state"], None
 
 
-def init_weights(model: JointNet, config: TrainConfig, joints: list[str], pre: Preprocess) -> None:
-    """Load the network weights of the checkpoint ``config.init`` into ``model`` (in place).
+def init_weights(model: JointNet, config: TrainConfig, joints: list[str], pre: Preprocess) -> dict:
+    """Load the network weights of the checkpoint ``config.init`` into ``model`` (in place); returns
+    what they were trained on (``provenance["init"]``: the file's name, its data set and range).
 
     Refused, with one line naming what differs, unless the checkpoint holds the same architecture,
     model options, joints (names, in order) and input size (width × height, colour) as this run;
@@ -674,6 +675,8 @@ def init_weights(model: JointNet, config: TrainConfig, joints: list[str], pre: P
         model.load_state_dict(d["state_dict"])
     except (RuntimeError, KeyError) as e:
         raise TrainError(f"--init {src}: its weights do not fit a {config.arch!r} model ({str(e).splitlines()[0]})") from None
+    p = d.get("provenance") or {}
+    return {"checkpoint": Path(src).name, "dataset_name": p.get("dataset_name"), "train_range": p.get("train_range")}
 
 
 def _check_resumable(d: dict, config: TrainConfig, joints: list[str], pre: Preprocess, out_path: Path) -> None:
@@ -736,15 +739,6 @@ def _provenance(ds, train_idx: list[int], val_idx: list[int], Y: np.ndarray, joi
             "train_range": index_ranges(train_idx), "val_range": index_ranges(val_idx),
             "label_ranges": {j: [float(Y[:, k].min()), float(Y[:, k].max())] for k, j in enumerate(joints)},
             "software_version": _version(), "adapted_on": []}
-
-
-def _init_provenance(src: str) -> dict:
-    """What the weights a training started from were trained on (``provenance["init"]``)."""
-    from i2j.sensor.joint_sensor import resolve_model_path
-
-    p = read_checkpoint(resolve_model_path(src)).get("provenance") or {}
-    return {"checkpoint": Path(str(src)).name, "dataset_name": p.get("dataset_name"),
-            "train_range": p.get("train_range")}
 
 
 def _pack(model: JointNet, config: TrainConfig, pre: Preprocess, joints: list[str], provenance: dict,
