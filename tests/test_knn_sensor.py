@@ -55,6 +55,32 @@ def test_a_knn_checkpoint_loads_without_a_network_and_reads_frames(knn_model, si
     assert m.t == 1.5 and set(m.q) == {"a", "b"} and m.sigma["b"] > 0
 
 
+def mock_no_onnx_package() -> bool:
+    """Mock of ``i2j.sensor.engine.exporter_available``: the onnx package is missing here."""
+    return False
+
+
+def mock_no_onnxruntime() -> bool:
+    """Mock of ``i2j.sensor.engine.onnx_available``: onnxruntime does not import here."""
+    return False
+
+
+def test_a_knn_checkpoint_loads_whatever_the_engine_where_a_network_is_refused(knn_model, tmp_path, monkeypatch):
+    from i2j.errors import SensorError
+    from i2j.sensor import JointSensor, engine, exported
+
+    monkeypatch.setenv(exported.CACHE_ENV, str(tmp_path / "cache"))  # no exported form of the network cached
+    monkeypatch.setattr(engine, "exporter_available", mock_no_onnx_package)
+    s = JointSensor.load(knn_model, engine="onnx")
+    assert s.knn is not None and s.engine == "numpy"
+    with pytest.raises(SensorError, match="onnx package"):  # a network needs the export the engine asks for
+        JointSensor.load("sim", engine="onnx")
+    monkeypatch.setattr(engine, "onnx_available", mock_no_onnxruntime)
+    assert JointSensor.load(knn_model, engine="onnx").engine == "numpy"
+    with pytest.raises(SensorError, match="needs onnxruntime"):
+        JointSensor.load("sim", engine="onnx")
+
+
 def test_a_damaged_knn_bank_is_refused(knn_model, tmp_path):
     import torch
 

@@ -133,15 +133,23 @@ class JointSensor:
         ``"torch"``. The ``onnx`` engine serves the checkpoint's exported form, made on the first
         load and cached (:mod:`i2j.sensor.exported`); a load from the cache imports no torch.
         ``threads``: the network's intra-op threads (None: the engine's default, see
-        :mod:`i2j.sensor.engine`); :meth:`set_threads` changes it later.
+        :mod:`i2j.sensor.engine`); :meth:`set_threads` changes it later. The engine concerns
+        networks only: a nearest-neighbour checkpoint (numpy serves) loads whatever it says, also
+        where ``engine="onnx"`` cannot run here.
         """
         from i2j.sensor.engine import resolve_engine
 
         p = resolve_model_path(name_or_path)
-        if resolve_engine(engine) == "onnx":
-            sensor = cls._load_onnx(p, arch, 1 if threads is None else threads, strict=engine == "onnx")
-            if sensor is not None:
-                return sensor
+        try:
+            if resolve_engine(engine) == "onnx":
+                sensor = cls._load_onnx(p, arch, 1 if threads is None else threads, strict=engine == "onnx")
+                if sensor is not None:
+                    return sensor
+        except SensorError:  # the engine cannot serve here: refused unless no network needs it
+            sensor = cls._load_torch(p, arch, threads)
+            if sensor.knn is None:
+                raise
+            return sensor
         return cls._load_torch(p, arch, threads)
 
     @classmethod
