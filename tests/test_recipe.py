@@ -63,6 +63,30 @@ def test_a_plain_preset_is_a_plain_training(sim_data, tmp_path):
     assert "validation" in res.calibration["b"]["on"] and "forward_factor" not in res.calibration["b"]
 
 
+def test_a_flag_the_recipe_would_ignore_is_refused(sim_data, tmp_path, capsys):
+    from i2j.errors import TrainError
+    from i2j.learn.recipe import WindowFit, train_preset
+    from i2j.learn.train import TrainConfig
+    from rig.dataset import Dataset
+
+    ds = Dataset(sim_data)
+    window = (TrainConfig.from_preset("ccr-real", joints=list(ds.joints), epochs=1), WindowFit(window=50, dedrift=5))
+    knn = (TrainConfig.from_preset("knn", joints=list(ds.joints)), WindowFit())
+    for (cfg, how), who in ((window, "preset 'ccr-real'"), (knn, "the nearest-neighbour reader")):
+        with pytest.raises(TrainError, match=f"--val-range: {who}.*leave --val-range out"):
+            train_preset(ds, list(range(80)), list(range(80, 100)), cfg, how, None, progress=False)
+        with pytest.raises(TrainError, match=f"--resume: {who}.*leave --resume out"):
+            train_preset(ds, list(range(80)), None, cfg, how, tmp_path / "m.pt", progress=False, resume=True)
+    assert not (tmp_path / "m.pt").exists()  # refused before anything trains
+    # on the command line: one line naming the flag, exit 2
+    args = ["train", "--data", str(sim_data), "--out", str(tmp_path / "k.pt"), "--no-progress"]
+    assert main(args + ["--preset", "knn", "--val-range", "100:120"]) == 2
+    err = capsys.readouterr().err
+    assert "--val-range: the nearest-neighbour reader" in err and "Traceback" not in err
+    assert main(args + ["--preset", "ccr-real", "--resume"]) == 2
+    assert "--resume: preset 'ccr-real'" in capsys.readouterr().err
+
+
 def test_a_backtest_recipe_starts_every_training_from_init(sim_data, tmp_path, capsys):
     import torch
 

@@ -20,6 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
+from i2j.errors import TrainError
 from i2j.learn.knn_fit import dedrift_labels, train_knn
 from i2j.learn.sigma_fit import cover_scale
 from i2j.learn.train import TrainConfig, TrainResult, train
@@ -121,20 +122,37 @@ def forward_factor(ds, train_idx: Sequence[int], config: TrainConfig, how: Windo
     return factor, stats, np.quantile(z, Z_SHARES, axis=0)
 
 
+def _refuse_unused(config: TrainConfig, how: WindowFit, val_idx: Sequence[int] | None, resume: bool) -> None:
+    """A :class:`TrainError` naming ``--val-range`` or ``--resume`` where the recipe would ignore it:
+    a nearest-neighbour reader, and a preset with data keys, fit σ inside the training samples (no
+    validation set) and resume nothing."""
+    if config.arch == KNN_ARCH:
+        what, fits = "the nearest-neighbour reader (arch knn)", "is fitted in one step, with no training to resume"
+    elif how.window or how.dedrift or how.sigma_history:
+        what, fits = f"preset {config.preset!r}", "runs its trainings afresh (its window's, and one per pseudo-origin of σ)"
+    else:
+        return
+    if val_idx:
+        raise TrainError(f"--val-range: {what} fits σ inside --train-range and takes no validation set: leave "
+                         "--val-range out (and give those samples to --train-range if it should use them)")
+    if resume:
+        raise TrainError(f"--resume: {what} {fits}: leave --resume out")
+
+
 def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: TrainConfig, how: WindowFit,
                  out: str | os.PathLike | None, progress: bool = True, resume: bool = False) -> TrainResult:
     """The whole recipe: a nearest-neighbour reader (``config.arch == "knn"``), a plain
     :func:`i2j.learn.train.train` (no data keys), or the window, de-drifted labels and σ on
-    forward errors. The checkpoint records the data keys under ``provenance.recipe``."""
+    forward errors. The checkpoint records the data keys under ``provenance.recipe``. ``val_idx``
+    and ``resume`` are for a plain training: the other two refuse them (:class:`TrainError`)."""
     import time
 
     from i2j.sensor import JointSensor
 
     t0 = time.time()
     if config.arch == KNN_ARCH and config.init:
-        from i2j.errors import TrainError
-
         raise TrainError(f"--init {config.init}: the nearest-neighbour reader (arch knn) has no network weights to start from")
+    _refuse_unused(config, how, val_idx, resume)
     if config.arch == KNN_ARCH:
         d, _ = train_knn(ds, train_idx, config.model_options, out, progress)
         return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), [], d["calibration"],
