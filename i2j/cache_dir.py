@@ -5,7 +5,8 @@ controller's gain designs (``controller.design_cache``). The folders, in the ord
 ``$I2J_CACHE_DIR`` alone when that is set; else ``.i2j-cache/`` in a folder the entry belongs
 beside (a checkpoint's own folder), when there is one; then the user's cache folder
 (``$XDG_CACHE_HOME/i2j``, default ``~/.cache/i2j``). Standard library only, so any layer above
-``i2j`` may use it without loading the sensor.
+``i2j`` may use it without loading the sensor. The tests set ``$I2J_CACHE_DIR`` to a temporary
+folder of their session (tests/conftest.py), so they neither read nor write the user's cache.
 """
 
 from __future__ import annotations

@@ -23,6 +23,25 @@ def untuned_filter(*args, **kw):
     return JointFilter(*args, **{**UNTUNED, **kw})
 
 
+@pytest.fixture(scope="session")
+def session_cache_dir(tmp_path_factory) -> Path:
+    """A temporary cache folder for this test session (what ``$I2J_CACHE_DIR`` names in every test)."""
+    return tmp_path_factory.mktemp("i2j-cache")
+
+
+@pytest.fixture(autouse=True)
+def isolated_cache(session_cache_dir, monkeypatch) -> Path:
+    """Every test's cache (:mod:`i2j.cache_dir`: exported ONNX forms, the controller's gain designs)
+    in the session's temporary folder, through ``$I2J_CACHE_DIR``: never the user's ``~/.cache/i2j``
+    nor a ``.i2j-cache`` beside the shipped weights. One folder for the session, so the shipped
+    models are exported once, not at every test; a test that needs an empty cache or another
+    folder sets its own (monkeypatch), and subprocesses inherit the variable."""
+    from i2j.cache_dir import CACHE_ENV
+
+    monkeypatch.setenv(CACHE_ENV, str(session_cache_dir))
+    return session_cache_dir
+
+
 def real_data_path() -> Path:
     """The publisher's photographs: $I2J_CCR_REAL, else ../shared/data/ccr-real beside the checkout."""
     env = os.environ.get("I2J_CCR_REAL")

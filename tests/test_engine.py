@@ -169,6 +169,16 @@ def test_beside_the_checkpoint_else_the_user_cache(tmp_path, monkeypatch):
     assert s.engine == "onnx" and len(list((tmp_path / "xdg" / "i2j").glob("m-*.onnx"))) == 1
 
 
+def test_every_test_caches_in_a_temporary_folder_not_the_users(isolated_cache):
+    from i2j.cache_dir import cache_dirs, user_cache_dir
+    from i2j.sensor.joint_sensor import WEIGHTS_DIR
+
+    assert cache_dirs() == exported.cache_dirs(WEIGHTS_DIR / "sim.pt") == [isolated_cache]
+    assert user_cache_dir() != isolated_cache and user_cache_dir() not in isolated_cache.parents
+    r = _run("from i2j.cache_dir import cache_dirs; print(cache_dirs())", {})  # a subprocess inherits it
+    assert r.returncode == 0 and r.stdout.strip() == str([isolated_cache]), r.stderr
+
+
 def _run(code: str, env_extra: dict) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT), **env_extra)
     return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, cwd=ROOT,
