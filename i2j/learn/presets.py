@@ -7,6 +7,21 @@ dataclass defaults), plus two recipe keys resolved when the config is made: ``in
 settings) and ``slack`` (``"sim"``: the simulated arm's slack zones,
 ``rig.sim.slack_zones()``). Options given on the command line override a preset's values.
 
+The samples a recipe trains on and σ's forward fit are spelt two ways, one per kind of reader:
+
+- a network preset: top-level :data:`DATA_KEYS` — ``window``, ``dedrift``, ``sigma_calib``,
+  ``sigma_history``, ``sigma_cover`` — read around the training by :mod:`i2j.learn.recipe`;
+- a nearest-neighbour preset (``arch = "knn"``): inside ``model_options`` — ``window`` (the
+  bank: the newest N), ``dedrift``, ``calib`` and ``history`` (σ's pseudo-origins, as
+  ``sigma_calib`` and ``sigma_history``; 2σ holds 95 %, not settable), beside ``k``, ``adapt``,
+  ``trim`` … — the reader's own options (:data:`i2j.learn.knn_fit.KNN_OPTIONS`), written as they
+  are into its checkpoint (``config.knn``) and read by ``i2j backtest``.
+
+One spelling would rename the keys every written kNN checkpoint holds for no change of result;
+the two stay, told apart here.
+
+The presets:
+
 - ``paper``: the CRV 2024 paper's recipe — VGG-16, frozen convolutions then fine-tuning, MSE,
   Adam, batch 16, 150 epochs.
 - ``default``: ours — the ``fast`` model, AdamW + cosine, recent samples weighted, photometric jitter.
