@@ -23,23 +23,20 @@ def untuned_filter(*args, **kw):
     return JointFilter(*args, **{**UNTUNED, **kw})
 
 
-@pytest.fixture(scope="session")
-def session_cache_dir(tmp_path_factory) -> Path:
-    """A temporary cache folder for this test session (what ``$I2J_CACHE_DIR`` names in every test)."""
-    return tmp_path_factory.mktemp("i2j-cache")
-
-
-@pytest.fixture(autouse=True)
-def isolated_cache(session_cache_dir, monkeypatch) -> Path:
-    """Every test's cache (:mod:`i2j.cache_dir`: exported ONNX forms, the controller's gain designs)
-    in the session's temporary folder, through ``$I2J_CACHE_DIR``: never the user's ``~/.cache/i2j``
-    nor a ``.i2j-cache`` beside the shipped weights. One folder for the session, so the shipped
-    models are exported once, not at every test; a test that needs an empty cache or another
-    folder sets its own (monkeypatch), and subprocesses inherit the variable."""
+@pytest.fixture(scope="session", autouse=True)
+def isolated_cache(tmp_path_factory) -> Path:
+    """The session's cache (:mod:`i2j.cache_dir`: exported ONNX forms, the controller's gain designs)
+    in a temporary folder, through ``$I2J_CACHE_DIR``: never the user's ``~/.cache/i2j`` nor a
+    ``.i2j-cache`` beside the shipped weights. Set before any other fixture (module- and
+    session-scoped ones included), for the whole session, so the shipped models are exported once,
+    not at every test; a test that needs an empty cache or another folder sets its own
+    (monkeypatch restores this one after it), and subprocesses inherit the variable."""
     from i2j.cache_dir import CACHE_ENV
 
-    monkeypatch.setenv(CACHE_ENV, str(session_cache_dir))
-    return session_cache_dir
+    with pytest.MonkeyPatch.context() as mp:
+        d = tmp_path_factory.mktemp("i2j-cache")
+        mp.setenv(CACHE_ENV, str(d))
+        yield d
 
 
 def real_data_path() -> Path:

@@ -36,7 +36,10 @@ def sensor():
     from i2j.sensor import JointSensor
 
     loop_threads(1)
-    return JointSensor.load("sim")
+    s = JointSensor.load("sim")
+    with open_rig(load_rig("hil")) as rig:  # the rig's gain designs cached (a cold one takes seconds), so
+        build_loop(rig, s)  # each test's loop is running before its fault's onset, ONSET after the rig opens
+    return s
 
 
 def _servo(rig, joint):
