@@ -23,6 +23,22 @@ def untuned_filter(*args, **kw):
     return JointFilter(*args, **{**UNTUNED, **kw})
 
 
+@pytest.fixture(scope="session", autouse=True)
+def isolated_cache(tmp_path_factory) -> Path:
+    """The session's cache (:mod:`i2j.cache_dir`: exported ONNX forms, the controller's gain designs)
+    in a temporary folder, through ``$I2J_CACHE_DIR``: never the user's ``~/.cache/i2j`` nor a
+    ``.i2j-cache`` beside the shipped weights. Set before any other fixture (module- and
+    session-scoped ones included), for the whole session, so the shipped models are exported once,
+    not at every test; a test that needs an empty cache or another folder sets its own
+    (monkeypatch restores this one after it), and subprocesses inherit the variable."""
+    from i2j.cache_dir import CACHE_ENV
+
+    with pytest.MonkeyPatch.context() as mp:
+        d = tmp_path_factory.mktemp("i2j-cache")
+        mp.setenv(CACHE_ENV, str(d))
+        yield d
+
+
 def real_data_path() -> Path:
     """The publisher's photographs: $I2J_CCR_REAL, else ../shared/data/ccr-real beside the checkout."""
     env = os.environ.get("I2J_CCR_REAL")
