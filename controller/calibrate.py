@@ -235,10 +235,9 @@ def _run_schedule(rig, sensor, joint: str, t_rel: np.ndarray, u: np.ndarray, hol
     return out
 
 
-def _sensor_joint_check(sensor, rig, joint: str) -> None:
-    if joint not in getattr(sensor, "joints", [joint]):
-        raise CalibrationError(f"the sensor model measures joints {list(sensor.joints)}, not {joint!r}; "
-                               "calibrate with a model trained on this rig's joints")
+def _servo_check(rig, joint: str) -> None:
+    """``CalibrationError`` where the open ``rig`` has no servo for ``joint`` (the sensor's joints
+    were checked before anything moved: :func:`_joints_to_calibrate`)."""
     if joint not in rig.servos:
         raise CalibrationError(f"the rig has no servo for joint {joint!r}; its joints are {sorted(rig.servos)}")
 
@@ -665,12 +664,14 @@ def _joints_to_calibrate(rig_cfg, sensor, joints: list[str] | None) -> list[str]
     """The joints asked (default: every rig joint), each one the rig wires and the sensor reads;
     else ``CalibrationError`` (exit status 2). The sensor's readings of joints the rig does not
     wire are ignored."""
+    from controller.rig_sensor import unread_joints
+
     names = list(joints) if joints else list(rig_cfg.joint_names)
     read = list(getattr(sensor, "joints", names))
     unknown = [n for n in names if n not in rig_cfg.joint_names]
     if unknown:
         raise CalibrationError(f"rig {rig_cfg.path} has no joint {unknown}; its joints are {rig_cfg.joint_names}")
-    unread = [n for n in names if n not in read]
+    unread = unread_joints(sensor, names)
     if unread:
         raise CalibrationError(f"the sensor model measures joints {read}, the rig has {rig_cfg.joint_names}: no "
                                f"reading for {unread}; calibrate with a model trained on this rig's joints"
@@ -696,7 +697,7 @@ def _calibrate_joint(run: _Run, rig, rig_cfg, sensor, name: str, hold: dict, pla
                      sigma_max: float, n_boot: int, seed: int, say) -> None:
     """Probe, excite and fit joint ``name`` (the others held at ``hold``, rad) into ``run``;
     the joint is left at its hold position."""
-    _sensor_joint_check(sensor, rig, name)
+    _servo_check(rig, name)
     jcfg = rig_cfg.joint(name)
     lo, hi = _joint_range(jcfg)
     if span is not None:

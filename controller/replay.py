@@ -462,6 +462,7 @@ def _sensor(path, rec, model, old: dict, frames: np.ndarray, t: np.ndarray, join
     """``(sensor, model name, joints, readings, load s)``: the model loaded (its readings are made
     later, in batches, by the replay camera), or without a model the recorded readings filed
     under their frame numbers."""
+    from controller.rig_sensor import unread_joints
     from rig.errors import RecordingError
 
     sensor, t_load, model_name = None, 0.0, None
@@ -476,7 +477,7 @@ def _sensor(path, rec, model, old: dict, frames: np.ndarray, t: np.ndarray, join
         else:
             sensor, model_name = JointSensor.load(model), str(model)
         t_load = time.perf_counter() - t_load0
-        unread = [n for n in joints if n not in sensor.joints]
+        unread = unread_joints(sensor, joints)
         if unread:
             raise RecordingError(f"recording {path} holds joints {joints}; model {model_name} reads {sensor.joints}: "
                                  f"no reading for {unread}; replay with a model trained on this rig's joints")

@@ -15,9 +15,16 @@ from types import SimpleNamespace
 from controller.limits import TargetError
 
 
+def unread_joints(sensor, joints: list[str]) -> list[str]:
+    """The joints of ``joints`` that ``sensor`` does not read, in ``joints``' order (none where the
+    sensor names no joints). The one sensor-joint check: the loop, replay and calibrate use it."""
+    read = getattr(sensor, "joints", None)
+    return [] if read is None else [n for n in joints if n not in read]
+
+
 def check_sensor_joints(sensor, joints: list[str]) -> None:
     """Raise ``TargetError`` where the sensor measures none of some rig joint."""
-    missing = [n for n in joints if n not in getattr(sensor, "joints", joints)]
+    missing = unread_joints(sensor, joints)
     if missing:
         raise TargetError(f"the sensor model measures joints {list(sensor.joints)}, the rig has {list(joints)}: "
                           f"no reading for {missing}; use a model trained on this rig's joints")
@@ -73,5 +80,7 @@ class RigSensor:
 def sensor_for_rig(sensor, joints: list[str]):
     """``sensor`` itself where it reads exactly the rig's ``joints``, else a :class:`RigSensor`
     of them; ``TargetError`` where it cannot read one of them."""
+    if ignored_joints(sensor, joints):
+        return RigSensor(sensor, joints)  # which checks
     check_sensor_joints(sensor, joints)
-    return RigSensor(sensor, joints) if ignored_joints(sensor, joints) else sensor
+    return sensor

@@ -71,7 +71,6 @@ from controller.event_log import EventLog
 from controller.law import ControlLaw
 from controller.limits import JointLimits, as_limits, check_targets
 from controller.loop_parts import loop_parts
-from controller.rig_sensor import check_sensor_joints
 from rig.camera import takes_timeout
 
 __all__ = ["FrameLog", "LoopResult", "LoopStopped", "ServoLoop", "build_loop", "calibrated_loop_options",
@@ -703,8 +702,8 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
     from controller.sensor_faults import faulty_sensor
 
     joints = [j.name for j in rig.cfg.joints]
-    check_sensor_joints(sensor, joints)
     sensor = faulty_sensor(sensor, rig)  # an injected fault plan's slow or NaN readings
+    # the sensor's joints are checked against the rig's once, in loop_parts (TargetError)
     online: set[str] = set()  # joints whose static map the loop learns from the camera alone
     if calib is not None:
         from controller.calibration import load_calibration

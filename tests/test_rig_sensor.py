@@ -104,3 +104,26 @@ def test_calibrate_says_the_readings_it_ignores(sim_sensor):
     assert res["names"] == ["b"] and res["notes"] == [
         "the model reads joints ['a', 'b']; this rig wires ['b']: its readings of ['a'] are ignored"]
 
+
+
+def test_the_sensor_joint_check_runs_once_per_loop(monkeypatch):
+    """``build_loop`` checks the sensor's joints against the rig's once (in ``loop_parts``), with
+    the one function replay and calibrate use as well (``unread_joints``)."""
+    from types import SimpleNamespace
+
+    import controller.rig_sensor as rs
+    from controller.servo_loop import build_loop
+    from rig.assembly import open_rig
+    from rig.load import load_rig
+
+    assert rs.unread_joints(SimpleNamespace(joints=["b"]), ["a", "b", "c"]) == ["a", "c"]
+    assert rs.unread_joints(object(), ["a"]) == []  # a sensor that names no joints reads any
+    calls = []
+    monkeypatch.setattr(rs, "unread_joints", lambda s, j: calls.append(list(j)) or [n for n in j if n not in s.joints])
+    with open_rig(load_rig("sim")) as rig:
+        loop = build_loop(rig, SimpleNamespace(joints=["a", "b", "x"], measure=None, blind_sigma=None))
+        assert loop.sensor.joints == ["a", "b"] and calls == [["a", "b"]]
+        calls.clear()
+        with pytest.raises(TargetError, match=r"the rig has \['a', 'b'\]: no reading for \['a'\]"):
+            build_loop(rig, SimpleNamespace(joints=["b"], measure=None, blind_sigma=None))
+        assert calls == [["a", "b"]]
