@@ -233,9 +233,11 @@ class JointLaw:
 
 @dataclass
 class ControlLaw:
-    """The law of every joint: ``step(t, targets, q_est, t_est) -> commands`` (dicts by joint name, rad)."""
+    """The law of every joint: ``step(t, targets, q_est, t_est) -> commands`` (dicts by joint name,
+    rad); ``dt`` (s) is the sample time its gains were designed at, the loop's frame period."""
 
     joints: dict[str, JointLaw] = field(default_factory=dict)
+    dt: float = 1 / 30
 
     @classmethod
     def build(cls, plants: Mapping[str, ServoPlant], limits: Mapping[str, tuple[float, float]], *,
@@ -250,7 +252,7 @@ class ControlLaw:
             design = cached_design_pid(plant, dt, loop_delay, **g)
             lo, hi = limits[name]
             laws[name] = JointLaw(plant, design, lo, hi, feedforward=(feedforward or {}).get(name), **law_kw)
-        return cls(laws)
+        return cls(laws, float(dt))
 
     @property
     def names(self) -> list[str]:

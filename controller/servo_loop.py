@@ -162,7 +162,7 @@ class ServoLoop:
         filter: an ``estimation.JointFilter``.
         servos: ``{joint name: rig.Servo}``.
         limits: ``{joint: JointLimits}`` or ``{joint: (lo, hi[, rate])}`` (rad, rad/s).
-        law: a ``controller.law.ControlLaw``.
+        law: a ``controller.law.ControlLaw`` (its ``dt`` is the loop's frame period).
         recorder: a ``rig.telemetry.Recorder`` or None.
         clock: ``now()``/``sleep(dt)`` (a ``rig.sim.SimClock``); default the monotonic clock.
         truth: optional callable returning the true joint values (simulation only).
@@ -223,7 +223,7 @@ class ServoLoop:
                 raise ValueError(f"ServoLoop: the {what} name joints {sorted(keys)}, the servos {sorted(names)}")
         self.joints = list(self.servos)
         self.realtime = bool(getattr(self.clock, "realtime", True))
-        self.period = 1.0 / float(getattr(camera, "fps", None) or 30.0)
+        self.period = float(law.dt)  # the frame period, s: the law's sample time (loop_parts sets both)
         self.counts = {"frozen_frames": 0, "nan_readings": 0, "frame_timeouts": 0, "missed_frames": 0, "overruns": 0}
         self.overrun_streak = overrun_streak
         self._streak = 0           # overruns in a row

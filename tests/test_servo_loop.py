@@ -382,3 +382,18 @@ def test_section_timer_keeps_the_newest_samples_within_its_cap():
     assert t.compute[-1] == pytest.approx(19e-3) and t.compute[0] == pytest.approx((20 - len(t.compute)) * 1e-3)
     s = t.summary()
     assert s["compute"]["p50_ms"] > 10 and s["compute"]["mean_ms"] == pytest.approx(np.mean(t.compute) * 1e3)
+
+
+def test_the_frame_period_is_the_law_sample_time(tmp_path):
+    """One source for the frame period: a camera that does not say its rate runs at the rig file's
+    ``fps`` (here 20), and the loop's overrun bound is the period the law was designed at."""
+    from types import SimpleNamespace
+
+    path = tmp_path / "r20.toml"
+    path.write_text('[camera]\nsource = "sim"\nwidth = 480\nheight = 330\nfps = 20\n\n'
+                    '[[joint]]\nname = "b"\nservo = "sim"\nmin = -2.5\nmax = 2.5\n')
+    with open_rig(load_rig(str(path))) as rig:
+        unsaid = SimpleNamespace(read=rig.camera.read, latency=0.0)  # no fps
+        loop = build_loop(rig, SimpleNamespace(joints=["b"], measure=None, blind_sigma=None), camera=unsaid)
+        assert loop.law.dt == loop.law.joints["b"].design.dt == pytest.approx(1 / 20)
+        assert loop.period == loop.law.dt
