@@ -10,7 +10,7 @@ and, where a frame header is garbage, reads nothing after it. Here:
   exist, a length past the end, or a length after which no header follows) it skips ahead to the
   next position where two headers chain (a header, and another one where its length says the
   next begins, or the end of the file), and reports the bytes skipped;
-- :func:`salvage` decodes the data messages in segments, each segment a small ``.rrd`` of the
+- :func:`salvage` decodes the walked data messages in segments, each segment a small ``.rrd`` of the
   header, every store-info message and the segment's messages; a segment that does not decode
   is halved until the messages that do not decode are alone, and those are reported lost.
 
@@ -116,16 +116,17 @@ def _segment_file(data: bytes, preamble: list[Message], seg: list[Message]) -> s
     return path
 
 
-def salvage(data: bytes, decode: Callable[[str], object],
-            opens: Callable[[str], bool]) -> tuple[list, list[tuple[int, int]], list[tuple[int, int]]]:
-    """Decode every message of ``data`` (an ``.rrd``'s bytes) that decodes.
+def salvage(data: bytes, msgs: list[Message], decode: Callable[[str], object], opens: Callable[[str], bool], *,
+            whole_failed: bool = False) -> tuple[list, list[tuple[int, int]]]:
+    """Decode every message of ``data`` (an ``.rrd``'s bytes, walked into ``msgs`` by :func:`walk`)
+    that decodes.
 
     ``decode(path)`` reads a small ``.rrd`` and returns what it read, raising on a message it
     cannot decode; ``opens(path)`` says whether a small ``.rrd`` of store-info messages opens (a
-    damaged one is left out of every segment). Returns ``(results, lost, skipped)``: the results
-    of the segments that decoded, in file order; the byte ranges ``[start, end)`` of the messages
-    that did not; the byte ranges skipped where the framing broke."""
-    msgs, skipped = walk(data)
+    damaged one is left out of every segment). ``whole_failed``: the caller decoded the whole file
+    already and it failed, so the data messages are not tried all together again (their halves
+    first). Returns ``(results, lost)``: the results of the segments that decoded, in file order,
+    and the byte ranges ``[start, end)`` of the messages that did not."""
     preamble, lost = [], []
     for m in (m for m in msgs if m.kind == 1):
         path = _segment_file(data, [], [m])
@@ -134,7 +135,8 @@ def salvage(data: bytes, decode: Callable[[str], object],
         finally:
             os.unlink(path)
     lost = [(m.offset, m.end) for m in lost]
-    todo = [[m for m in msgs if m.kind != 1]]
+    chunks = [m for m in msgs if m.kind != 1]
+    todo = [chunks[len(chunks) // 2:], chunks[:len(chunks) // 2]] if whole_failed and len(chunks) > 1 else [chunks]
     results: list[tuple[int, object]] = []
     while todo:
         seg = todo.pop()
@@ -150,4 +152,4 @@ def salvage(data: bytes, decode: Callable[[str], object],
                 todo += [seg[len(seg) // 2:], seg[:len(seg) // 2]]
         finally:
             os.unlink(path)
-    return [r for _, r in sorted(results, key=lambda x: x[0])], sorted(lost), skipped
+    return [r for _, r in sorted(results, key=lambda x: x[0])], sorted(lost)

@@ -460,13 +460,16 @@ def read_recording(path: str | os.PathLike) -> Recording:
         msgs, skipped = walk(data)
         if truncated and skipped and skipped[-1][1] == len(data):
             skipped = skipped[:-1]  # the message the run was killed in: cut short, not damaged
+        whole_failed = False
         if not skipped:
             try:
                 # a file cut short: a copy of its complete messages is read
                 return _read_clean(data[:msgs[-1].end] if truncated and msgs else None, p, truncated, vtext)
             except _Damaged as e:
                 log.warning("%s: a damaged message (%s); reading around it", p, e)
-        return _read_around_damage(data, p, truncated, vtext)
+                whole_failed = True
+        # walked once: the salvage reads the same messages (and, where the whole failed, not it again)
+        return _read_around_damage(data, msgs, skipped, p, truncated, vtext, whole_failed)
 
 
 class _Damaged(Exception):
@@ -536,9 +539,11 @@ def _merge(ranges: list[tuple[int, int]]) -> list[tuple[int, int]]:
     return out
 
 
-def _read_around_damage(data: bytes, shown: Path, truncated: bool, vtext: str) -> Recording:
-    """Every message of ``data`` that decodes (``rig.rrd_salvage.salvage``), the damaged byte
-    ranges and the frame and time ranges the streams lost."""
+def _read_around_damage(data: bytes, msgs: list, skipped: list[tuple[int, int]], shown: Path, truncated: bool,
+                        vtext: str, whole_failed: bool = False) -> Recording:
+    """Every message of ``data`` (walked into ``msgs``, with the byte ranges ``skipped`` where the
+    framing broke; ``rig.rrd_salvage.walk``) that decodes (``rig.rrd_salvage.salvage``), the
+    damaged byte ranges and the frame and time ranges the streams lost."""
     from rig.rrd_salvage import salvage
 
     def decode(path: str):
@@ -553,13 +558,12 @@ def _read_around_damage(data: bytes, shown: Path, truncated: bool, vtext: str) -
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                return bool(RrdReader(path).recordings() or RrdReader(path).blueprints())
+                reader = RrdReader(path)
+                return bool(reader.recordings() or reader.blueprints())
         except (RuntimeError, ValueError, OSError):
             return False
 
-    parts, lost, skipped = salvage(data, decode, opens)
-    if truncated and skipped and skipped[-1][1] == len(data):
-        skipped = skipped[:-1]
+    parts, lost = salvage(data, msgs, decode, opens, whole_failed=whole_failed)
     if not parts:
         raise RecordingError(f"{shown} is damaged beyond use: no message of it decodes")
     rows: dict[str, dict[str, list]] = {}

@@ -89,3 +89,30 @@ def test_flipped_bytes_lose_their_messages_only(clean, tmp_path):
     s = replay(damaged).summary()
     assert s["frames"] == len(rec[IMAGE_PATH]) - len(want_lost[IMAGE_PATH])
     assert [list(g["time"]) for g in got.lost] == s["lost"] and "damaged" in s["lost_note"]
+
+
+def test_a_damaged_payload_is_walked_once_and_not_decoded_whole_twice(clean, tmp_path, monkeypatch):
+    """Framing intact, one payload damaged: the whole file's decode fails once; the salvage reads
+    the same walk and starts from halves of the data messages, and loses that message only."""
+    import rig.rrd_salvage as rs
+
+    path, rec = clean
+    data = path.read_bytes()
+    msgs, _ = walk(data)
+    chunks = [m for m in msgs if m.kind != 1]
+    held = {m: _held(data, msgs, m, tmp_path) for m in chunks[len(chunks) // 3:] if m.kind == 2 and m.length < 60_000}
+    m = next(m for m, h in held.items() if len(h) == 1 and len(next(iter(h.values()))) >= 5)
+    bad = bytearray(data)
+    bad[m.offset + 16 + 4] ^= 0xFF  # the head of a payload: the message does not decode
+    damaged = tmp_path / "payload.rrd"
+    damaged.write_bytes(bytes(bad))
+    walks, segments = [], []
+    real_walk, real_segment = rs.walk, rs._segment_file
+    monkeypatch.setattr(rs, "walk", lambda d: walks.append(1) or real_walk(d))
+    monkeypatch.setattr(rs, "_segment_file", lambda d, pre, seg: segments.append(len(seg)) or real_segment(d, pre, seg))
+    got = read_recording(damaged)
+    assert len(walks) == 1
+    assert segments and len(chunks) not in segments  # the whole failed once: not tried again in salvage
+    assert got.damaged == [(m.offset, m.end)]
+    (p, frames), = held[m].items()
+    assert set(map(int, rec[p].frames)) - set(map(int, got[p].frames)) == set(map(int, frames))
