@@ -169,9 +169,8 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
     from rig import faults as fault_plans
 
     plan = faults if faults is not None else fault_plans.active_plan()
-    if plan is not None and plan.faults and not cfg.is_hil:
-        raise fault_plans.FaultError(f"--inject needs a hardware-in-the-loop rig (--rig hil, or joints with servo = "
-                                     f"\"emulated\"); {cfg.path} has none")
+    if plan is not None:
+        plan.check_rig(cfg)
     sim_joints = [j for j in cfg.joints if j.servo == "sim"]
     emu_joints = [j for j in cfg.joints if j.servo == "emulated"]
     hw_joints = [j for j in cfg.joints if j.servo == "dynamixel"]

@@ -129,6 +129,15 @@ class FaultPlan:
     def start(self, emulated) -> "FaultSchedule":
         return FaultSchedule(self.faults, emulated)
 
+    def check_rig(self, cfg) -> None:
+        """``FaultError`` (exit status 2) where the plan has faults and rig ``cfg``
+        (``rig.rigfile.RigConfig``) is not a hardware-in-the-loop one: the one check, made by
+        ``rig.assembly.open_rig`` (the library's boundary) and by the command line before it runs
+        anything (a command that opens no rig would otherwise ignore ``--inject``)."""
+        if self.faults and not cfg.is_hil:
+            raise FaultError(f"--inject needs a hardware-in-the-loop rig (--rig hil, or joints with servo = "
+                             f"\"emulated\"); {cfg.path} has none")
+
 
 class FaultSchedule:
     """A plan running on one rig: bus faults fired from timer threads, camera and sensor windows.

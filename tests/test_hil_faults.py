@@ -90,6 +90,22 @@ def test_fault_texts_parse_and_bad_ones_are_refused():
         open_rig(load_rig("sim"), faults=FaultPlan.parse(["unplug@1"]))
 
 
+def test_inject_off_a_hil_rig_is_refused_by_open_rig_check_on_the_command_line(capsys):
+    """One check (``FaultPlan.check_rig``): ``open_rig`` refuses a plan on a simulated rig, and the
+    command line refuses it with the same message, as one line, exit 2, before anything runs
+    (``bench filter`` opens no rig, so it would otherwise ignore the plan)."""
+    from i2j.cli import main
+    from rig.errors import FaultError
+
+    with pytest.raises(FaultError) as refused:
+        open_rig(load_rig("sim"), faults=FaultPlan.parse(["unplug@1"]))
+    assert str(refused.value).startswith("--inject needs a hardware-in-the-loop rig") and "sim has none" in str(refused.value)
+    for argv in (["rig", "move", "--rig", "sim", "--joint", "b", "--q", "1"], ["bench", "filter"]):
+        code = main(argv + ["--inject", "unplug@1"])
+        err = capsys.readouterr().err
+        assert code == 2 and err == f"i2j {' '.join(argv[:2])}: error: {refused.value}\n", err
+
+
 def test_silent_servo_retries_then_every_joint_stops_safely(sensor):
     rig = _open(f"silent@{ONSET}:b")
     try:

@@ -62,14 +62,10 @@ def _faults(args: argparse.Namespace):
     if not texts:
         return contextlib.nullcontext()
     from rig import load_rig
-    from rig.errors import FaultError
     from rig.faults import FaultPlan, active
 
     plan = FaultPlan.parse(texts)
-    rig = getattr(args, "rig", None) or "sim"
-    if not load_rig(rig).is_hil:
-        raise FaultError(f"--inject needs a hardware-in-the-loop rig (--rig hil, or joints with servo = \"emulated\"); "
-                         f"{rig} has none")
+    plan.check_rig(load_rig(getattr(args, "rig", None) or "sim"))  # open_rig's check, before anything runs
     return active(plan)
 
 
