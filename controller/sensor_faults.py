@@ -22,6 +22,8 @@ class FaultySensor:
         self.stats = {"slow": 0, "nan": 0}
 
     def __getattr__(self, name):
+        if name == "sensor":  # not yet set (copy, pickle): no recursion
+            raise AttributeError(name)
         return getattr(self.sensor, name)
 
     def measure(self, frame):

@@ -219,6 +219,8 @@ class FaultyCamera:
         self.stats = {"stalled_reads": 0, "frozen_frames": 0}
 
     def __getattr__(self, name):
+        if name == "camera":  # not yet set (copy, pickle): no recursion
+            raise AttributeError(name)
         return getattr(self.camera, name)
 
     def read(self, timeout: float | None = None):

@@ -235,3 +235,23 @@ def test_nan_readings_are_missing_and_a_nan_command_never_reaches_the_port(senso
         with pytest.raises(ServoError, match="not a number"):
             rig.servos["b"].command(math.nan)
         assert len(b.writes) == n  # nothing was sent
+
+
+@pytest.mark.parametrize("which", ["FaultySensor", "FaultyCamera"])
+def test_the_fault_wrappers_copy_and_a_half_built_one_has_no_recursion(which):
+    """An attribute looked up before ``__init__`` set the wrapped object (copy, unpickling) is an
+    ``AttributeError``, not a ``RecursionError``; a copy forwards to the same wrapped object."""
+    import copy
+    from types import SimpleNamespace
+
+    from controller.sensor_faults import FaultySensor
+    from rig.faults import FaultyCamera
+
+    inner = SimpleNamespace(joints=["a"], fps=30.0, read=lambda: None)
+    cls = {"FaultySensor": FaultySensor, "FaultyCamera": FaultyCamera}[which]
+    half = cls.__new__(cls)
+    with pytest.raises(AttributeError):
+        half.fps
+    whole = cls(inner, FaultPlan.parse(["nan@1"] if which == "FaultySensor" else ["stall@1:1"]).start(None))
+    twin = copy.copy(whole)
+    assert twin.fps == 30.0 and (twin.sensor if which == "FaultySensor" else twin.camera) is inner
