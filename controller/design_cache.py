@@ -13,7 +13,9 @@ Entries are ``design-<sha256[:16]>.json`` in the first writable folder of ``i2j.
 entry is whole or absent: ``format`` "i2j-design", ``format_version``, ``key``, ``inputs`` (the
 keyed inputs, readable) and ``design`` (the figures; poles as [re, im] pairs). An entry that cannot
 be read or does not match its key is ignored and made again; a cache that cannot be written
-leaves the design as it is (the next start designs again).
+leaves the design as it is (the next start designs again). A folder keeps the newest
+:data:`MAX_ENTRIES` entries by modification time (an entry read back is touched, so the ones in
+use stay): writing a new one removes the oldest beyond that.
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ from i2j.cache_dir import cache_dirs
 
 FORMAT = "i2j-design"
 FORMAT_VERSION = 1
+#: design entries a cache folder keeps (about 1 KB each): the newest by modification time
+MAX_ENTRIES = 256
 #: the figures of a design an entry holds (besides its poles)
 FIGURES = ("kp", "ki", "kd", "tf", "dt", "loop_delay", "gm_db", "pm_deg", "wcg", "wcp")
 
@@ -82,6 +86,7 @@ def cached_design_pid(plant: ServoPlant, dt: float = 1 / 30, loop_delay: float =
     for d in cache_dirs():
         found = _read(d / name, key, inputs, plant)
         if found is not None:
+            _touch(d / name)
             return found.check(inputs["settings"]["pm_min"], inputs["settings"]["gm_min_db"])
     fresh = design_pid(plant, dt, loop_delay, **gains)
     _write(name, {"format": FORMAT, "format_version": FORMAT_VERSION, "key": key, "inputs": inputs,
@@ -124,6 +129,32 @@ def _write(name: str, entry: dict) -> None:
             finally:
                 if os.path.exists(tmp):
                     os.unlink(tmp)
+            _prune(d, name)
             return
         except OSError:
             continue
+
+
+def _touch(path: Path) -> None:
+    """Mark the entry at ``path`` as used now (its modification time), where the folder allows."""
+    try:
+        os.utime(path)
+    except OSError:
+        pass  # a read-only cache: it is read, not pruned by this process
+
+
+def _prune(d: Path, keep: str) -> None:
+    """Remove the oldest design entries of folder ``d`` (by modification time) beyond the newest
+    :data:`MAX_ENTRIES`; ``keep`` (the entry just written) stays. Other files are left alone."""
+    entries = []
+    for p in d.glob("design-*.json"):
+        try:
+            entries.append((p.stat().st_mtime_ns, p.name, p))
+        except OSError:
+            continue  # removed meanwhile (another process pruning)
+    entries.sort(reverse=True)
+    for _t, _n, p in [e for e in entries if e[1] != keep][max(0, MAX_ENTRIES - 1):]:
+        try:
+            p.unlink()
+        except OSError:
+            pass

@@ -156,3 +156,30 @@ def test_a_warm_start_imports_no_python_control(tmp_path):
     assert "'control'" in cold
     assert warm == "[]"
     assert warm_ki == cold_ki
+
+
+def test_the_cache_keeps_the_newest_entries_and_the_ones_read_back(cache, monkeypatch):
+    """Writing an entry beyond ``MAX_ENTRIES`` removes the oldest by modification time; an entry
+    read back counts as new; other files of the folder are left alone."""
+    import os
+    import time
+
+    monkeypatch.setattr(design_cache, "MAX_ENTRIES", 3)
+    p = ServoPlant("a")
+    names = {}
+    for delay in (0.05, 0.06, 0.07):
+        design_cache.cached_design_pid(p, DT, delay)
+        names[delay] = f"design-{design_cache.key_of(design_cache.inputs_of(p, DT, delay, {}))[:16]}.json"
+    now = time.time()
+    for age, delay in ((300, 0.05), (200, 0.06), (100, 0.07)):
+        os.utime(cache / names[delay], (now - age, now - age))
+    other = cache / "model.onnx"
+    other.write_bytes(b"x")
+    os.utime(other, (now - 900, now - 900))
+    design_cache.cached_design_pid(p, DT, 0.05)  # read back: the oldest becomes the newest
+    assert len(list(cache.glob("design-*.json"))) == 3  # a read writes nothing, removes nothing
+    design_cache.cached_design_pid(p, DT, 0.08)
+    left = {q.name for q in cache.glob("design-*.json")}
+    new = f"design-{design_cache.key_of(design_cache.inputs_of(p, DT, 0.08, {}))[:16]}.json"
+    assert left == {names[0.05], names[0.07], new}
+    assert other.exists()
