@@ -226,7 +226,7 @@ def _open_servos(cfg: RigConfig, clock: SimClock, sim_joints: list, emu_joints: 
     if hw_joints:
         from rig.dynamixel import DynamixelServo
 
-        made = DynamixelServo.from_configs(hw_joints)
+        made = DynamixelServo.from_configs(hw_joints, answerers=emulated.answerers if emulated is not None else None)
         opened.extend(made)
         servos.update({j.name: s for j, s in zip(hw_joints, made)})
     return {j.name: servos[j.name] for j in cfg.joints}, arm, emulated, hw_joints

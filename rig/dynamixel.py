@@ -33,7 +33,7 @@ import os
 import select
 import termios
 import threading
-from typing import Iterable
+from typing import Callable, Iterable
 
 import dynamixel_sdk as sdk
 import serial
@@ -125,11 +125,21 @@ class _PortHandler(sdk.PortHandler):
     polls a non-blocking read in a loop: a whole core busy, and under the GIL the thread that should
     answer (an emulator, a camera grabber) starves. Waiting in ``select`` for at most the time left
     keeps the SDK's own timeout logic and frees the core.
+
+    ``answer``: for a device emulated in this process (``rig.sim.dynamixel_emulator``), its
+    ``answer(write, fd)``: each packet is written through it, and it answers in this thread before
+    the SDK starts the packet timeout, so a loaded machine cannot starve the answer past it.
     """
 
-    def __init__(self, port_name: str, latency_timer_ms: float):
+    def __init__(self, port_name: str, latency_timer_ms: float, answer: Callable | None = None):
         super().__init__(port_name)
         self.latency_timer_ms = float(latency_timer_ms)
+        self.answer = answer
+
+    def writePort(self, packet):  # noqa: N802 (SDK name)
+        if self.answer is None:
+            return super().writePort(packet)
+        return self.answer(lambda: super(_PortHandler, self).writePort(packet), self.ser.fileno())
 
     def setPacketTimeout(self, packet_length):  # noqa: N802 (SDK name)
         self.packet_start_time = self.getCurrentTime()
@@ -163,13 +173,14 @@ class DynamixelBus:
         latency_timer_ms: the adapter's USB latency timer, ms; None: ``I2J_DXL_LATENCY_MS``, else the
             adapter's sysfs value, else the SDK's 16.
         retries: tries per transaction before an error is raised.
+        answer: a device emulated in this process answers through it (see ``_PortHandler``).
 
     Registers are named (``rig.dynamixel_tables``); the model of each id is known from
     :meth:`attach` or :meth:`handshake`.
     """
 
     def __init__(self, port: str, baudrate: int = 1_000_000, protocol: float = 1.0, *,
-                 latency_timer_ms: float | None = None, retries: int = 3):
+                 latency_timer_ms: float | None = None, retries: int = 3, answer: Callable | None = None):
         if protocol not in (1.0, 2.0):
             raise RigFileError(f"Dynamixel protocol {protocol!r}; it is 1.0 (AX-12A) or 2.0 (X-series)")
         if latency_timer_ms is None:
@@ -186,7 +197,7 @@ class DynamixelBus:
         self.retries = max(1, int(retries))
         self.models: dict[int, str] = {}
         self._lock = threading.RLock()
-        self._ph = _PortHandler(port, self.latency_timer_ms)
+        self._ph = _PortHandler(port, self.latency_timer_ms, answer)
         self._pk = sdk.PacketHandler(self.protocol)
         self._refs = 0
         self._key: str | None = None
@@ -574,11 +585,14 @@ class DynamixelServo(Servo):
 
     @classmethod
     def from_configs(cls, joint_cfgs, *, latency_timer_ms: float | None = None, retries: int = 3,
-                     modes: dict[str, str] | None = None) -> list["DynamixelServo"]:
+                     modes: dict[str, str] | None = None,
+                     answerers: dict[str, Callable] | None = None) -> list["DynamixelServo"]:
         """Servos for several joints, in order; joints on one port share one bus and one handshake.
 
         The handshake of each port pings every id first and raises one error listing all that are
-        missing. ``modes`` maps joint names to a mode (default: joint / extended).
+        missing. ``modes`` maps joint names to a mode (default: joint / extended). ``answerers``:
+        ``{port: answer}`` of the devices emulated in this process (``rig.sim.hil``), which answer
+        in the bus's thread (``_PortHandler``).
         """
         cfgs = list(joint_cfgs)
         for c in cfgs:
@@ -600,7 +614,7 @@ class DynamixelServo(Servo):
                 if len(set(ids)) != len(ids):
                     raise RigFileError(f"joints {[c.name for c in group]} on port {port} repeat a servo id: {ids}")
                 bus = DynamixelBus.shared(port, group[0].baudrate, protos.pop(), latency_timer_ms=latency_timer_ms,
-                                          retries=retries)
+                                          retries=retries, answer=(answerers or {}).get(port))
                 buses.append(bus)
                 bus.handshake({c.id: c.model for c in group})
                 for c in group:

@@ -338,3 +338,30 @@ def test_a_failing_joint_closes_the_bus_it_opened(ax_bus):
     finally:
         servo.close()
     assert not servo.bus.is_open
+
+
+@pytest.mark.parametrize("protocol,models", [(1.0, {1: "ax-12a", 2: "ax-12a"}), (2.0, {1: "xl430", 2: "xm430"})])
+def test_an_emulator_answering_in_the_drivers_thread_needs_no_thread_of_its_own(protocol, models):
+    """With ``answer`` (what the hardware-in-the-loop rig wires) the emulator answers in the driver's
+    thread before the packet timeout starts: here its own thread is gone, as starved as a thread can
+    be, and every transaction still succeeds; lost replies are still lost, and retried."""
+    with DynamixelEmulator(list(models.items())) as emu:
+        emu._stop.set()
+        emu._thread.join()
+        with DynamixelBus(emu.port, protocol=protocol, retries=1) as bus:
+            with pytest.raises(ServoSilentError):  # without answer: nobody answers
+                bus.ping(1)
+        with DynamixelBus(emu.port, protocol=protocol, answer=emu.answer) as bus:
+            bus.handshake(models)
+            emu.servo(2).pos = 700
+            assert bus.read(2, "present_position") == 700
+            bus.sync_write("goal_position", {1: 600, 2: 650})
+            assert emu.servo(1).get("goal_position") == 600 and emu.servo(2).get("goal_position") == 650
+            if protocol == 2.0:
+                emu.servo(1).pos = 1000
+                assert bus.read_many("present_position", [1, 2]) == {1: 1000, 2: 700}
+            emu.inject(1, "no_reply", count=2)  # two lost replies: the third try answers
+            assert bus.read(1, "model_number") == emu.servo(1).get("model_number")
+            emu.inject(1, "no_reply")
+            with pytest.raises(ServoSilentError, match="does not answer after 3 tries"):
+                bus.read(1, "present_position")

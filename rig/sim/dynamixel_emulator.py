@@ -2,12 +2,14 @@
 
 The emulator opens a pseudo-terminal (``os.openpty``), puts it in raw mode, keeps the slave end open
 (so the master does not see a hang-up when a client closes and reopens the port) and answers on the
-master end from a background thread. ``emulator.port`` is the device path to hand to the SDK or to
-``DynamixelBus``. It speaks Protocol 1.0 (AX-12A) and Protocol 2.0 (XL430/XM430, CRC-16 and byte
-stuffing), recognised per packet from its header: ping, read, write, sync write, and Protocol 2.0 sync
-read. Each servo keeps a control table (``rig.dynamixel_tables``) with factory defaults and moves toward
-its goal at its speed (AX-12A ``moving_speed``, X-series ``profile_velocity``; 0 means the model's top
-speed), in real time (``time.monotonic``).
+master end from a background thread, or, for a driver in this process that writes through
+:meth:`DynamixelEmulator.answer` (``rig.sim.hil``), in the driver's own thread. ``emulator.port``
+is the device path to hand to the SDK or to ``DynamixelBus``. It speaks Protocol 1.0 (AX-12A) and
+Protocol 2.0 (XL430/XM430, CRC-16 and byte stuffing), recognised per packet from its header: ping,
+read, write, sync write, and Protocol 2.0 sync read. Each servo keeps a control table
+(``rig.dynamixel_tables``) with factory defaults and moves toward its goal at its speed (AX-12A
+``moving_speed``, X-series ``profile_velocity``; 0 means the model's top speed), in real time
+(``time.monotonic``).
 
 Faults are injected per servo with :meth:`DynamixelEmulator.inject`: ``"no_reply"`` (silent),
 ``"bad_checksum"`` (status packet with a wrong checksum/CRC), ``"error_bits"`` (Protocol 1.0 status
@@ -29,11 +31,14 @@ simulated joint's imperfections. Without it the servo moves at constant speed.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import math
 import os
 import select
+import struct
+import termios
 import threading
 import time
 from typing import Any, Protocol
@@ -369,6 +374,10 @@ class DynamixelEmulator(PtyDevice):
         self._lock = threading.RLock()
         self.packets = 0            # instruction packets received
         self.bad_packets = 0        # instruction packets with a wrong checksum
+        self.sent = 0               # bytes of status packets written
+        self._serving = threading.Lock()  # one reader of the master end: the thread or answer()
+        self._buf, self._since = bytearray(), time.monotonic()  # bytes read, not yet handled
+        self._mute = False  # status packets not sent (answer(): the packets before the driver's)
         self._record_path = os.environ.get("I2J_HIL_RECORD") or None
         super().__init__("dxl-emulator")
         for srv in self.servos.values():
@@ -454,36 +463,90 @@ class DynamixelEmulator(PtyDevice):
 
     # -- the serial side
     def _run(self) -> None:
-        buf = bytearray()
-        since = time.monotonic()
         while not self._stop.is_set():
             try:
-                r, _, _ = select.select([self._master], [], [], 0.05)
+                select.select([self._master], [], [], 0.05)
+                with self._serving:  # answer() may have read it meanwhile: read what is there now
+                    self._read_ready(0.0)
+                    self._drain()
             except (OSError, ValueError):
                 return
-            if r:
-                try:
-                    chunk = os.read(self._master, 4096)
-                except OSError:
-                    return
-                if not buf:
-                    since = time.monotonic()
-                buf.extend(chunk)
-            while buf:
-                try:
-                    used = self._parse(buf)
-                except Exception:  # a bug in one packet's handling must not silence the whole bus
-                    log.exception("dynamixel emulator %s: packet handling failed; dropping it", self.port)
-                    used = len(buf)
-                if used == 0:
-                    # An incomplete packet that never completes is line noise: drop a byte after 0.1 s.
-                    if time.monotonic() - since > 0.1:
-                        del buf[0]
-                        since = time.monotonic()
-                        continue
+
+    def _read_ready(self, wait: float) -> int:
+        """Read what the master end holds, waiting at most ``wait`` s for something; bytes read."""
+        r, _, _ = select.select([self._master], [], [], wait)
+        if not r:
+            return 0
+        chunk = os.read(self._master, 4096)
+        if not self._buf:
+            self._since = time.monotonic()
+        self._buf.extend(chunk)
+        return len(chunk)
+
+    def _drain(self) -> None:
+        """Handle every whole packet read so far."""
+        buf = self._buf
+        while buf:
+            try:
+                used = self._parse(buf)
+            except Exception:  # a bug in one packet's handling must not silence the whole bus
+                log.exception("dynamixel emulator %s: packet handling failed; dropping it", self.port)
+                used = len(buf)
+            if used == 0:
+                # An incomplete packet that never completes is line noise: drop a byte after 0.1 s.
+                if time.monotonic() - self._since > 0.1:
+                    del buf[0]
+                    self._since = time.monotonic()
+                    continue
+                break
+            del buf[:used]
+            self._since = time.monotonic()
+
+    def _handle_stale(self) -> None:
+        """Handle the packets written before this one and not read yet (a writer that did not go
+        through :meth:`answer`), their status packets not sent: a servo would have answered them
+        before the driver cleared its input for this packet, so they cannot pass for its answer."""
+        self._mute = True
+        try:
+            while self._read_ready(0.0):
+                pass
+            self._drain()
+        finally:
+            self._mute = False
+
+    def answer(self, write, reader_fd: int, timeout: float = 1.0) -> int:
+        """Write an instruction packet (``write()``, the driver's own write to the port; its result
+        is returned) and answer it in the writer's thread: read it from the master end, handle it,
+        and wait until the status packets it made are readable on the driver's end (``reader_fd``),
+        each step at most ``timeout`` s. A driver that writes through this (``rig.dynamixel``'s
+        ``answer``) starts its packet timeout with the answer already there, as a real servo's
+        arrives within microseconds whatever the host's load; the thread alone, on a loaded
+        machine, could be scheduled too late for it. A servo that does not answer (``no_reply``)
+        still does not, and with a ``reply_delay`` the thread answers, late, as before."""
+        if self.reply_delay:
+            return write()
+        with self._serving:
+            self._handle_stale()
+            n = write()
+            sent, end = self.sent, time.monotonic() + timeout
+            try:
+                got = 0
+                while got < n and time.monotonic() < end:  # the packet crossing the pseudo-terminal
+                    got += self._read_ready(max(0.0, end - time.monotonic()))
+                self._drain()
+            except (OSError, ValueError):  # unplugged meanwhile: the driver finds out on its read
+                return n
+            want = self.sent - sent
+        end = time.monotonic() + timeout
+        while want and time.monotonic() < end:  # and the answer crossing back
+            try:
+                select.select([reader_fd], [], [], max(0.0, end - time.monotonic()))
+                if struct.unpack("i", fcntl.ioctl(reader_fd, termios.FIONREAD, b"\0\0\0\0"))[0] >= want:
                     break
-                del buf[:used]
-                since = time.monotonic()
+            except (OSError, ValueError):
+                break
+            time.sleep(0.0002)  # readable, but not all of it yet
+        return n
 
     def _parse(self, buf: bytearray) -> int:
         """Handle one packet at the start of ``buf``; bytes consumed (0: need more)."""
@@ -523,10 +586,12 @@ class DynamixelEmulator(PtyDevice):
         return total
 
     def _send(self, data: bytes) -> None:
+        if self._mute:
+            return
         if self.reply_delay:
             time.sleep(self.reply_delay)
         try:
-            os.write(self._master, data)
+            self.sent += os.write(self._master, data)
         except OSError:
             pass
 

@@ -56,6 +56,10 @@ class EmulatedJoints:
             ``DynamixelServo.from_configs``.
         physics: ``{joint: SimServoPhysics}``; ``truth()`` gives the true joint values (rad).
         ids: ``{joint: (emulator, servo id)}``, where a fault is injected.
+        answerers: ``{port: emulator.answer}``, for ``DynamixelServo.from_configs``: the driver
+            writes through it and the emulator answers in the driver's thread, so a loaded machine
+            cannot starve the emulator's thread past the packet timeout (measured: its answer came
+            up to 27 ms after the request on the 2-core machine at load 8; the timeout is 34 ms).
 
     ``initial``: the joints' starting values, rad (default: the middle of the limits).
     """
@@ -73,12 +77,14 @@ class EmulatedJoints:
         self.configs: list[JointConfig] = []
         self.physics: dict[str, SimServoPhysics] = {}
         self.ids: dict[str, tuple[DynamixelEmulator, int]] = {}
+        self.answerers: dict[str, object] = {}
         try:
             for j in joints:
                 spec = model_spec(j.model)
                 emu = self.emulators.get(spec.protocol)
                 if emu is None:
                     emu = self.emulators[spec.protocol] = DynamixelEmulator()
+                    self.answerers[emu.port] = emu.answer
                 q0 = (initial or {}).get(j.name)
                 sim = SimServo(dataclasses.replace(j, servo="sim"), clock, seed=seed, initial=q0)
                 ph = SimServoPhysics(sim, j.rad_per_tick, j.zero_tick)
