@@ -58,8 +58,8 @@ class EmulatedJoints:
         ids: ``{joint: (emulator, servo id)}``, where a fault is injected.
         answerers: ``{port: emulator.answer}``, for ``DynamixelServo.from_configs``: the driver
             writes through it and the emulator answers in the driver's thread, so a loaded machine
-            cannot starve the emulator's thread past the packet timeout (measured: its answer came
-            up to 27 ms after the request on the 2-core machine at load 8; the timeout is 34 ms).
+            cannot starve the emulator's thread past the packet timeout (measured on the 2-core
+            machine at load 8: the thread's answer came up to 48 ms after the 34 ms timeout began).
 
     ``initial``: the joints' starting values, rad (default: the middle of the limits).
     """
