@@ -71,7 +71,6 @@ from controller.event_log import EventLog
 from controller.law import ControlLaw
 from controller.limits import JointLimits, as_limits, check_targets
 from controller.loop_parts import loop_parts
-from controller.rig_sensor import check_sensor_joints
 from rig.camera import takes_timeout
 
 __all__ = ["FrameLog", "LoopResult", "LoopStopped", "ServoLoop", "build_loop", "calibrated_loop_options",
@@ -163,7 +162,7 @@ class ServoLoop:
         filter: an ``estimation.JointFilter``.
         servos: ``{joint name: rig.Servo}``.
         limits: ``{joint: JointLimits}`` or ``{joint: (lo, hi[, rate])}`` (rad, rad/s).
-        law: a ``controller.law.ControlLaw``.
+        law: a ``controller.law.ControlLaw`` (its ``dt`` is the loop's frame period).
         recorder: a ``rig.telemetry.Recorder`` or None.
         clock: ``now()``/``sleep(dt)`` (a ``rig.sim.SimClock``); default the monotonic clock.
         truth: optional callable returning the true joint values (simulation only).
@@ -224,7 +223,7 @@ class ServoLoop:
                 raise ValueError(f"ServoLoop: the {what} name joints {sorted(keys)}, the servos {sorted(names)}")
         self.joints = list(self.servos)
         self.realtime = bool(getattr(self.clock, "realtime", True))
-        self.period = 1.0 / float(getattr(camera, "fps", None) or 30.0)
+        self.period = float(law.dt)  # the frame period, s: the law's sample time (loop_parts sets both)
         self.counts = {"frozen_frames": 0, "nan_readings": 0, "frame_timeouts": 0, "missed_frames": 0, "overruns": 0}
         self.overrun_streak = overrun_streak
         self._streak = 0           # overruns in a row
@@ -703,8 +702,8 @@ def build_loop(rig, sensor, *, calib: dict | str | None = None, recorder=None, f
     from controller.sensor_faults import faulty_sensor
 
     joints = [j.name for j in rig.cfg.joints]
-    check_sensor_joints(sensor, joints)
     sensor = faulty_sensor(sensor, rig)  # an injected fault plan's slow or NaN readings
+    # the sensor's joints are checked against the rig's once, in loop_parts (TargetError)
     online: set[str] = set()  # joints whose static map the loop learns from the camera alone
     if calib is not None:
         from controller.calibration import load_calibration

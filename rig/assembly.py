@@ -169,9 +169,8 @@ def open_rig(cfg: RigConfig, *, realtime: bool = False, seed: int = 0, randomize
     from rig import faults as fault_plans
 
     plan = faults if faults is not None else fault_plans.active_plan()
-    if plan is not None and plan.faults and not cfg.is_hil:
-        raise fault_plans.FaultError(f"--inject needs a hardware-in-the-loop rig (--rig hil, or joints with servo = "
-                                     f"\"emulated\"); {cfg.path} has none")
+    if plan is not None:
+        plan.check_rig(cfg)
     sim_joints = [j for j in cfg.joints if j.servo == "sim"]
     emu_joints = [j for j in cfg.joints if j.servo == "emulated"]
     hw_joints = [j for j in cfg.joints if j.servo == "dynamixel"]
@@ -227,7 +226,7 @@ def _open_servos(cfg: RigConfig, clock: SimClock, sim_joints: list, emu_joints: 
     if hw_joints:
         from rig.dynamixel import DynamixelServo
 
-        made = DynamixelServo.from_configs(hw_joints)
+        made = DynamixelServo.from_configs(hw_joints, answerers=emulated.answerers if emulated is not None else None)
         opened.extend(made)
         servos.update({j.name: s for j, s in zip(hw_joints, made)})
     return {j.name: servos[j.name] for j in cfg.joints}, arm, emulated, hw_joints

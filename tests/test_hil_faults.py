@@ -93,6 +93,22 @@ def test_fault_texts_parse_and_bad_ones_are_refused():
         open_rig(load_rig("sim"), faults=FaultPlan.parse(["unplug@1"]))
 
 
+def test_inject_off_a_hil_rig_is_refused_by_open_rig_check_on_the_command_line(capsys):
+    """One check (``FaultPlan.check_rig``): ``open_rig`` refuses a plan on a simulated rig, and the
+    command line refuses it with the same message, as one line, exit 2, before anything runs
+    (``bench filter`` opens no rig, so it would otherwise ignore the plan)."""
+    from i2j.cli import main
+    from rig.errors import FaultError
+
+    with pytest.raises(FaultError) as refused:
+        open_rig(load_rig("sim"), faults=FaultPlan.parse(["unplug@1"]))
+    assert str(refused.value).startswith("--inject needs a hardware-in-the-loop rig") and "sim has none" in str(refused.value)
+    for argv in (["rig", "move", "--rig", "sim", "--joint", "b", "--q", "1"], ["bench", "filter"]):
+        code = main(argv + ["--inject", "unplug@1"])
+        err = capsys.readouterr().err
+        assert code == 2 and err == f"i2j {' '.join(argv[:2])}: error: {refused.value}\n", err
+
+
 def test_silent_servo_retries_then_every_joint_stops_safely(sensor):
     rig = _open(f"silent@{ONSET}:b")
     try:
@@ -222,3 +238,23 @@ def test_nan_readings_are_missing_and_a_nan_command_never_reaches_the_port(senso
         with pytest.raises(ServoError, match="not a number"):
             rig.servos["b"].command(math.nan)
         assert len(b.writes) == n  # nothing was sent
+
+
+@pytest.mark.parametrize("which", ["FaultySensor", "FaultyCamera"])
+def test_the_fault_wrappers_copy_and_a_half_built_one_has_no_recursion(which):
+    """An attribute looked up before ``__init__`` set the wrapped object (copy, unpickling) is an
+    ``AttributeError``, not a ``RecursionError``; a copy forwards to the same wrapped object."""
+    import copy
+    from types import SimpleNamespace
+
+    from controller.sensor_faults import FaultySensor
+    from rig.faults import FaultyCamera
+
+    inner = SimpleNamespace(joints=["a"], fps=30.0, read=lambda: None)
+    cls = {"FaultySensor": FaultySensor, "FaultyCamera": FaultyCamera}[which]
+    half = cls.__new__(cls)
+    with pytest.raises(AttributeError):
+        half.fps
+    whole = cls(inner, FaultPlan.parse(["nan@1"] if which == "FaultySensor" else ["stall@1:1"]).start(None))
+    twin = copy.copy(whole)
+    assert twin.fps == 30.0 and (twin.sensor if which == "FaultySensor" else twin.camera) is inner
