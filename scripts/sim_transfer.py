@@ -7,11 +7,11 @@ the photographs' look, then fine-tune on the newest N photographs before each or
 
 ``pretrain`` writes ``DIR/sim-ccr`` (``--n`` frames of :func:`rig.sim.look_dataset.simulate_look_dataset`:
 look ``ccr``, joint a at 11.065 rad as in photographs 400–800, slack drawn per block of 100,
-domain-randomised) and trains ``DIR/sim-ccr.pt`` on it with the ``ccr-real`` preset's network and
+domain-randomised) and trains ``DIR/sim-ccr.pt`` on it with the ``ccr-plain`` preset's network and
 input (``fast`` at 64×48 on the crop x 0.25–1, y 0–0.8; 30 epochs, one thread), its newest 10 %
 held out to calibrate σ. ``table`` runs, on the same protocol as ``i2j backtest`` (DATA: the real
 photographs, ``i2j dataset import --format ccr``): the 3-NN baseline; the shipped ``sim`` model
-and the pre-trained model zero-shot; for each N the ``ccr-real`` recipe on the newest N before the origin (labels
+and the pre-trained model zero-shot; for each N the ``ccr-plain`` recipe (one network) on the newest N before the origin (labels
 de-drifted, σ on forward errors at 4 pseudo-origins min(50, N/2) apart) from scratch and from the
 pre-trained weights (``i2j train --init``); and the same recipe on every photograph before the
 origin. It prints the table of joint b (MAE, < 0.05 rad, 2σ holds, per origin; the ratios) and
@@ -49,7 +49,7 @@ def pretrain(args) -> None:
     ds = Dataset(data)
     n = len(ds)
     cut = n - max(1, n // 10)
-    cfg = TrainConfig.from_preset("ccr-real", joints=list(ds.joints), epochs=args.epochs, seed=args.seed, threads=1)
+    cfg = TrainConfig.from_preset("ccr-plain", joints=list(ds.joints), epochs=args.epochs, seed=args.seed, threads=1)
     t0 = time.time()
     res = train(ds, range(cut), range(cut, n), cfg, out / f"sim-{args.look}.pt", progress=not args.no_progress)
     print(json.dumps({"checkpoint": str(out / f"sim-{args.look}.pt"), "seconds": round(time.time() - t0, 1),
@@ -68,14 +68,14 @@ class Fixed:
         return self.sensor
 
 
-#: Steps of the ``ccr-real`` preset on its 100 samples (30 epochs of 3 batches of 32): the
+#: Steps of the ``ccr-plain`` preset on its 100 samples (30 epochs of 3 batches of 32): the
 #: ``steps`` variants train a smaller window for as many steps (a window under 64 samples makes
 #: one batch an epoch, so 30 epochs are 30 steps).
 STEPS = 90
 
 
 def recipes(init: str, n_real: list[int], workdir: Path, variants: bool = False):
-    """The table's rows: zero-shot; per N real-only and sim-pre-trained (the ``ccr-real`` recipe
+    """The table's rows: zero-shot; per N real-only and sim-pre-trained (the ``ccr-plain`` recipe
     as it is; with ``variants`` also: real-only for :data:`STEPS` steps, and sim-pre-trained at the
     fine-tuning rate throughout — no first stage at 3e-3, which moves every weight by about 0.1
     in 30 Adam steps and so erases the pre-training — as it is and for :data:`STEPS` steps);
@@ -88,18 +88,18 @@ def recipes(init: str, n_real: list[int], workdir: Path, variants: bool = False)
         how = {"window": n, "sigma_calib": min(50, n // 2)}
         steps = {"epochs": STEPS // max(1, n // 32)}
         gentle = {"transfer_fraction": 0.0}
-        out.append(preset_recipe("ccr-real", workdir, data=how, label=f"real-only, newest {n}"))
-        out.append(preset_recipe("ccr-real", workdir, init=init, data=how, label=f"{sim} + newest {n}"))
+        out.append(preset_recipe("ccr-plain", workdir, data=how, label=f"real-only, newest {n}"))
+        out.append(preset_recipe("ccr-plain", workdir, init=init, data=how, label=f"{sim} + newest {n}"))
         if variants:
             if steps["epochs"] != 30:
-                out.append(preset_recipe("ccr-real", workdir, data=how, config=steps,
+                out.append(preset_recipe("ccr-plain", workdir, data=how, config=steps,
                                          label=f"real-only, newest {n}, {STEPS} steps"))
-            out.append(preset_recipe("ccr-real", workdir, init=init, data=how, config=gentle,
+            out.append(preset_recipe("ccr-plain", workdir, init=init, data=how, config=gentle,
                                      label=f"{sim} + newest {n}, fine-tuning rate"))
             if steps["epochs"] != 30:
-                out.append(preset_recipe("ccr-real", workdir, init=init, data=how, config={**gentle, **steps},
+                out.append(preset_recipe("ccr-plain", workdir, init=init, data=how, config={**gentle, **steps},
                                          label=f"{sim} + newest {n}, fine-tuning rate, {STEPS} steps"))
-    out.append(preset_recipe("ccr-real", workdir, data={"window": 0}, label="real-only, all before the origin"))
+    out.append(preset_recipe("ccr-plain", workdir, data={"window": 0}, label="real-only, all before the origin"))
     return out
 
 

@@ -25,7 +25,7 @@ def test_the_window_trains_on_the_newest_and_sigma_is_scaled_on_forward_errors(s
 
     torch.set_num_threads(1)
     ds = Dataset(sim_data)
-    cfg = TrainConfig.from_preset("ccr-real", joints=list(ds.joints), epochs=2, input={
+    cfg = TrainConfig.from_preset("ccr-robust", joints=list(ds.joints), epochs=2, input={
         "width": 32, "height": 32, "interpolation": "area", "crop": None, "color": "bgr", "mean": None, "std": None})
     how = WindowFit(window=50, dedrift=5, sigma_calib=20, sigma_history=2, sigma_cover=0.9)
     res = train_preset(ds, list(range(110)), None, cfg, how, tmp_path / "m.pt", progress=False)
@@ -98,9 +98,9 @@ def test_a_backtest_recipe_starts_every_training_from_init(sim_data, tmp_path, c
     torch.set_num_threads(1)
     ds = Dataset(sim_data)
     pre = tmp_path / "pre.pt"
-    train(ds, range(40), None, TrainConfig.from_preset("ccr-real", joints=list(ds.joints), epochs=1, threads=1), pre,
+    train(ds, range(40), None, TrainConfig.from_preset("ccr-robust", joints=list(ds.joints), epochs=1, threads=1), pre,
           progress=False)
-    rec = preset_recipe("ccr-real", tmp_path, init=str(pre), data={"window": 30, "sigma_history": 0},
+    rec = preset_recipe("ccr-robust", tmp_path, init=str(pre), data={"window": 30, "sigma_history": 0},
                         config={"epochs": 1}, label="warm")
     assert rec.name == "warm"
     sensor = rec.fit(ds, list(range(100)))
@@ -123,14 +123,14 @@ def test_a_backtest_recipe_starts_every_training_from_init(sim_data, tmp_path, c
 
 def test_backtest_threads_and_seeds_reach_a_preset_that_sets_its_own(sim_data, tmp_path, capsys):
     """`i2j backtest --threads N --seeds S,T` trains with N threads and each seed even where the
-    preset names its own (ccr-real: 1 thread, seed 0); the figures are the seeds' mean."""
+    preset names its own (ccr-robust: 1 thread, seed 0); the figures are the seeds' mean."""
     import json
     from pathlib import Path
 
     from i2j.sensor.checkpoint import read_checkpoint
 
     work = tmp_path / "work"
-    assert main(["backtest", "--data", str(sim_data), "--origins", "100", "--horizon", "20", "--preset", "ccr-real",
+    assert main(["backtest", "--data", str(sim_data), "--origins", "100", "--horizon", "20", "--preset", "ccr-robust",
                  "--window", "30", "--threads", "2", "--seeds", "3,4", "--workdir", str(work), "--no-progress",
                  "--json"]) == 0
     out = json.loads(capsys.readouterr().out)

@@ -529,8 +529,11 @@ def test_value_map_undoes_a_compressed_reading_and_the_sensor_serves_it(bars, tm
 # (only the preset's name differs). ccr-real's window, de-drifted labels and σ on forward errors
 # are data keys around the training (i2j.learn.recipe), not TrainConfig fields: no flag sets them.
 SHIPPED_FLAGS = {
-    "ccr-real": "--input 64x48 --crop 0.25,0,1,0.8 --halflife 0 --augment none --jitter 0 --epochs 30 "
-                "--threads 1 --seed 0",
+    "ccr-real": "--arch fast_ensemble --members 5 --ensemble-sigma both --input 64x48 --crop 0.25,0,1,0.8 "
+                "--equalize gamma --halflife 0 --augment occlusion --augment-p 0.5 --jitter 0 --epochs 30 --threads 1 "
+                "--seed 0",
+    "ccr-plain": "--input 64x48 --crop 0.25,0,1,0.8 --halflife 0 --augment none --jitter 0 --epochs 30 "
+                 "--threads 1 --seed 0",
     "sim": "--arch fast_ensemble --members 3 --labels true --input 144x96 --halflife 0 --augment all --jitter 0 "
            "--value-map 40 --sigma-bins 8 --slack sim --epochs 40 --threads 2 --seed 0",
 }
@@ -553,19 +556,22 @@ def test_shipped_presets_resolve_to_the_shipped_flags(preset):
     assert over.input["crop"] == by_preset["input"]["crop"]
 
 
-def test_the_robust_preset_is_ccr_real_with_the_gamma_map_and_occlusions():
+def test_the_robust_preset_is_ccr_real_with_one_network():
     from i2j.cli import build_parser
     from i2j.cli.train import train_config
 
     ap = build_parser()
     base = ["train", "--data", "D", "--out", "M.pt"]
-    flags = SHIPPED_FLAGS["ccr-real"].replace("--augment none", "--augment occlusion --augment-p 0.5") + " --equalize gamma"
+    flags = SHIPPED_FLAGS["ccr-real"].replace("--arch fast_ensemble --members 5 --ensemble-sigma both ", "")
     by_flags = train_config(ap.parse_args(base + flags.split()), ["a", "b"]).to_dict()
     by_preset = train_config(ap.parse_args(base + ["--preset", "ccr-robust"]), ["a", "b"]).to_dict()
     assert by_flags.pop("preset") == "default" and by_preset.pop("preset") == "ccr-robust"
     assert by_preset == by_flags and by_preset["input"]["equalize"] == "gamma" and by_preset["augment_p"] == 0.5
+    assert by_preset["arch"] == "fast"
     with pytest.raises(TrainError, match="--augment-p 1.5: give a probability"):
         train_config(ap.parse_args(base + ["--augment-p", "1.5"]), ["a", "b"])
+    with pytest.raises(TrainError, match="--ensemble-sigma is an option of --arch fast_ensemble"):
+        train_config(ap.parse_args(base + ["--preset", "ccr-robust", "--ensemble-sigma", "both"]), ["a", "b"])
 
 
 def test_an_occlusion_drawn_on_a_crop_covers_the_share_the_papers_covers_of_the_frame():

@@ -51,6 +51,7 @@ def register(sub) -> None:
     a.add_argument("--sigma-bins", type=int, help="calibrate σ per band of the predicted value too, N equal-count bands of the validation set (0: one scale per joint)")
     a.add_argument("--jitter", type=float, help="strength of the photometric/shift jitter (0: off)")
     a.add_argument("--members", type=int, help="members of --arch fast_ensemble (default 3)")
+    a.add_argument("--ensemble-sigma", choices=["spread", "both"], help="σ of --arch fast_ensemble: spread (default: the members' spread) or both (the spread and the members' own σ)")
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -86,6 +87,8 @@ def _overrides(args: argparse.Namespace, joints: list[str], preset_options: dict
         over["recency_halflife"] = None if args.halflife <= 0 else args.halflife
     if getattr(args, "members", None) is not None:
         over["model_options"] = {**preset_options, "members": int(args.members)}
+    if getattr(args, "ensemble_sigma", None) is not None:
+        over["model_options"] = {**over.get("model_options", preset_options), "sigma": args.ensemble_sigma}
     if getattr(args, "dropout", None) is not None:
         if not 0.0 <= args.dropout < 1.0:
             raise TrainError(f"--dropout {args.dropout}: give a probability in [0, 1)")
@@ -107,6 +110,9 @@ def train_config(args: argparse.Namespace, joints: list[str]):
     cfg = TrainConfig.from_preset(preset, joints=joints, **over)
     if getattr(args, "dropout", None) is not None and cfg.arch not in ("fast", "fast_ensemble"):
         raise TrainError(f"--dropout is an option of the fast models, not of --arch {cfg.arch}")
+    for flag in ("members", "ensemble_sigma"):
+        if getattr(args, flag, None) is not None and cfg.arch != "fast_ensemble":
+            raise TrainError(f"--{flag.replace('_', '-')} is an option of --arch fast_ensemble, not of --arch {cfg.arch}")
     if cfg.arch == "knn":
         return _knn_features(cfg, args)
     if getattr(args, "input", None) or getattr(args, "crop", None) or getattr(args, "equalize", None):

@@ -26,17 +26,18 @@ The presets:
   Adam, batch 16, 150 epochs.
 - ``default``: ours — the ``fast`` model, AdamW + cosine, recent samples weighted, photometric jitter.
 - ``ccr-real``: the shipped ``ccr-real`` model (docs/sensor.md), chosen on the rolling-origin
-  backtest (docs/journal/backtest.md) — ``fast`` at 64×48 on the arm's part of the frame, no
-  augmentation, 30 epochs, one thread, trained on the newest 100 samples only with their labels
-  de-drifted (each side of b moved to the rig's state now), σ scaled so that 2σ holds 97 % of
-  the forward errors at 4 pseudo-origins 50 apart (its weights are reproducible bit for bit).
-- ``ccr-robust``: ``ccr-real`` made robust to the paper's perturbations — each channel of the
-  input raised to the power that puts its median at 0.5 (``equalize = "gamma"``: a gamma change
-  leaves it nearly unchanged) and half the training samples occluded by the paper's square. On the
-  backtest its MAE moves at most 1.22× under any of the paper's perturbations at origins 500 and
-  700 and its 2σ holds ≥ 89 % under each at every origin, but it reads the clean photographs worse
-  than ``ccr-real`` at 500 and 700 (0.91× the baseline at 700), and γ 0.2 and occlusion still
-  cost 2.11× and 1.65× at 600 (docs/sensor.md). Not shipped: train it on your own photographs.
+  backtest with three training seeds (docs/journal/backtest.md) — ``ccr-robust``'s recipe with
+  five ``fast`` members averaged (``fast_ensemble``, σ from their spread and their own σ). Five
+  networks read the next block as well as one on the seeds' mean, vary less from seed to seed,
+  and are far less moved by the paper's perturbations (weights reproducible bit for bit).
+- ``ccr-robust``: one such network — ``ccr-plain`` with each channel of the input raised to the
+  power that puts its median at 0.5 (``equalize = "gamma"``: a gamma change leaves it nearly
+  unchanged) and half the training samples occluded by the paper's square.
+- ``ccr-plain``: one ``fast`` network at 64×48 on the arm's part of the frame, no augmentation,
+  30 epochs, one thread, trained on the newest 100 samples only with their labels de-drifted
+  (each side of b moved to the rig's state now), σ scaled so that 2σ holds 97 % of the forward
+  errors at 4 pseudo-origins 50 apart: the recipe the two above build on (a change of exposure
+  moves its reading by several rad).
 - ``knn``: the nearest-neighbour reader (``arch = "knn"``) chosen on the backtest — 3-NN over the
   newest 100, labels de-drifted over 5 a side, σ on forward errors at 4 pseudo-origins 50 apart;
   adapted by moving the bank to the new frames' state.
@@ -59,17 +60,21 @@ _DEFAULT: dict[str, Any] = dict(arch="fast", epochs=60, transfer_fraction=0.8, b
                                 weight_decay=1e-4, optimizer="adamw", augment=None, jitter=1.0, recency_halflife=150.0,
                                 cosine=True)
 
+#: ``ccr-plain``: one network on the newest 100 real photographs (``ccr-robust`` adds the input map and
+#: occlusions, ``ccr-real`` five such networks)
+_CCR: dict[str, Any] = dict(_DEFAULT, input_size=(64, 48), crop=[0.25, 0.0, 1.0, 0.8], recency_halflife=None,
+                            augment=[], jitter=0.0, epochs=30, threads=1, seed=0, window=100, dedrift=5,
+                            sigma_calib=50, sigma_history=4, sigma_cover=0.97)
+_ROBUST: dict[str, Any] = dict(_CCR, equalize="gamma", augment=["occlusion"], augment_p=0.5)
+
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": dict(arch="vgg16", epochs=150, transfer_fraction=0.5, batch_size=16, lr=1e-4, lr_finetune=1e-5,
                   weight_decay=0.0, optimizer="adam", augment=[], jitter=0.0, recency_halflife=None,
                   cosine=False),
     "default": dict(_DEFAULT),
-    "ccr-real": dict(_DEFAULT, input_size=(64, 48), crop=[0.25, 0.0, 1.0, 0.8], recency_halflife=None, augment=[],
-                     jitter=0.0, epochs=30, threads=1, seed=0, window=100, dedrift=5, sigma_calib=50, sigma_history=4,
-                     sigma_cover=0.97),
-    "ccr-robust": dict(_DEFAULT, input_size=(64, 48), crop=[0.25, 0.0, 1.0, 0.8], equalize="gamma",
-                       recency_halflife=None, augment=["occlusion"], augment_p=0.5, jitter=0.0, epochs=30, threads=1,
-                       seed=0, window=100, dedrift=5, sigma_calib=50, sigma_history=4, sigma_cover=0.97),
+    "ccr-real": dict(_ROBUST, arch="fast_ensemble", model_options={"members": 5, "sigma": "both"}),
+    "ccr-robust": dict(_ROBUST),
+    "ccr-plain": dict(_CCR),
     "knn": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=5, calib=50, history=4, adapt="shift")),
     "knn-trim": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=5, calib=50, history=4, adapt="shift",
                                                     trim=0.1)),
