@@ -80,6 +80,14 @@ def test_a_knn_checkpoint_loads_whatever_the_engine_where_a_network_is_refused(k
     with pytest.raises(SensorError, match="needs onnxruntime"):
         JointSensor.load("sim", engine="onnx")
 
+    def mock_torch_load_fails(*a, **k):
+        """Mock of ``JointSensor._load_torch``: the fallback cannot read the checkpoint either."""
+        raise RuntimeError("mock: torch cannot read it")
+
+    monkeypatch.setattr(JointSensor, "_load_torch", classmethod(lambda cls, *a, **k: mock_torch_load_fails()))
+    with pytest.raises(SensorError, match="needs onnxruntime"):  # the engine's line, not the fallback's failure
+        JointSensor.load("sim", engine="onnx")
+
 
 def test_a_damaged_knn_bank_is_refused(knn_model, tmp_path):
     import torch

@@ -121,6 +121,19 @@ def test_a_backtest_recipe_starts_every_training_from_init(sim_data, tmp_path, c
     assert "no network weights" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("seeds, msg", [("0,x", "not a comma list"), ("1,1", "different integers"),
+                                         ("-1,2", "≥ 0"), ("", None)])
+def test_backtest_seeds_are_checked_before_anything_trains(sim_data, capsys, seeds, msg):
+    args = ["backtest", "--data", str(sim_data), "--origins", "100", "--horizon", "20", "--no-progress"]
+    if msg is None:  # a nearest-neighbour preset has no seed
+        assert main(args + ["--preset", "knn", "--seeds", "0,1"]) == 2
+        assert "nearest-neighbour reader, the same for any seed" in capsys.readouterr().err
+        return
+    assert main(args + ["--preset", "ccr-robust", f"--seeds={seeds}"]) == 2
+    err = capsys.readouterr().err
+    assert msg in err and "--seeds" in err and "Traceback" not in err
+
+
 def test_backtest_threads_and_seeds_reach_a_preset_that_sets_its_own(sim_data, tmp_path, capsys):
     """`i2j backtest --threads N --seeds S,T` trains with N threads and each seed even where the
     preset names its own (ccr-robust: 1 thread, seed 0); the figures are the seeds' mean."""

@@ -572,6 +572,13 @@ def test_the_robust_preset_is_ccr_real_with_one_network():
         train_config(ap.parse_args(base + ["--augment-p", "1.5"]), ["a", "b"])
     with pytest.raises(TrainError, match="--ensemble-sigma is an option of --arch fast_ensemble"):
         train_config(ap.parse_args(base + ["--preset", "ccr-robust", "--ensemble-sigma", "both"]), ["a", "b"])
+    # another --arch than the preset's leaves the preset's ensemble options behind
+    one = train_config(ap.parse_args(base + ["--preset", "ccr-real", "--arch", "fast", "--dropout", "0.1"]), ["a", "b"])
+    assert one.arch == "fast" and one.model_options == {"dropout": 0.1}
+    from i2j.sensor.models import build_model
+    build_model(one.arch, 2, one.preprocess(), **one.model_options)  # builds (the members option would not)
+    with pytest.raises(TrainError, match="--seed -1: give an integer ≥ 0"):
+        train_config(ap.parse_args(base + ["--seed", "-1"]), ["a", "b"])
 
 
 def test_an_occlusion_drawn_on_a_crop_covers_the_share_the_papers_covers_of_the_frame():

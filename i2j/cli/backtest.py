@@ -51,8 +51,8 @@ def _seeds(args) -> list[int] | None:
         seeds = [int(x) for x in args.seeds.split(",") if x.strip()]
     except ValueError:
         raise EvaluationError(f"--seeds {args.seeds!r} is not a comma list of integers (e.g. 0,1,2)") from None
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise EvaluationError(f"--seeds {args.seeds!r}: give one or more different integers (e.g. 0,1,2)")
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise EvaluationError(f"--seeds {args.seeds!r}: give one or more different integers ≥ 0 (e.g. 0,1,2)")
     if PRESETS[args.preset].get("arch") == "knn":
         raise EvaluationError(f"--seeds: preset {args.preset!r} is a nearest-neighbour reader, the same for any seed; "
                               "give --seeds to a network preset")
@@ -61,18 +61,22 @@ def _seeds(args) -> list[int] | None:
 
 def _recipes(args, workdir, seeds):
     """The recipe of each seed (one recipe, the preset's seed, without ``--seeds``)."""
+    from pathlib import Path
+
     from i2j.errors import EvaluationError
     from i2j.evaluate.backtest import preset_recipe
 
     data = {} if getattr(args, "window", None) is None else {"window": int(args.window)}
     if data and data["window"] < 0:
         raise EvaluationError(f"--window {args.window}: give a count of samples ≥ 0 (0: all before the origin)")
+    init = getattr(args, "init", None)
+    name = args.preset + (f" from {Path(init).name}" if init else "")
     out = []
     for seed in seeds or [None]:
         config = {"threads": max(1, args.threads)} | ({} if seed is None else {"seed": seed})  # over the preset's
         try:
-            out.append(preset_recipe(args.preset, workdir, init=getattr(args, "init", None), data=data,
-                                     config=config, label=None if seed is None else f"{args.preset} seed {seed}"))
+            out.append(preset_recipe(args.preset, workdir, init=init, data=data, config=config,
+                                     label=None if seed is None else f"{name} seed {seed}"))
         except ValueError as e:
             raise EvaluationError(f"--preset {args.preset}: {e}") from None
     return out
@@ -103,7 +107,7 @@ def _run(args, ds, origins, perturb, workdir):
     if seeds is None:
         return res[0], base
     combined = over_seeds(res, seeds)
-    combined["recipe"] = f"{args.preset} (mean of seeds {', '.join(map(str, seeds))})"
+    combined["recipe"] = f"{recipes[0].name.rsplit(' seed ', 1)[0]} (mean of seeds {', '.join(map(str, seeds))})"
     return combined, base
 
 

@@ -17,7 +17,8 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="checkpoint to write (.pt)")
     p.add_argument("--preset", default="default", choices=list(PRESETS),
                    help="the recipe: default (ours) | paper (VGG-16, the paper's) | ccr-real | sim (the shipped "
-                        "models'); the options below override it")
+                        "models') | ccr-robust | ccr-plain | knn | knn-trim | baseline (docs/sensor.md); the options "
+                        "below override it")
     p.add_argument("--arch", help="fast | vgg16 | fast_ensemble | a comparison backbone | knn (nearest neighbours; "
                                   "the knn preset's options unless --preset names another knn preset) "
                                   "(default: the preset's)")
@@ -81,6 +82,8 @@ def _overrides(args: argparse.Namespace, joints: list[str], preset_options: dict
         over["slack"] = {n: [list(z) for z in zs] for n, zs in parse_slack(args.slack, joints).items()}
     if getattr(args, "augment", None) is not None:
         over["augment"] = [] if args.augment in ("", "none") else (None if args.augment == "all" else args.augment.split(","))
+    if getattr(args, "seed", None) is not None and args.seed < 0:
+        raise TrainError(f"--seed {args.seed}: give an integer ≥ 0")
     if getattr(args, "augment_p", None) is not None and not 0.0 <= args.augment_p <= 1.0:
         raise TrainError(f"--augment-p {args.augment_p}: give a probability in [0, 1]")
     if getattr(args, "halflife", None) is not None:
@@ -96,6 +99,16 @@ def _overrides(args: argparse.Namespace, joints: list[str], preset_options: dict
     return over
 
 
+def _other_arch(args: argparse.Namespace, preset: str) -> bool:
+    """Whether ``--arch`` names another architecture than the preset's."""
+    from i2j.learn.presets import PRESETS
+    from i2j.sensor.models import canonical_arch
+
+    if not args.arch or args.arch.lower() == "knn":
+        return False
+    return canonical_arch(args.arch) != (PRESETS.get(preset) or {}).get("arch", "fast")
+
+
 def train_config(args: argparse.Namespace, joints: list[str]):
     """The :class:`i2j.learn.train.TrainConfig` that ``i2j train`` runs with these options on a data
     set of ``joints``: the preset, the options on top."""
@@ -106,7 +119,10 @@ def train_config(args: argparse.Namespace, joints: list[str]):
     from i2j.sensor.preprocess import Preprocess
 
     preset = args.preset or "default"
-    over = _overrides(args, joints, dict((PRESETS.get(preset) or {}).get("model_options") or {}))
+    options = dict((PRESETS.get(preset) or {}).get("model_options") or {})
+    over = _overrides(args, joints, {} if _other_arch(args, preset) else options)
+    if _other_arch(args, preset):
+        over.setdefault("model_options", {})  # the preset's model options are its own architecture's (members)
     cfg = TrainConfig.from_preset(preset, joints=joints, **over)
     if getattr(args, "dropout", None) is not None and cfg.arch not in ("fast", "fast_ensemble"):
         raise TrainError(f"--dropout is an option of the fast models, not of --arch {cfg.arch}")

@@ -145,8 +145,11 @@ class JointSensor:
                 sensor = cls._load_onnx(p, arch, 1 if threads is None else threads, strict=engine == "onnx")
                 if sensor is not None:
                     return sensor
-        except SensorError:  # the engine cannot serve here: refused unless no network needs it
-            sensor = cls._load_torch(p, arch, threads)
+        except SensorError as refused:  # the engine cannot serve here: refused unless no network needs it
+            try:
+                sensor = cls._load_torch(p, arch, threads)
+            except Exception:
+                raise refused from None  # the engine's one line, not the fallback's
             if sensor.knn is None:
                 raise
             return sensor
