@@ -247,6 +247,14 @@ def test_over_seeds_is_the_mean_of_each_seeds_figures_clean_and_perturbed():
             np.mean([r["origins"][i]["perturbed"]["gaussian"]["b"]["mae"] for r in runs]))
     assert both["mean"]["b"]["mae"] == pytest.approx(np.mean([r["mean"]["b"]["mae"] for r in runs]))
     assert "gaussian" in both["mean_perturbed"]
+    from i2j.evaluate.backtest_report import markdown, summary
+
+    md = markdown(both, runs[0], ["b"])  # the first seed's run stands in for the baseline
+    assert "| b: origin | seed 7 | seed 8 | mean | max − min |" in md
+    row = next(line for line in md.splitlines() if line.startswith("| 100 |") and "(1.00)" in line)
+    m = both["origins"][0]["seed_mae"]["b"]
+    assert f"{max(m) - min(m):.3f} |" in row
+    assert summary(both, runs[0], ["b"])["seeds"] == [7, 8]
     with pytest.raises(ValueError, match="one result per seed"):
         over_seeds(runs, [7])
     with pytest.raises(ValueError, match="different protocols"):
