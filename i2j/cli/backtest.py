@@ -59,23 +59,20 @@ def _seeds(args) -> list[int] | None:
     return seeds
 
 
-def _recipes(args, workdir, seeds):
-    """The recipe of each seed (one recipe, the preset's seed, without ``--seeds``)."""
-    from pathlib import Path
-
+def _recipes(args, workdir, seeds, name: str):
+    """The recipe of each seed, named ``name`` and the seed (one recipe, the preset's seed, without
+    ``--seeds``)."""
     from i2j.errors import EvaluationError
     from i2j.evaluate.backtest import preset_recipe
 
     data = {} if getattr(args, "window", None) is None else {"window": int(args.window)}
     if data and data["window"] < 0:
         raise EvaluationError(f"--window {args.window}: give a count of samples ≥ 0 (0: all before the origin)")
-    init = getattr(args, "init", None)
-    name = args.preset + (f" from {Path(init).name}" if init else "")
     out = []
     for seed in seeds or [None]:
         config = {"threads": max(1, args.threads)} | ({} if seed is None else {"seed": seed})  # over the preset's
         try:
-            out.append(preset_recipe(args.preset, workdir, init=init, data=data, config=config,
+            out.append(preset_recipe(args.preset, workdir, init=getattr(args, "init", None), data=data, config=config,
                                      label=None if seed is None else f"{name} seed {seed}"))
         except ValueError as e:
             raise EvaluationError(f"--preset {args.preset}: {e}") from None
@@ -85,10 +82,11 @@ def _recipes(args, workdir, seeds):
 def _run(args, ds, origins, perturb, workdir):
     from tqdm import tqdm
 
-    from i2j.evaluate.backtest import backtest as run, baseline, over_seeds
+    from i2j.evaluate.backtest import backtest as run, baseline, over_seeds, recipe_label
 
     seeds = _seeds(args)
-    recipes = _recipes(args, workdir, seeds)
+    name = recipe_label(args.preset, getattr(args, "init", None))
+    recipes = _recipes(args, workdir, seeds, name)
     bar = tqdm(total=(1 + len(recipes)) * len(origins), desc="backtest", unit="origin", file=sys.stderr,
                disable=args.no_progress)
 
@@ -107,7 +105,7 @@ def _run(args, ds, origins, perturb, workdir):
     if seeds is None:
         return res[0], base
     combined = over_seeds(res, seeds)
-    combined["recipe"] = f"{recipes[0].name.rsplit(' seed ', 1)[0]} (mean of seeds {', '.join(map(str, seeds))})"
+    combined["recipe"] = f"{name} (mean of seeds {', '.join(map(str, seeds))})"
     return combined, base
 
 

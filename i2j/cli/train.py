@@ -119,10 +119,10 @@ def train_config(args: argparse.Namespace, joints: list[str]):
     from i2j.sensor.preprocess import Preprocess
 
     preset = args.preset or "default"
-    options = dict((PRESETS.get(preset) or {}).get("model_options") or {})
-    over = _overrides(args, joints, {} if _other_arch(args, preset) else options)
-    if _other_arch(args, preset):
-        over.setdefault("model_options", {})  # the preset's model options are its own architecture's (members)
+    other = _other_arch(args, preset)  # the preset's model options are its own architecture's (members)
+    over = _overrides(args, joints, {} if other else dict((PRESETS.get(preset) or {}).get("model_options") or {}))
+    if other:
+        over.setdefault("model_options", {})
     cfg = TrainConfig.from_preset(preset, joints=joints, **over)
     if getattr(args, "dropout", None) is not None and cfg.arch not in ("fast", "fast_ensemble"):
         raise TrainError(f"--dropout is an option of the fast models, not of --arch {cfg.arch}")

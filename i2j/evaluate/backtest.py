@@ -299,6 +299,13 @@ def knn_preset_recipe(options: dict, name: str) -> Recipe:
                       shift=o["adapt"] == "shift", name=name, trim=o["trim"])
 
 
+def recipe_label(name: str, init: str | None = None) -> str:
+    """A network preset's recipe name: the preset's, and where it starts from ``init``, that file's."""
+    from pathlib import Path
+
+    return name + (f" from {Path(str(init)).name}" if init else "")
+
+
 def preset_recipe(name: str, workdir=None, init: str | None = None, data: dict | None = None,
                   label: str | None = None, config: dict | None = None) -> Recipe:
     """The recipe of the preset ``name`` (:data:`i2j.learn.presets.PRESETS`): a nearest-neighbour
@@ -324,7 +331,7 @@ def preset_recipe(name: str, workdir=None, init: str | None = None, data: dict |
     if workdir is None:
         raise ValueError(f"preset {name!r} trains a network: give the backtest a workdir for its checkpoints")
     how = {**data_options(name), **(data or {})}
-    label = label or name + (f" from {Path(str(init)).name}" if init else "")
+    label = label or recipe_label(name, init)
 
     def fit(ds, train_idx):
         from i2j.learn.recipe import WindowFit, train_preset

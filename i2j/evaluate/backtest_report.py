@@ -106,10 +106,9 @@ def seed_table(res: dict, base: dict, joint: str = "b") -> str:
     lines = [f"| {joint}: origin | " + " | ".join(f"seed {s}" for s in res["seeds"]) + " | mean | max − min |",
              "|---" * (len(res["seeds"]) + 3) + "|"]
     for p, m0 in zip(res["origins"], r0):
-        maes = p["seed_mae"][joint]
+        maes, mean = p["seed_mae"][joint], p["joints"][joint]["mae"]  # the seeds' mean (over_seeds)
         cells = " | ".join(f"{m:.3f} ({_over(m, m0):.2f})" for m in maes)
-        lines.append(f"| {p['origin']} | {cells} | {np.mean(maes):.3f} ({_over(float(np.mean(maes)), m0):.2f}) | "
-                     f"{max(maes) - min(maes):.3f} |")
+        lines.append(f"| {p['origin']} | {cells} | {mean:.3f} ({_over(mean, m0):.2f}) | {max(maes) - min(maes):.3f} |")
     return "\n".join(lines)
 
 
