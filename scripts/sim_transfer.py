@@ -1,7 +1,7 @@
 """Sim-to-real on the rolling-origin backtest (issue 16, item 4): pre-train on the simulated rig in
 the photographs' look, then fine-tune on the newest N photographs before each origin.
 
-    python scripts/sim_transfer.py pretrain --out DIR [--n 4000] [--epochs 30] [--look ccr]
+    python scripts/sim_transfer.py pretrain --out DIR [--n 4000] [--epochs 30] [--look ccr] [--preset ccr-robust]
     python scripts/sim_transfer.py table DATA --init DIR/sim-ccr.pt [--origins 500,600,700]
         [--n-real 20,50,100] [--variants] [--only WORDS] [--reuse OLD/transfer.json] [--out RESULTS]
 
@@ -49,10 +49,11 @@ def pretrain(args) -> None:
     ds = Dataset(data)
     n = len(ds)
     cut = n - max(1, n // 10)
-    cfg = TrainConfig.from_preset("ccr-plain", joints=list(ds.joints), epochs=args.epochs, seed=args.seed, threads=1)
+    cfg = TrainConfig.from_preset(args.preset, joints=list(ds.joints), epochs=args.epochs, seed=args.seed, threads=1)
     t0 = time.time()
-    res = train(ds, range(cut), range(cut, n), cfg, out / f"sim-{args.look}.pt", progress=not args.no_progress)
-    print(json.dumps({"checkpoint": str(out / f"sim-{args.look}.pt"), "seconds": round(time.time() - t0, 1),
+    path = out / (f"sim-{args.look}.pt" if args.preset == "ccr-plain" else f"sim-{args.look}-{args.preset}.pt")
+    res = train(ds, range(cut), range(cut, n), cfg, path, progress=not args.no_progress)
+    print(json.dumps({"checkpoint": str(path), "seconds": round(time.time() - t0, 1),
                       "val_mae": {j: c.get("mae") for j, c in res.calibration.items()}}))
 
 
@@ -173,6 +174,9 @@ def main(argv=None) -> None:
     p.add_argument("--look", default="ccr", help="the scene's look (rig.sim.render.LOOKS; default ccr)")
     p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", default="ccr-plain", choices=["ccr-plain", "ccr-robust"],
+                   help="the recipe's network and input (default ccr-plain: DIR/sim-LOOK.pt; ccr-robust, with the "
+                        "gamma input map, occlusions and exposure changes: DIR/sim-LOOK-ccr-robust.pt)")
     p.add_argument("--no-progress", action="store_true")
     p = sub.add_parser("table")
     p.add_argument("data")

@@ -530,8 +530,8 @@ def test_value_map_undoes_a_compressed_reading_and_the_sensor_serves_it(bars, tm
 # are data keys around the training (i2j.learn.recipe), not TrainConfig fields: no flag sets them.
 SHIPPED_FLAGS = {
     "ccr-real": "--arch fast_ensemble --members 5 --ensemble-sigma both --input 64x48 --crop 0.25,0,1,0.8 "
-                "--equalize gamma --halflife 0 --augment occlusion --augment-p 0.5 --jitter 0 --epochs 30 --threads 1 "
-                "--seed 0",
+                "--equalize gamma --halflife 0 --augment occlusion --augment-p 0.5 --exposure 6 --jitter 0 --epochs 30 "
+                "--threads 1 --seed 0",
     "ccr-plain": "--input 64x48 --crop 0.25,0,1,0.8 --halflife 0 --augment none --jitter 0 --epochs 30 "
                  "--threads 1 --seed 0",
     "sim": "--arch fast_ensemble --members 3 --labels true --input 144x96 --halflife 0 --augment all --jitter 0 "
@@ -593,3 +593,42 @@ def test_an_occlusion_drawn_on_a_crop_covers_the_share_the_papers_covers_of_the_
     share_frame = occlusion_side(480, 330) ** 2 / (360 * 264)
     side = occlusion_side(64, 48, occlusion_side_on_input(crop))
     assert side == 16 and abs(side ** 2 / (64 * 48) - share_frame) < 0.01  # 13 px (5.5 %) without the crop counted
+
+
+def test_exposure_copies_are_the_whole_frame_under_a_drawn_power_then_resized(bars):
+    from i2j.learn.data import exposed_inputs, exposure_powers, load_inputs
+    from i2j.perturb import gamma_table
+    from i2j.sensor.preprocess import Preprocess
+
+    p = exposure_powers(range(10), 6.0, 0)
+    assert p.shape == (10, 2) and (1 <= p[:, 0]).all() and (p[:, 0] <= 6).all()  # copy 0 darkens
+    assert (1 / 6 <= p[:, 1]).all() and (p[:, 1] <= 1).all()  # copy 1 brightens
+    assert np.array_equal(exposure_powers([3], 6.0, 0), p[3:4])  # a sample's draw is its own
+    assert not np.array_equal(exposure_powers(range(10), 6.0, 1), p)
+    pre = Preprocess(16, 12, "area", None, "bgr")
+    X = load_inputs(bars, range(4), pre)
+    E = exposed_inputs(bars, range(4), pre, 6.0, 0)
+    assert E.shape == (2,) + X.shape and E.dtype == np.uint8
+    assert np.array_equal(E[0], pre.batch_uint8([gamma_table(1 / p[n, 0])[bars.image(n)] for n in range(4)]))
+    assert E[0].astype(float).mean() < X.mean() < E[1].astype(float).mean()
+    # the power before the area average is not the power after it (what the input map would undo)
+    assert not np.array_equal(E[0, 0], gamma_table(1 / p[0, 0])[X[0]])
+
+
+def test_exposure_training_draws_the_copies_and_refuses_bad_values(bars):
+    base = TrainConfig.from_preset("default", epochs=2, seed=0, jitter=0.0, **SMALL)
+    weights = lambda cfg: train(bars, range(24), None, cfg, None, progress=False).sensor.torch_model().state_dict()
+    plain, never, exposed = (weights(c) for c in (base, replace(base, exposure=6.0, exposure_p=0.0),
+                                                   replace(base, exposure=6.0)))
+    assert all(torch.equal(plain[k], never[k]) for k in plain)  # p 0: the same training, draw for draw
+    assert not all(torch.equal(plain[k], exposed[k]) for k in plain)
+    with pytest.raises(TrainError, match="--exposure 0.5: give the largest exposure change as a power > 1"):
+        train(bars, range(24), None, replace(base, exposure=0.5), None, progress=False)
+    with pytest.raises(TrainError, match="--exposure-p 1.5: give a probability"):
+        train(bars, range(24), None, replace(base, exposure=6.0, exposure_p=1.5), None, progress=False)
+    from i2j.cli import build_parser
+    from i2j.cli.train import train_config
+
+    args = build_parser().parse_args(["train", "--data", "D", "--out", "M.pt", "--exposure", "6", "--exposure-p", "0.3"])
+    cfg = train_config(args, ["a", "b"])
+    assert (cfg.exposure, cfg.exposure_p) == (6.0, 0.3)

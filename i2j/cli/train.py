@@ -37,6 +37,8 @@ def register(sub) -> None:
     a.add_argument("--lr", type=float, help="learning rate of the first stage")
     a.add_argument("--augment", help="'all', 'none' or a comma list of perturbations")
     a.add_argument("--augment-p", type=float, help="probability that a training sample gets one of the --augment perturbations")
+    a.add_argument("--exposure", type=float, help="train on exposure changes up to this tone-curve power, applied to the whole frame before the resize (e.g. 6: powers 1/6 to 6; the paper's gamma 0.2 is the power 5; 0: off)")
+    a.add_argument("--exposure-p", type=float, help="probability that a training step sees one of a sample's two exposure copies (default 0.5)")
     a.add_argument("--halflife", type=float, help="recency weighting half-life in samples (0: uniform)")
     a.add_argument("--input", help="input size WIDTHxHEIGHT (default: the preset's, else the architecture's)")
     a.add_argument("--crop", help="crop X0,Y0,X1,Y1 as fractions of the frame (default: the preset's, else whole frame)")
@@ -75,7 +77,8 @@ def _overrides(args: argparse.Namespace, joints: list[str], preset_options: dict
     if args.arch:
         over["arch"] = "knn" if args.arch.lower() == "knn" else canonical_arch(args.arch)
     for k in ("epochs", "seed", "weights", "batch_size", "lr", "threads", "labels", "forward_block", "forward_sigma",
-              "forward_correction", "jitter", "sigma_bins", "value_loss", "value_map", "augment_p", "init"):
+              "forward_correction", "jitter", "sigma_bins", "value_loss", "value_map", "augment_p", "init",
+              "exposure", "exposure_p"):
         if getattr(args, k, None) is not None:
             over[k] = getattr(args, k)
     if getattr(args, "slack", None):

@@ -14,7 +14,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from i2j.errors import EvaluationError, TrainError
-from i2j.perturb import PERTURBATIONS, parse_names, perturb as apply_perturbation
+from i2j.perturb import PERTURBATIONS, gamma_table, parse_names, perturb as apply_perturbation
 from i2j.sensor.preprocess import Preprocess
 
 #: the condition name of the unperturbed images
@@ -48,6 +48,34 @@ def load_inputs(ds, indices: Sequence[int], pre: Preprocess, progress: bool = Fa
 
         it = tqdm(indices, desc="load", unit="img", file=sys.stderr, leave=False)
     return pre.batch_uint8([ds.image(i) for i in it]) if len(indices) else pre.batch_uint8([])
+
+
+#: the random stream of the exposure copies' powers (apart from every other draw of a training)
+EXPOSURE_STREAM = 7919
+
+
+def exposure_powers(indices: Sequence[int], exposure: float, seed: int) -> np.ndarray:
+    """``[N, 2]`` tone-curve powers of each sample's two exposure copies (:func:`exposed_inputs`):
+    a darkening one ``exposure ** u`` and a brightening one ``exposure ** -v``, u and v uniform in
+    [0, 1] drawn from ``np.random.default_rng([seed, EXPOSURE_STREAM, index])`` (so a sample's
+    copies do not depend on which others are loaded)."""
+    out = np.ones((len(indices), 2))
+    for n, i in enumerate(indices):
+        u = np.random.default_rng([int(seed), EXPOSURE_STREAM, int(i)]).random(2)
+        out[n] = (exposure ** u[0], exposure ** -u[1])
+    return out
+
+
+def exposed_inputs(ds, indices: Sequence[int], pre: Preprocess, exposure: float, seed: int) -> np.ndarray:
+    """uint8 ``[2, N, H, W, 3]`` network inputs of samples ``indices`` under two exposure changes each
+    (:func:`exposure_powers`): the lookup table ``floor(255 · (v / 255) ** power)`` on the whole
+    frame, then the crop and resize, as a camera's exposure reaches the input. Applied after the
+    resize instead, a power is what the ``gamma`` input map undoes; before it, the dark levels it
+    crushes are lost before the area average, which is what the network must learn to read past."""
+    powers = exposure_powers(indices, exposure, seed)
+    copies = [pre.batch_uint8([gamma_table(1.0 / powers[n, k])[ds.image(i)] for n, i in enumerate(indices)])
+              for k in range(2)]
+    return np.stack(copies)
 
 
 def index_ranges(idx: Sequence[int]) -> str:

@@ -32,7 +32,9 @@ The presets:
   and are far less moved by the paper's perturbations (weights reproducible bit for bit).
 - ``ccr-robust``: one such network — ``ccr-plain`` with each channel of the input raised to the
   power that puts its median at 0.5 (``equalize = "gamma"``: a gamma change leaves it nearly
-  unchanged) and half the training samples occluded by the paper's square.
+  unchanged), half the training samples occluded by the paper's square, and half the training
+  steps' samples swapped for a copy under an exposure change of the whole frame (``exposure``
+  6: a tone-curve power between 1/6 and 6, drawn per sample, before the resize).
 - ``ccr-plain``: one ``fast`` network at 64×48 on the arm's part of the frame, no augmentation,
   30 epochs, one thread, trained on the newest 100 samples only with their labels de-drifted
   (each side of b moved to the rig's state now), σ scaled so that 2σ holds 97 % of the forward
@@ -65,7 +67,7 @@ _DEFAULT: dict[str, Any] = dict(arch="fast", epochs=60, transfer_fraction=0.8, b
 _CCR: dict[str, Any] = dict(_DEFAULT, input_size=(64, 48), crop=[0.25, 0.0, 1.0, 0.8], recency_halflife=None,
                             augment=[], jitter=0.0, epochs=30, threads=1, seed=0, window=100, dedrift=5,
                             sigma_calib=50, sigma_history=4, sigma_cover=0.97)
-_ROBUST: dict[str, Any] = dict(_CCR, equalize="gamma", augment=["occlusion"], augment_p=0.5)
+_ROBUST: dict[str, Any] = dict(_CCR, equalize="gamma", augment=["occlusion"], augment_p=0.5, exposure=6.0)
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": dict(arch="vgg16", epochs=150, transfer_fraction=0.5, batch_size=16, lr=1e-4, lr_finetune=1e-5,

@@ -33,7 +33,7 @@ import torch
 from torch import nn
 
 from i2j.errors import CheckpointError, TrainError
-from i2j.learn.data import index_ranges, load_inputs
+from i2j.learn.data import exposed_inputs, index_ranges, load_inputs
 from i2j.learn.drift import apply_sides, fit_affine, fit_offset, fit_sides
 from i2j.learn.presets import PRESETS, RECIPE_KEYS
 from i2j.learn.sigma_fit import calibrate
@@ -63,6 +63,13 @@ class TrainConfig:
         seed: decides initialisation, sample order, augmentation and dropout.
         augment: names of :mod:`i2j.perturb` perturbations applied at random (None: all; []: none).
         augment_p: probability that a sample gets one of those perturbations.
+        exposure: the largest exposure change trained on, as the power of a tone curve (0: off;
+            e.g. 6). Each training sample also gets two copies, the whole frame's levels raised
+            to a power drawn log-uniform in (1, exposure] (darker) and in [1/exposure, 1)
+            (brighter) before the crop and resize (:func:`i2j.learn.data.exposed_inputs`); a step
+            draws a copy in place of the sample with probability ``exposure_p``. The paper's
+            γ 0.2 is the power 5, γ 2 the power 0.5.
+        exposure_p: that probability.
         jitter: strength of our photometric/shift jitter (0 off, 1 default).
         recency_halflife: samples are drawn with weight 2^-(age / halflife), age counted in
             samples back from the newest training sample (None: uniform).
@@ -123,6 +130,8 @@ class TrainConfig:
     seed: int = 0
     augment: list[str] | None = None
     augment_p: float = 0.2
+    exposure: float = 0.0
+    exposure_p: float = 0.5
     jitter: float = 1.0
     recency_halflife: float | None = 150.0
     sigma_weight: float = 0.5
@@ -308,8 +317,9 @@ def value_sigma_loss(err: torch.Tensor, log_sigma: torch.Tensor, config: "TrainC
 def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: TrainConfig,
         val: tuple[np.ndarray, np.ndarray] | None = None, progress: bool = True,
         state: dict | None = None, on_epoch: Callable[[dict, dict], None] | None = None,
-        stop_after: int | None = None) -> list[dict]:
-    """Train ``model`` in place on uint8 inputs ``X [N,H,W,3]`` and labels ``Y [N,J]`` (rad, time order).
+        stop_after: int | None = None, exposed: np.ndarray | None = None) -> list[dict]:
+    """Train ``model`` in place on uint8 inputs ``X [N,H,W,3]`` and labels ``Y [N,J]`` (rad, time order);
+    ``exposed`` [2, N, H, W, 3]: their exposure copies (``config.exposure``), or None.
 
     ``state`` (from a checkpoint's ``train_state``) resumes after its last finished epoch;
     ``on_epoch(entry, train_state)`` is called after every epoch (rank 0 writes checkpoints there).
@@ -333,7 +343,7 @@ def fit(model: JointNet, pre: Preprocess, X: np.ndarray, Y: np.ndarray, config: 
         net = nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     per_rank = max(1, config.batch_size // world)
     steps = max(1, n // (per_rank * world))
-    batches = _Batches(model, net, pre, X, Y, config)
+    batches = _Batches(model, net, pre, X, Y, config, exposed)
     bar = _progress_bar(progress and rank == 0, config, start_epoch)
 
     epoch = 0
@@ -429,16 +439,21 @@ class _Batches:
     """The training steps of :func:`fit` over inputs ``X [N,H,W,3]`` (uint8) and labels ``Y [N,J]`` (rad)."""
 
     def __init__(self, model: JointNet, net: nn.Module, pre: Preprocess, X: np.ndarray, Y: np.ndarray,
-                 config: TrainConfig) -> None:
-        self.net, self.pre, self.X, self.config = net, pre, X, config
+                 config: TrainConfig, exposed: np.ndarray | None = None) -> None:
+        self.net, self.pre, self.X, self.config, self.exposed = net, pre, X, config, exposed
         self.scale_t = model.out_scale.clone()
         self.pfn, self.pnames = _perturb_fn(config.augment)
         self.params = {"occlusion": {"side_at_1080x720": occlusion_side_on_input(pre)}}
         self.Yt = torch.as_tensor(Y, dtype=torch.float32)
 
     def inputs(self, idx: np.ndarray, g: torch.Generator, rng: np.random.Generator) -> torch.Tensor:
-        """The network's input batch for samples ``idx``: perturbed (``augment``), preprocessed, jittered."""
+        """The network's input batch for samples ``idx``: some swapped for an exposure copy
+        (``exposure``), perturbed (``augment``), preprocessed, jittered."""
         config, xb = self.config, self.X[idx]
+        if self.exposed is not None and config.exposure_p > 0:
+            swap = rng.random(len(idx)) < config.exposure_p
+            copy = rng.integers(len(self.exposed), size=len(idx))
+            xb = np.where(swap[:, None, None, None], self.exposed[copy, idx], xb)
         if self.pfn is not None and config.augment_p > 0 and self.pnames:
             xb = xb.copy()
             for k in range(len(xb)):
@@ -583,7 +598,8 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     # coordinate; the value map and σ below are fitted against the joint itself
     history = _fit_model(model, pre, X, visible_labels(Y, joints, zones), config,
                          val=(Xv, visible_labels(Yv, joints, zones)) if len(Xv) else None, progress=progress,
-                         state=state, on_epoch=on_epoch, stop_after=stop_after)
+                         state=state, on_epoch=on_epoch, stop_after=stop_after,
+                         exposed=exposed_inputs(ds, train_idx, pre, config.exposure, config.seed) if config.exposure else None)
     if stop_after is not None and len(history) < config.epochs:
         return TrainResult(out_path, None, history, {}, time.time() - t_start)
     _check_finite(model, pre, X, config)
@@ -703,6 +719,10 @@ def _check_recipe(config: TrainConfig, val_idx: list[int]) -> None:
     if config.forward_correction not in FORWARD_CORRECTIONS:
         raise TrainError(f"forward_correction {config.forward_correction!r}: choose one of "
                          f"{', '.join(FORWARD_CORRECTIONS)}")
+    if config.exposure and not config.exposure > 1:
+        raise TrainError(f"--exposure {config.exposure:g}: give the largest exposure change as a power > 1 (e.g. 6), or 0 for none")
+    if not 0.0 <= config.exposure_p <= 1.0:
+        raise TrainError(f"--exposure-p {config.exposure_p:g}: give a probability in [0, 1]")
     if config.labels not in ("label", "true"):
         raise TrainError(f"labels {config.labels!r}: use 'label' (commanded) or 'true'")
     if config.value_loss not in ("mse", "beta_nll"):
@@ -800,17 +820,18 @@ def _fit_readout_maps(v, s, Y, Yv, val_idx, joints, zones, flat, knots) -> tuple
     return maps, slack_cal
 
 
-def _fit_model(model, pre, X, Y, config, val=None, progress=True, state=None, on_epoch=None, stop_after=None):
+def _fit_model(model, pre, X, Y, config, val=None, progress=True, state=None, on_epoch=None, stop_after=None,
+               exposed=None):
     """:func:`fit` for one model; for an ensemble, each member on its own, seeded apart."""
     from i2j.sensor.models.ensemble import EnsembleJoints
 
     if not isinstance(model, EnsembleJoints):
         return fit(model, pre, X, Y, config, val=val, progress=progress, state=state, on_epoch=on_epoch,
-                   stop_after=stop_after)
+                   stop_after=stop_after, exposed=exposed)
     history = []
     for i, member in enumerate(model.members):
         h = fit(member, pre, X, Y, replace(config, seed=config.seed + 1000 * i), val=val, progress=progress,
-                stop_after=stop_after)
+                stop_after=stop_after, exposed=exposed)
         history += [dict(e, member=i) for e in h]
     model.set_output_affine(np.zeros(model.n_joints), np.ones(model.n_joints))
     return history
