@@ -6,7 +6,7 @@
 #
 # CCR_SRC: the publisher's photographs (folder with imgs/ and labels.csv); WORK: a scratch folder
 # outside the checkout (default $TMPDIR/i2j-shipped); the third argument rebuilds one model only.
-# About 3 + 16 minutes at low load (ccr-real: five trainings of five networks on 100 photographs on
+# About 2 + 16 minutes at low load (ccr-real: five trainings of five networks on 100 photographs on
 # one thread, the final one and four at pseudo-origins for its σ), several times that on 2 shared
 # CPU cores.
 set -euo pipefail

@@ -26,9 +26,9 @@ The presets:
   Adam, batch 16, 150 epochs.
 - ``default``: ours — the ``fast`` model, AdamW + cosine, recent samples weighted, photometric jitter.
 - ``ccr-real``: the shipped ``ccr-real`` model (docs/sensor.md), chosen on the rolling-origin
-  backtest with three training seeds (docs/journal/backtest.md) — ``ccr-robust``'s recipe with
+  backtest with five training seeds (docs/journal/backtest.md) — ``ccr-robust``'s recipe with
   five ``fast`` members averaged (``fast_ensemble``, σ from their spread and their own σ). Five
-  networks read the next block as well as one on the seeds' mean, vary less from seed to seed,
+  networks read the next block better than one on the seeds' mean, vary less from seed to seed,
   and are far less moved by the paper's perturbations (weights reproducible bit for bit).
 - ``ccr-robust``: one such network — ``ccr-plain`` with each channel of the input raised to the
   power that puts its median at 0.5 (``equalize = "gamma"``: a gamma change leaves it nearly
