@@ -626,9 +626,51 @@ def test_exposure_training_draws_the_copies_and_refuses_bad_values(bars):
         train(bars, range(24), None, replace(base, exposure=0.5), None, progress=False)
     with pytest.raises(TrainError, match="--exposure-p 1.5: give a probability"):
         train(bars, range(24), None, replace(base, exposure=6.0, exposure_p=1.5), None, progress=False)
+    for bad in (float("inf"), float("nan")):
+        with pytest.raises(TrainError, match="--exposure (inf|nan): give the largest exposure change"):
+            train(bars, range(24), None, replace(base, exposure=bad), None, progress=False)
     from i2j.cli import build_parser
     from i2j.cli.train import train_config
 
-    args = build_parser().parse_args(["train", "--data", "D", "--out", "M.pt", "--exposure", "6", "--exposure-p", "0.3"])
-    cfg = train_config(args, ["a", "b"])
+    ap, base_args = build_parser(), ["train", "--data", "D", "--out", "M.pt"]
+    cfg = train_config(ap.parse_args(base_args + ["--exposure", "6", "--exposure-p", "0.3"]), ["a", "b"])
     assert (cfg.exposure, cfg.exposure_p) == (6.0, 0.3)
+    assert train_config(ap.parse_args(base_args + ["--preset", "ccr-real", "--exposure-p", "0.3"]), ["a", "b"]).exposure == 6
+    with pytest.raises(TrainError, match="--exposure-p is the share of steps .* give --exposure E too"):
+        train_config(ap.parse_args(base_args + ["--exposure-p", "0.3"]), ["a", "b"])
+    with pytest.raises(TrainError, match="--exposure trains a network on exposure changes; the nearest-neighbour"):
+        train_config(ap.parse_args(base_args + ["--arch", "knn", "--exposure", "6"]), ["a", "b"])
+
+
+def test_a_step_swaps_samples_for_their_exposure_copies_with_the_set_probability(bars):
+    from i2j.learn.data import exposed_inputs, load_inputs
+    from i2j.learn.train import _Batches
+    from i2j.sensor.models import build_model
+
+    cfg = TrainConfig.from_preset("default", epochs=1, seed=0, jitter=0.0, exposure=6.0, **SMALL)
+    pre = cfg.preprocess()
+    X, E = load_inputs(bars, range(24), pre), exposed_inputs(bars, range(24), pre, 6.0, 0)
+    model = build_model(cfg.arch, 2, pre, **cfg.model_options)
+    idx = np.arange(24)[::-1].copy()
+    g = torch.Generator().manual_seed(0)
+    for p, lo, hi in ((1.0, 24, 24), (0.0, 0, 0), (0.5, 6, 18)):
+        b = _Batches(model, model, pre, X, np.zeros((24, 2)), replace(cfg, exposure_p=p), E)
+        x = b.inputs(idx, g, np.random.default_rng(1))
+        rows = [next((k for k in range(2) if torch.equal(x[r], pre.tensor(E[k, idx[r]][None])[0])), None)
+                for r in range(24)]
+        swapped = sum(k is not None for k in rows)
+        assert lo <= swapped <= hi, (p, swapped)  # each row is its own sample's copy or its clean input
+        assert all(k is not None or torch.equal(x[r], pre.tensor(X[idx[r]][None])[0]) for r, k in enumerate(rows))
+    assert {k for k in rows if k is not None} == {0, 1}  # both copies drawn
+
+
+def test_the_forward_split_trains_on_the_same_exposure_copies(bars, monkeypatch):
+    import i2j.learn.train as T
+
+    seen = []
+    real = T._fit_model
+    monkeypatch.setattr(T, "_fit_model", lambda *a, **k: (seen.append(k.get("exposed")), real(*a, **k))[1])
+    cfg = TrainConfig.from_preset("default", epochs=1, seed=0, jitter=0.0, exposure=6.0, forward_block=8, **SMALL)
+    train(bars, range(24), None, cfg, None, progress=False)
+    assert [e.shape[1] for e in seen] == [24, 16, 8]  # the final model, the forward split, the block before
+    assert all(np.array_equal(e, seen[0][:, :e.shape[1]]) for e in seen)

@@ -127,6 +127,9 @@ def train_config(args: argparse.Namespace, joints: list[str]):
     if other:
         over.setdefault("model_options", {})
     cfg = TrainConfig.from_preset(preset, joints=joints, **over)
+    if getattr(args, "exposure_p", None) is not None and not cfg.exposure and cfg.arch != "knn":
+        raise TrainError(f"--exposure-p is the share of steps that see an exposure copy; preset {preset!r} makes none: "
+                         "give --exposure E too (e.g. 6)")
     if getattr(args, "dropout", None) is not None and cfg.arch not in ("fast", "fast_ensemble"):
         raise TrainError(f"--dropout is an option of the fast models, not of --arch {cfg.arch}")
     for flag in ("members", "ensemble_sigma"):
@@ -168,6 +171,10 @@ def _knn_features(cfg, args: argparse.Namespace):
     if getattr(args, "equalize", None):
         raise TrainError("--equalize is an option of the network models; the nearest-neighbour reader's "
                          "features are already zero-mean and unit-norm (drop --equalize)")
+    for flag in ("exposure", "exposure_p"):
+        if getattr(args, flag, None) is not None:
+            raise TrainError(f"--{flag.replace('_', '-')} trains a network on exposure changes; the nearest-neighbour "
+                             "reader is not trained (drop it)")
     preset = PRESETS.get(cfg.preset) or {}
     options = dict((preset if preset.get("arch") == "knn" else PRESETS["knn"])["model_options"])
     if getattr(args, "input", None) or getattr(args, "crop", None):

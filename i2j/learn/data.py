@@ -66,16 +66,26 @@ def exposure_powers(indices: Sequence[int], exposure: float, seed: int) -> np.nd
     return out
 
 
-def exposed_inputs(ds, indices: Sequence[int], pre: Preprocess, exposure: float, seed: int) -> np.ndarray:
+def exposed_inputs(ds, indices: Sequence[int], pre: Preprocess, exposure: float, seed: int,
+                   progress: bool = False) -> np.ndarray:
     """uint8 ``[2, N, H, W, 3]`` network inputs of samples ``indices`` under two exposure changes each
     (:func:`exposure_powers`): the lookup table ``floor(255 · (v / 255) ** power)`` on the whole
     frame, then the crop and resize, as a camera's exposure reaches the input. Applied after the
     resize instead, a power is what the ``gamma`` input map undoes; before it, the dark levels it
-    crushes are lost before the area average, which is what the network must learn to read past."""
+    crushes are lost before the area average, which is what the network must learn to read past.
+    Each frame is read once; only the small inputs are kept."""
     powers = exposure_powers(indices, exposure, seed)
-    copies = [pre.batch_uint8([gamma_table(1.0 / powers[n, k])[ds.image(i)] for n, i in enumerate(indices)])
-              for k in range(2)]
-    return np.stack(copies)
+    out = np.zeros((2, len(indices), pre.height, pre.width, 3), np.uint8)
+    it = enumerate(indices)
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, total=len(indices), desc="exposure copies", unit="img", file=sys.stderr, leave=False)
+    for n, i in it:
+        frame = ds.image(i)
+        for k in range(2):
+            out[k, n] = pre.batch_uint8([gamma_table(1.0 / powers[n, k])[frame]])[0]
+    return out
 
 
 def index_ranges(idx: Sequence[int]) -> str:

@@ -28,8 +28,8 @@ The presets:
 - ``ccr-real``: the shipped ``ccr-real`` model (docs/sensor.md), chosen on the rolling-origin
   backtest with five training seeds (docs/journal/backtest.md) — ``ccr-robust``'s recipe with
   five ``fast`` members averaged (``fast_ensemble``, σ from their spread and their own σ). Five
-  networks read the next block better than one on the seeds' mean, vary less from seed to seed,
-  and are far less moved by the paper's perturbations (weights reproducible bit for bit).
+  networks read the next block better than one on the seeds' mean and are steadier under
+  occlusion (weights reproducible bit for bit).
 - ``ccr-robust``: one such network — ``ccr-plain`` with each channel of the input raised to the
   power that puts its median at 0.5 (``equalize = "gamma"``: a gamma change leaves it nearly
   unchanged), half the training samples occluded by the paper's square, and half the training
@@ -62,8 +62,8 @@ _DEFAULT: dict[str, Any] = dict(arch="fast", epochs=60, transfer_fraction=0.8, b
                                 weight_decay=1e-4, optimizer="adamw", augment=None, jitter=1.0, recency_halflife=150.0,
                                 cosine=True)
 
-#: ``ccr-plain``: one network on the newest 100 real photographs (``ccr-robust`` adds the input map and
-#: occlusions, ``ccr-real`` five such networks)
+#: ``ccr-plain``: one network on the newest 100 real photographs (``ccr-robust`` adds the input map,
+#: occlusions and exposure copies, ``ccr-real`` five such networks)
 _CCR: dict[str, Any] = dict(_DEFAULT, input_size=(64, 48), crop=[0.25, 0.0, 1.0, 0.8], recency_halflife=None,
                             augment=[], jitter=0.0, epochs=30, threads=1, seed=0, window=100, dedrift=5,
                             sigma_calib=50, sigma_history=4, sigma_cover=0.97)

@@ -65,10 +65,12 @@ class TrainConfig:
         augment_p: probability that a sample gets one of those perturbations.
         exposure: the largest exposure change trained on, as the power of a tone curve (0: off;
             e.g. 6). Each training sample also gets two copies, the whole frame's levels raised
-            to a power drawn log-uniform in (1, exposure] (darker) and in [1/exposure, 1)
-            (brighter) before the crop and resize (:func:`i2j.learn.data.exposed_inputs`); a step
-            draws a copy in place of the sample with probability ``exposure_p``. The paper's
-            γ 0.2 is the power 5, γ 2 the power 0.5.
+            to a power drawn log-uniform in [1, exposure) (darker) and, independently, in
+            (1/exposure, 1] (brighter) before the crop and resize
+            (:func:`i2j.learn.data.exposed_inputs`); a step swaps a sample for one of its copies
+            with probability ``exposure_p``. The copies are drawn from ``seed`` once, so an
+            ensemble's members share them (their swaps differ). The paper's γ 0.2 is the power 5,
+            γ 2 the power 0.5.
         exposure_p: that probability.
         jitter: strength of our photometric/shift jitter (0 off, 1 default).
         recency_halflife: samples are drawn with weight 2^-(age / halflife), age counted in
@@ -584,6 +586,8 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     zones = check_zones(config.slack, ds.joints)
     config = replace(config, slack={n: [list(z) for z in zs] for n, zs in zones.items()})
     Y, Yv, X, Xv = _load_data(ds, config, train_idx, val_idx, pre, progress and rank == 0)
+    exposed = (exposed_inputs(ds, train_idx, pre, config.exposure, config.seed, progress and rank == 0)
+               if config.exposure else None)
     provenance = _provenance(ds, train_idx, val_idx, Y, joints)
     if init is not None:
         provenance["init"] = init
@@ -598,15 +602,14 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     # coordinate; the value map and σ below are fitted against the joint itself
     history = _fit_model(model, pre, X, visible_labels(Y, joints, zones), config,
                          val=(Xv, visible_labels(Yv, joints, zones)) if len(Xv) else None, progress=progress,
-                         state=state, on_epoch=on_epoch, stop_after=stop_after,
-                         exposed=exposed_inputs(ds, train_idx, pre, config.exposure, config.seed) if config.exposure else None)
+                         state=state, on_epoch=on_epoch, stop_after=stop_after, exposed=exposed)
     if stop_after is not None and len(history) < config.epochs:
         return TrainResult(out_path, None, history, {}, time.time() - t_start)
     _check_finite(model, pre, X, config)
     fb = int(config.forward_block or 0)
     if fb and len(train_idx) >= 2 * fb:
         calibration = _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx,
-                                       val=(Xv, Yv, val_idx))
+                                       val=(Xv, Yv, val_idx), exposed=exposed)
     elif len(Xv):
         calibration = _calibrate_on_validation(model, pre, X, Y, Xv, Yv, val_idx, joints, zones, config, provenance)
     else:
@@ -719,7 +722,7 @@ def _check_recipe(config: TrainConfig, val_idx: list[int]) -> None:
     if config.forward_correction not in FORWARD_CORRECTIONS:
         raise TrainError(f"forward_correction {config.forward_correction!r}: choose one of "
                          f"{', '.join(FORWARD_CORRECTIONS)}")
-    if config.exposure and not config.exposure > 1:
+    if config.exposure and not (math.isfinite(config.exposure) and config.exposure > 1):
         raise TrainError(f"--exposure {config.exposure:g}: give the largest exposure change as a power > 1 (e.g. 6), or 0 for none")
     if not 0.0 <= config.exposure_p <= 1.0:
         raise TrainError(f"--exposure-p {config.exposure_p:g}: give a probability in [0, 1]")
@@ -916,15 +919,18 @@ def _drift_line(pred: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
     return float(a), float(np.clip(k, 0.5, 2.0))
 
 
-def _forward_predict(pre, X, Y, config, joints, stop, block, progress):
-    """A model of ``config`` trained on samples ``[:stop]`` → its (values, raw σ) on ``X[block]``."""
+def _forward_predict(pre, X, Y, config, joints, stop, block, progress, exposed=None):
+    """A model of ``config`` trained on samples ``[:stop]`` (and their exposure copies ``exposed``
+    [2, N, H, W, 3], or None) → its (values, raw σ) on ``X[block]``."""
     torch.manual_seed(config.seed)
     fwd = build_model(config.arch, len(joints), pre, **config.model_options)
-    _fit_model(fwd, pre, X[:stop], Y[:stop], replace(config, forward_block=0), progress=progress)
+    _fit_model(fwd, pre, X[:stop], Y[:stop], replace(config, forward_block=0), progress=progress,
+               exposed=None if exposed is None else exposed[:, :stop])
     return predict_arrays(fwd, pre, X[block])
 
 
-def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx, val=None) -> dict:
+def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance, train_idx, val=None,
+                     exposed=None) -> dict:
     """Fit the one-block drift on a forward split and apply it to ``model`` (see ``forward_block``).
 
     The drift fitted on the newest block (by a model trained without it) is applied to
@@ -936,7 +942,7 @@ def _forward_correct(model, pre, X, Y, config, joints, fb, progress, provenance,
     training residuals (in-sample, optimistic); a warning and ``provenance["warnings"]`` say so.
     """
     method = _forward_method(config.forward_sigma, len(X), fb, provenance)
-    split = _ForwardSplit(pre, X, Y, config, joints, fb, train_idx, method == "next", progress)
+    split = _ForwardSplit(pre, X, Y, config, joints, fb, train_idx, method == "next", progress, exposed)
     off = model.out_offset.numpy().astype(float).copy()
     sc = model.out_scale.numpy().astype(float).copy()
     cal = {}
@@ -980,15 +986,17 @@ def _forward_method(method: str, n: int, fb: int, provenance: dict) -> str:
 class _ForwardSplit:
     """The forward split's readings: ``vf``/``sf`` [fb,J] (values, raw σ; rad) of a model trained
     without the newest block ``fb`` samples, on that block (labels ``yf``); with ``with_prev``
-    also ``vp`` on the block before (labels ``yp``) from a model trained without both."""
+    also ``vp`` on the block before (labels ``yp``) from a model trained without both. Those
+    models train on the same exposure copies ``exposed`` as the final one (or None)."""
 
-    def __init__(self, pre, X, Y, config, joints, fb, train_idx, with_prev: bool, progress: bool) -> None:
+    def __init__(self, pre, X, Y, config, joints, fb, train_idx, with_prev: bool, progress: bool,
+                 exposed=None) -> None:
         n = len(X)
         self.fb, self.Y = fb, Y
         self.block = index_ranges(train_idx[-fb:])
         if progress:
             print(f"forward split: training without the newest {fb} samples, scoring on them", file=sys.stderr)
-        self.vf, self.sf = _forward_predict(pre, X, Y, config, joints, n - fb, slice(n - fb, n), progress)
+        self.vf, self.sf = _forward_predict(pre, X, Y, config, joints, n - fb, slice(n - fb, n), progress, exposed)
         self.yf = Y[-fb:]
         self.prev = self.vp = self.yp = None
         if with_prev:
@@ -996,7 +1004,8 @@ class _ForwardSplit:
             if progress:
                 print(f"forward split 2: training without the newest {2 * fb} samples, its drift line on {self.prev} "
                       f"judged on {self.block}", file=sys.stderr)
-            self.vp, _ = _forward_predict(pre, X, Y, config, joints, n - 2 * fb, slice(n - 2 * fb, n - fb), progress)
+            self.vp, _ = _forward_predict(pre, X, Y, config, joints, n - 2 * fb, slice(n - 2 * fb, n - fb), progress,
+                                          exposed)
             self.yp = Y[-2 * fb:-fb]
 
     def flat_joint(self, j, name, v, s_, y, on, provenance) -> dict:
