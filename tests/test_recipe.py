@@ -153,3 +153,26 @@ def test_backtest_threads_and_seeds_reach_a_preset_that_sets_its_own(sim_data, t
     assert out["seeds"] == [3, 4]
     row = out["joints"]["b"]["per_origin"][0]
     assert len(row["seed_mae"]) == 2 and row["mae"] == pytest.approx(np.mean(row["seed_mae"]))
+
+
+def test_backtest_members_train_an_ensemble_preset_with_that_many_networks(sim_data, tmp_path, capsys):
+    """`i2j backtest --members N` trains an ensemble preset (ccr-real: five) with N networks, names
+    the recipe so, and is refused in one line for a preset that is not an ensemble or N < 2."""
+    import json
+    from pathlib import Path
+
+    from i2j.sensor.checkpoint import read_checkpoint
+
+    args = ["backtest", "--data", str(sim_data), "--origins", "100", "--horizon", "20", "--no-progress"]
+    for preset, n, msg in (("ccr-robust", "3", "not an ensemble"), ("knn", "3", "not an ensemble"),
+                           ("ccr-real", "1", "at least 2 networks")):
+        assert main(args + ["--preset", preset, "--members", n]) == 2
+        err = capsys.readouterr().err
+        assert msg in err and "--members" in err and "Traceback" not in err
+    work = tmp_path / "work"
+    assert main(args + ["--preset", "ccr-real", "--members", "2", "--window", "30", "--workdir", str(work),
+                        "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    cks = sorted(Path(work).rglob("*.pt"))
+    assert cks and all(read_checkpoint(p)["config"]["model_options"] == {"members": 2, "sigma": "both"} for p in cks)
+    assert out["recipe"] == "ccr-real x2"

@@ -27,6 +27,8 @@ def register(sub) -> None:
     p.add_argument("--workdir", help="where a network recipe's checkpoints go (default: a temporary folder)")
     p.add_argument("--seeds", help="a network recipe trained with each of these seeds (comma list, e.g. 0,1,2): "
                                    "the figures are their mean, each seed's MAE beside it (default: the preset's seed)")
+    p.add_argument("--members", type=int, help="networks of an ensemble preset (e.g. ccr-real), over the preset's "
+                                               "(its model_options' members; 'i2j train --members')")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads of a network recipe (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
@@ -59,6 +61,23 @@ def _seeds(args) -> list[int] | None:
     return seeds
 
 
+def _members(args) -> dict:
+    """``--members`` as a training override (``{}``: not given); refused for a preset that is not an ensemble."""
+    from i2j.errors import EvaluationError
+    from i2j.learn.presets import PRESETS
+
+    n = getattr(args, "members", None)
+    if n is None:
+        return {}
+    preset = PRESETS[args.preset]
+    if preset.get("arch") != "fast_ensemble":
+        raise EvaluationError(f"--members: preset {args.preset!r} is not an ensemble (arch {preset.get('arch', 'fast')}); "
+                              "give --members to an ensemble preset such as ccr-real")
+    if n < 2:
+        raise EvaluationError(f"--members {n}: an ensemble needs at least 2 networks")
+    return {"model_options": {**(preset.get("model_options") or {}), "members": int(n)}}
+
+
 def _recipes(args, workdir, seeds, name: str):
     """The recipe of each seed, named ``name`` and the seed (one recipe, the preset's seed, without
     ``--seeds``)."""
@@ -68,12 +87,13 @@ def _recipes(args, workdir, seeds, name: str):
     data = {} if getattr(args, "window", None) is None else {"window": int(args.window)}
     if data and data["window"] < 0:
         raise EvaluationError(f"--window {args.window}: give a count of samples ≥ 0 (0: all before the origin)")
+    members = _members(args)
     out = []
     for seed in seeds or [None]:
-        config = {"threads": max(1, args.threads)} | ({} if seed is None else {"seed": seed})  # over the preset's
+        config = {"threads": max(1, args.threads)} | members | ({} if seed is None else {"seed": seed})  # over the preset's
         try:
             out.append(preset_recipe(args.preset, workdir, init=getattr(args, "init", None), data=data, config=config,
-                                     label=None if seed is None else f"{name} seed {seed}"))
+                                     label=name if seed is None else f"{name} seed {seed}"))
         except ValueError as e:
             raise EvaluationError(f"--preset {args.preset}: {e}") from None
     return out
@@ -85,7 +105,7 @@ def _run(args, ds, origins, perturb, workdir):
     from i2j.evaluate.backtest import backtest as run, baseline, over_seeds, recipe_label
 
     seeds = _seeds(args)
-    name = recipe_label(args.preset, getattr(args, "init", None))
+    name = recipe_label(args.preset, getattr(args, "init", None), getattr(args, "members", None))
     recipes = _recipes(args, workdir, seeds, name)
     bar = tqdm(total=(1 + len(recipes)) * len(origins), desc="backtest", unit="origin", file=sys.stderr,
                disable=args.no_progress)
@@ -135,6 +155,7 @@ def backtest(args: argparse.Namespace) -> dict:
     command = ("i2j backtest --data DATA --origins " + ",".join(map(str, origins)) + f" --preset {args.preset}"
                + (f" --init {args.init}" if getattr(args, "init", None) else "")
                + (f" --window {args.window}" if getattr(args, "window", None) is not None else "")
+               + (f" --members {args.members}" if getattr(args, "members", None) is not None else "")
                + (f" --adapt {args.adapt}" if args.adapt else "") + (f" --perturb {args.perturb}" if perturb else "")
                + (f" --seeds {args.seeds}" if getattr(args, "seeds", None) else ""))
     s = write_report(args.report, res, base, joints, command) if args.report else summary(res, base, joints)
