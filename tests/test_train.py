@@ -607,7 +607,8 @@ def test_exposure_copies_are_the_whole_frame_under_a_drawn_power_then_resized(ba
     assert not np.array_equal(exposure_powers(range(10), 6.0, 1), p)
     pre = Preprocess(16, 12, "area", None, "bgr")
     X = load_inputs(bars, range(4), pre)
-    E = exposed_inputs(bars, range(4), pre, 6.0, 0)
+    X2, E = exposed_inputs(bars, range(4), pre, 6.0, 0)
+    assert np.array_equal(X2, X)  # the plain inputs come from the same read
     assert E.shape == (2,) + X.shape and E.dtype == np.uint8
     assert np.array_equal(E[0], pre.batch_uint8([gamma_table(1 / p[n, 0])[bars.image(n)] for n in range(4)]))
     assert E[0].astype(float).mean() < X.mean() < E[1].astype(float).mean()
@@ -643,13 +644,13 @@ def test_exposure_training_draws_the_copies_and_refuses_bad_values(bars):
 
 
 def test_a_step_swaps_samples_for_their_exposure_copies_with_the_set_probability(bars):
-    from i2j.learn.data import exposed_inputs, load_inputs
+    from i2j.learn.data import exposed_inputs
     from i2j.learn.train import _Batches
     from i2j.sensor.models import build_model
 
     cfg = TrainConfig.from_preset("default", epochs=1, seed=0, jitter=0.0, exposure=6.0, **SMALL)
     pre = cfg.preprocess()
-    X, E = load_inputs(bars, range(24), pre), exposed_inputs(bars, range(24), pre, 6.0, 0)
+    X, E = exposed_inputs(bars, range(24), pre, 6.0, 0)
     model = build_model(cfg.arch, 2, pre, **cfg.model_options)
     idx = np.arange(24)[::-1].copy()
     g = torch.Generator().manual_seed(0)

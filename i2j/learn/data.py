@@ -40,13 +40,18 @@ def parse_range(text: str | None, n: int, what: str = "range") -> list[int] | No
     return list(range(lo, hi))
 
 
+def _bar(indices: Sequence[int], progress: bool, desc: str):
+    """``indices``, behind a progress bar on stderr where ``progress``."""
+    if not progress:
+        return indices
+    from tqdm import tqdm
+
+    return tqdm(indices, desc=desc, unit="img", file=sys.stderr, leave=False)
+
+
 def load_inputs(ds, indices: Sequence[int], pre: Preprocess, progress: bool = False) -> np.ndarray:
     """Samples ``indices`` of a :class:`rig.dataset.Dataset` → uint8 [N, H, W, 3] network inputs."""
-    it = indices
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(indices, desc="load", unit="img", file=sys.stderr, leave=False)
+    it = _bar(indices, progress, "load")
     return pre.batch_uint8([ds.image(i) for i in it]) if len(indices) else pre.batch_uint8([])
 
 
@@ -67,25 +72,23 @@ def exposure_powers(indices: Sequence[int], exposure: float, seed: int) -> np.nd
 
 
 def exposed_inputs(ds, indices: Sequence[int], pre: Preprocess, exposure: float, seed: int,
-                   progress: bool = False) -> np.ndarray:
-    """uint8 ``[2, N, H, W, 3]`` network inputs of samples ``indices`` under two exposure changes each
+                   progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``(X, copies)``: uint8 ``[N, H, W, 3]`` network inputs of samples ``indices`` (as
+    :func:`load_inputs`) and ``[2, N, H, W, 3]`` the same under two exposure changes each
     (:func:`exposure_powers`): the lookup table ``floor(255 · (v / 255) ** power)`` on the whole
     frame, then the crop and resize, as a camera's exposure reaches the input. Applied after the
     resize instead, a power is what the ``gamma`` input map undoes; before it, the dark levels it
     crushes are lost before the area average, which is what the network must learn to read past.
-    Each frame is read once; only the small inputs are kept."""
+    Each frame is read once for its three inputs; only the small inputs are kept."""
     powers = exposure_powers(indices, exposure, seed)
-    out = np.zeros((2, len(indices), pre.height, pre.width, 3), np.uint8)
-    it = enumerate(indices)
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(it, total=len(indices), desc="exposure copies", unit="img", file=sys.stderr, leave=False)
-    for n, i in it:
+    X = np.zeros((len(indices), pre.height, pre.width, 3), np.uint8)
+    out = np.zeros((2,) + X.shape, np.uint8)
+    for n, i in enumerate(_bar(indices, progress, "load with exposure copies")):
         frame = ds.image(i)
+        X[n] = pre.image(frame, f"image {i}")
         for k in range(2):
-            out[k, n] = pre.batch_uint8([gamma_table(1.0 / powers[n, k])[frame]])[0]
-    return out
+            out[k, n] = pre.image(gamma_table(1.0 / powers[n, k])[frame], f"image {i}")
+    return X, out
 
 
 def index_ranges(idx: Sequence[int]) -> str:

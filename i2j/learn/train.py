@@ -585,9 +585,7 @@ def train(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: T
     _check_recipe(config, val_idx)
     zones = check_zones(config.slack, ds.joints)
     config = replace(config, slack={n: [list(z) for z in zs] for n, zs in zones.items()})
-    Y, Yv, X, Xv = _load_data(ds, config, train_idx, val_idx, pre, progress and rank == 0)
-    exposed = (exposed_inputs(ds, train_idx, pre, config.exposure, config.seed, progress and rank == 0)
-               if config.exposure else None)
+    Y, Yv, X, Xv, exposed = _load_data(ds, config, train_idx, val_idx, pre, progress and rank == 0)
     provenance = _provenance(ds, train_idx, val_idx, Y, joints)
     if init is not None:
         provenance["init"] = init
@@ -739,9 +737,10 @@ def _check_recipe(config: TrainConfig, val_idx: list[int]) -> None:
 
 
 def _load_data(ds, config: TrainConfig, train_idx: list[int], val_idx: list[int], pre: Preprocess,
-               progress: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``(Y, Yv, X, Xv)``: the labels (rad, [N,J]) of the training and validation samples
-    (``config.labels``: commanded or true) and their inputs (uint8 [N,H,W,3], as ``pre`` makes them)."""
+               progress: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """``(Y, Yv, X, Xv, exposed)``: the labels (rad, [N,J]) of the training and validation samples
+    (``config.labels``: commanded or true), their inputs (uint8 [N,H,W,3], as ``pre`` makes them)
+    and the training samples' exposure copies ([2,N,H,W,3]; None without ``config.exposure``)."""
     labels = ds.labels(true=config.labels == "true")
     used = np.concatenate([labels[train_idx], labels[val_idx]]) if val_idx else labels[train_idx]
     if not np.isfinite(used).all():
@@ -749,9 +748,12 @@ def _load_data(ds, config: TrainConfig, train_idx: list[int], val_idx: list[int]
                          "(true values exist only in simulation): train with labels='label'")
     Y = labels[train_idx]
     Yv = labels[val_idx] if val_idx else np.zeros((0, len(ds.joints)))
-    X = load_inputs(ds, train_idx, pre, progress)
+    if config.exposure:
+        X, exposed = exposed_inputs(ds, train_idx, pre, config.exposure, config.seed, progress)
+    else:
+        X, exposed = load_inputs(ds, train_idx, pre, progress), None
     Xv = load_inputs(ds, val_idx, pre, progress)
-    return Y, Yv, X, Xv
+    return Y, Yv, X, Xv, exposed
 
 
 def _provenance(ds, train_idx: list[int], val_idx: list[int], Y: np.ndarray, joints: list[str]) -> dict:
