@@ -279,3 +279,25 @@ def test_baseline_reproduces_the_issue_figures(ccr_real):
     res = backtest(CachedImages(Dataset(ccr_real)), baseline(), origins=(500, 600, 700))
     mae = [p["joints"]["b"]["mae"] for p in res["origins"]]
     np.testing.assert_allclose(mae, [0.83, 0.27, 0.57], atol=0.006)
+
+
+def test_draws_pool_each_draw_of_a_perturbation_and_draw_0_is_the_single_draw():
+    ds = CachedImages(SynthDataset(200, seed=6))
+    recipe = knn_recipe()
+    one = backtest(ds, recipe, origins=(120,), horizon=40, perturb=("occlusion",))
+    three = backtest(ds, recipe, origins=(120,), horizon=40, perturb=("occlusion",), draws=3)
+    p1, p3 = one["origins"][0], three["origins"][0]
+    assert p3["joints"] == p1["joints"] and p3["draws"] == 3 and p1["draws"] == 1  # the clean reading is read once
+    # the pooled MAE is the mean of the three draws' own MAEs (each draw d seeded (d, k, i))
+    from i2j.perturb import PERTURBATIONS, perturb as apply
+
+    k, idx = PERTURBATIONS.index("occlusion"), list(range(120, 160))
+    reader = recipe.fit(ds, list(range(120)))
+    truth = ds.labels()[idx, 1]
+    maes = [np.abs(reader.predict([apply(ds.image(i), "occlusion", np.random.default_rng([d, k, i])) for i in idx])[0][:, 1]
+                   - truth).mean() for d in range(3)]
+    assert p1["perturbed"]["occlusion"]["b"]["mae"] == pytest.approx(maes[0])
+    assert p3["perturbed"]["occlusion"]["b"]["mae"] == pytest.approx(np.mean(maes))
+    assert len(set(np.round(maes, 9))) > 1  # the draws differ: the square lands elsewhere
+    with pytest.raises(ValueError, match="draws 0"):
+        backtest(ds, recipe, origins=(120,), horizon=40, perturb=("occlusion",), draws=0)

@@ -176,3 +176,20 @@ def test_backtest_members_train_an_ensemble_preset_with_that_many_networks(sim_d
     cks = sorted(Path(work).rglob("*.pt"))
     assert cks and all(read_checkpoint(p)["config"]["model_options"] == {"members": 2, "sigma": "both"} for p in cks)
     assert out["recipe"] == "ccr-real x2"
+
+
+def test_backtest_draws_is_refused_without_perturb_and_reads_each_draw(sim_data, capsys):
+    """`i2j backtest --draws N` reads each perturbed test sample N times (its command says so); it is
+    refused in one line below 1 or without --perturb."""
+    import json
+
+    args = ["backtest", "--data", str(sim_data), "--origins", "100", "--horizon", "20", "--no-progress"]
+    for extra in (["--draws", "3"], ["--perturb", "occlusion", "--draws", "0"]):
+        assert main(args + extra) == 2
+        err = capsys.readouterr().err
+        assert "--draws" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert main(args + ["--perturb", "occlusion", "--draws", "3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["draws"] == 3 and "occlusion" in out["joints"]["b"]["perturbed"]
+    assert main(args + ["--perturb", "occlusion", "--draws", "2"]) == 0
+    assert "--perturb occlusion --draws 2" in capsys.readouterr().out  # the report's command

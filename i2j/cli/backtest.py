@@ -23,6 +23,9 @@ def register(sub) -> None:
     p.add_argument("--adapt", type=int, default=0, help="adapt on the first N frames after each origin, score the rest")
     p.add_argument("--horizon", type=int, default=100, help="frames after each origin (default 100)")
     p.add_argument("--perturb", help="also read the test blocks under the paper's perturbations: 'all' or a comma list")
+    p.add_argument("--draws", type=int, default=1, help="with --perturb: read each test sample under this many random "
+                                                       "draws of each perturbation (an occluder's place, the noise), "
+                                                       "pooled (default 1: i2j evaluate --perturb's draw)")
     p.add_argument("--report", help="folder for backtest.md, backtest.json and backtest.png")
     p.add_argument("--workdir", help="where a network recipe's checkpoints go (default: a temporary folder)")
     p.add_argument("--seeds", help="a network recipe trained with each of these seeds (comma list, e.g. 0,1,2): "
@@ -119,7 +122,9 @@ def _run(args, ds, origins, perturb, workdir):
         if args.preset == "baseline" and not perturb:
             bar.update(len(origins))
             return base, base
-        res = [run(ds, r, origins, args.horizon, args.adapt, perturb=perturb, on_origin=tick) for r in recipes]
+        draws = getattr(args, "draws", 1)
+        res = [run(ds, r, origins, args.horizon, args.adapt, perturb=perturb, on_origin=tick, draws=draws)
+               for r in recipes]
     finally:
         bar.close()
     if seeds is None:
@@ -146,6 +151,9 @@ def backtest(args: argparse.Namespace) -> dict:
     except ValueError as e:
         raise EvaluationError(f"--origins: {e}") from None
     perturb = parse_names(args.perturb) if args.perturb else []
+    draws = getattr(args, "draws", 1)
+    if draws < 1 or (draws > 1 and not perturb):
+        raise EvaluationError(f"--draws {draws}: give a count ≥ 1, and more than 1 only with --perturb")
     import torch
 
     torch.set_num_threads(max(1, args.threads))
@@ -157,8 +165,11 @@ def backtest(args: argparse.Namespace) -> dict:
                + (f" --window {args.window}" if getattr(args, "window", None) is not None else "")
                + (f" --members {args.members}" if getattr(args, "members", None) is not None else "")
                + (f" --adapt {args.adapt}" if args.adapt else "") + (f" --perturb {args.perturb}" if perturb else "")
+               + (f" --draws {draws}" if draws > 1 else "")
                + (f" --seeds {args.seeds}" if getattr(args, "seeds", None) else ""))
     s = write_report(args.report, res, base, joints, command) if args.report else summary(res, base, joints)
+    if perturb:
+        s["draws"] = draws  # each perturbed test sample read this many times, pooled
     if not args.json:
         print(markdown(res, base, joints, command))
         s["_printed"] = True

@@ -86,22 +86,30 @@ def check_origins(origins: Sequence[int], n: int, horizon: int, adapt: int) -> l
     return out
 
 
-def _score(reader, ds, test_idx: list[int], perturb: Sequence[str]) -> dict:
-    """The reader on ``test_idx``, clean and under each perturbation: ``{condition: (value, σ)}``."""
+def _score(reader, ds, test_idx: list[int], perturb: Sequence[str], draws: int = 1) -> dict:
+    """The reader on ``test_idx``, clean and under each perturbation: ``{condition: (value, σ)}``,
+    ``[N, J]`` clean and ``[draws·N, J]`` perturbed (draw ``d`` of sample ``i`` under perturbation
+    ``k`` seeded ``(d, k, i)``: draw 0 is ``i2j evaluate --perturb``'s, draws in order)."""
     from i2j.perturb import PERTURBATIONS, perturb as apply
 
     images = [ds.image(i) for i in test_idx]
     out = {"clean": reader.predict(images)}
     for name in perturb:
         k = PERTURBATIONS.index(name)
-        out[name] = reader.predict([apply(im, name, np.random.default_rng([0, k, i])) for im, i in zip(images, test_idx)])
+        reads = [reader.predict([apply(im, name, np.random.default_rng([d, k, i])) for im, i in zip(images, test_idx)])
+                 for d in range(draws)]
+        out[name] = tuple(None if r[0] is None else np.concatenate(r) for r in zip(*reads))
     return out
 
 
 def run_origin(ds, recipe: Recipe, origin: int, horizon: int = 100, adapt: int = 0, start: int = 0,
-               perturb: Sequence[str] = ()) -> dict:
+               perturb: Sequence[str] = (), draws: int = 1) -> dict:
     """One origin: fit on ``start … origin−1``, adapt on the next ``adapt``, score on the rest
-    (and under each of ``perturb``: ``"perturbed": {name: per-joint figures}``)."""
+    (and under each of ``perturb``: ``"perturbed": {name: per-joint figures}``, over ``draws``
+    random draws of the perturbation per sample: an occluder's place moves the error by more than
+    the targets' margins, so one draw a sample is a noisy estimate)."""
+    if draws < 1:
+        raise ValueError(f"draws {draws}: read each perturbed sample at least once")
     train_idx = list(range(start, origin))
     stop = min(len(ds), origin + horizon)
     adapt_idx = list(range(origin, origin + adapt))
@@ -116,7 +124,7 @@ def run_origin(ds, recipe: Recipe, origin: int, horizon: int = 100, adapt: int =
         t1 = time.perf_counter()
         reader = recipe.adapt(reader, ds, adapt_idx, train_idx)
         adapt_s = time.perf_counter() - t1
-    read = _score(reader, ds, test_idx, perturb)
+    read = _score(reader, ds, test_idx, perturb, draws)
     truth = np.asarray(ds.labels(), np.float64)[test_idx]
     value, sigma = read.pop("clean")
     out = {"origin": origin, "train": [start, origin], "adapt": [origin, origin + adapt] if adapt else None,
@@ -124,19 +132,22 @@ def run_origin(ds, recipe: Recipe, origin: int, horizon: int = 100, adapt: int =
            "joints": per_joint(value, sigma, truth, list(ds.joints)),
            "pred": np.asarray(value, np.float64), "sigma": None if sigma is None else np.asarray(sigma, np.float64)}
     if perturb:
-        out["perturbed"] = {c: per_joint(v, s, truth, list(ds.joints)) for c, (v, s) in read.items()}
+        many = np.tile(truth, (draws, 1))
+        out["perturbed"] = {c: per_joint(v, s, many, list(ds.joints)) for c, (v, s) in read.items()}
+        out["draws"] = int(draws)
     return out
 
 
 def backtest(ds, recipe: Recipe, origins: Sequence[int] = (500, 600, 700), horizon: int = 100,
-             adapt: int = 0, start: int = 0, perturb: Sequence[str] = (), on_origin=None) -> dict:
+             adapt: int = 0, start: int = 0, perturb: Sequence[str] = (), on_origin=None, draws: int = 1) -> dict:
     """Run ``recipe`` at every origin. Returns ``{"recipe", "adapt", "horizon", "origins": [per
     origin :func:`run_origin`], "mean": {joint: {key: mean over origins}}}`` (and with ``perturb``
-    ``"mean_perturbed": {name: {joint: {key: mean}}}``). ``on_origin(result)`` is called after each."""
+    ``"mean_perturbed": {name: {joint: {key: mean}}}``, each perturbed sample read ``draws`` times).
+    ``on_origin(result)`` is called after each."""
     origins = check_origins(origins, len(ds), horizon, adapt)
     per = []
     for o in origins:
-        per.append(run_origin(ds, recipe, o, horizon, adapt, start, perturb))
+        per.append(run_origin(ds, recipe, o, horizon, adapt, start, perturb, draws))
         if on_origin is not None:
             on_origin(per[-1])
     return _with_means({"recipe": recipe.name, "adapt": adapt, "horizon": horizon, "origins": per})
