@@ -139,6 +139,9 @@ def _occlusion(img: np.ndarray, rng: np.random.Generator, side_at_1080x720: floa
     return out
 
 
+#: the perturbations that draw from their generator (a gamma change is one lookup table: the same every time)
+RANDOM = frozenset({"gaussian", "speckle", "impulse", "occlusion"})
+
 _FUNCS: dict[str, Callable[..., np.ndarray]] = {
     "gaussian": _gaussian,
     "speckle": _speckle,

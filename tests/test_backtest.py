@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from i2j.evaluate.backtest import (CachedImages, Recipe, backtest, baseline, check_origins, knn_recipe, meets_targets, over_seeds,
-                                   ratios, table)
+from i2j.evaluate.backtest import (KEYS, CachedImages, Recipe, backtest, baseline, check_origins, knn_recipe, meets_targets,
+                                   over_seeds, ratios, table)
 from i2j.learn.knn_fit import adapt_knn, dedrift_labels, fit_knn, fit_sigma, running_mean
 from i2j.sensor.knn import KnnFeatures, feature, features, knn_values, neighbours
 
@@ -301,3 +301,35 @@ def test_draws_pool_each_draw_of_a_perturbation_and_draw_0_is_the_single_draw():
     assert len(set(np.round(maes, 9))) > 1  # the draws differ: the square lands elsewhere
     with pytest.raises(ValueError, match="draws 0"):
         backtest(ds, recipe, origins=(120,), horizon=40, perturb=("occlusion",), draws=0)
+    with pytest.raises(ValueError, match="needs perturbations"):
+        backtest(ds, recipe, origins=(120,), horizon=40, draws=2)
+    # the count travels with the result, through the seeds' mean, into the summary; mixed counts are refused
+    assert three["draws"] == 3 and over_seeds([three, three], [0, 1])["draws"] == 3
+    with pytest.raises(ValueError, match="draws"):
+        over_seeds([one, three], [0, 1])
+    from i2j.evaluate.backtest_report import summary
+
+    assert summary(three, one, ["a", "b"])["draws"] == 3
+
+
+def test_a_perturbation_without_randomness_is_read_once_whatever_the_draws():
+    ds = CachedImages(SynthDataset(160, seed=7))
+    calls = []
+
+    class Counting:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def predict(self, images):
+            calls.append(len(images))
+            return self.inner.predict(images)
+
+    recipe = knn_recipe()
+    counted = Recipe("counted", lambda d, idx: Counting(recipe.fit(d, idx)))
+    one = backtest(ds, counted, origins=(120,), horizon=40, perturb=("gamma_0.2",))
+    calls.clear()
+    four = backtest(ds, counted, origins=(120,), horizon=40, perturb=("gamma_0.2",), draws=4)
+    assert len(calls) == 2  # clean once, the gamma change once (not four times)
+    for j in ("a", "b"):  # the same figures (a count of samples, if any, is four times the reads)
+        f4, f1 = four["origins"][0]["perturbed"]["gamma_0.2"][j], one["origins"][0]["perturbed"]["gamma_0.2"][j]
+        assert {k: f4[k] for k in KEYS} == pytest.approx({k: f1[k] for k in KEYS})

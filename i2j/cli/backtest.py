@@ -151,9 +151,13 @@ def backtest(args: argparse.Namespace) -> dict:
     except ValueError as e:
         raise EvaluationError(f"--origins: {e}") from None
     perturb = parse_names(args.perturb) if args.perturb else []
+    from i2j.evaluate.backtest import check_draws
+
     draws = getattr(args, "draws", 1)
-    if draws < 1 or (draws > 1 and not perturb):
-        raise EvaluationError(f"--draws {draws}: give a count ≥ 1, and more than 1 only with --perturb")
+    try:
+        check_draws(draws, perturb)
+    except ValueError as e:
+        raise EvaluationError(f"--draws {draws!r}: give a whole number ≥ 1, and more than 1 only with --perturb") from None
     import torch
 
     torch.set_num_threads(max(1, args.threads))
@@ -168,8 +172,6 @@ def backtest(args: argparse.Namespace) -> dict:
                + (f" --draws {draws}" if draws > 1 else "")
                + (f" --seeds {args.seeds}" if getattr(args, "seeds", None) else ""))
     s = write_report(args.report, res, base, joints, command) if args.report else summary(res, base, joints)
-    if perturb:
-        s["draws"] = draws  # each perturbed test sample read this many times, pooled
     if not args.json:
         print(markdown(res, base, joints, command))
         s["_printed"] = True

@@ -72,6 +72,15 @@ class CachedImages:
             yield self.image(i)
 
 
+def check_draws(draws: int, perturb: Sequence[str]) -> int:
+    """``draws`` as an int: at least 1, and more than 1 only with perturbations to draw."""
+    if isinstance(draws, bool) or not isinstance(draws, (int, np.integer)) or draws < 1:
+        raise ValueError(f"draws {draws!r}: give a whole number ≥ 1 (reads of each perturbed sample)")
+    if draws > 1 and not perturb:
+        raise ValueError(f"draws {draws}: more than one draw needs perturbations to read")
+    return int(draws)
+
+
 def check_origins(origins: Sequence[int], n: int, horizon: int, adapt: int) -> list[int]:
     """The origins as ints, each with at least one sample before it and one to score after."""
     out = [int(o) for o in origins]
@@ -89,16 +98,18 @@ def check_origins(origins: Sequence[int], n: int, horizon: int, adapt: int) -> l
 def _score(reader, ds, test_idx: list[int], perturb: Sequence[str], draws: int = 1) -> dict:
     """The reader on ``test_idx``, clean and under each perturbation: ``{condition: (value, σ)}``,
     ``[N, J]`` clean and ``[draws·N, J]`` perturbed (draw ``d`` of sample ``i`` under perturbation
-    ``k`` seeded ``(d, k, i)``: draw 0 is ``i2j evaluate --perturb``'s, draws in order)."""
-    from i2j.perturb import PERTURBATIONS, perturb as apply
+    ``k`` seeded ``(d, k, i)``: draw 0 is ``i2j evaluate --perturb``'s, draws in order; a
+    perturbation without randomness, :data:`i2j.perturb.RANDOM`, is read once and repeated)."""
+    from i2j.perturb import PERTURBATIONS, RANDOM, perturb as apply
 
     images = [ds.image(i) for i in test_idx]
     out = {"clean": reader.predict(images)}
     for name in perturb:
         k = PERTURBATIONS.index(name)
         reads = [reader.predict([apply(im, name, np.random.default_rng([d, k, i])) for im, i in zip(images, test_idx)])
-                 for d in range(draws)]
-        out[name] = tuple(None if r[0] is None else np.concatenate(r) for r in zip(*reads))
+                 for d in range(draws if name in RANDOM else 1)]
+        reads = reads * (draws // len(reads))
+        out[name] = tuple(None if any(x is None for x in r) else np.concatenate(r) for r in zip(*reads))
     return out
 
 
@@ -108,8 +119,7 @@ def run_origin(ds, recipe: Recipe, origin: int, horizon: int = 100, adapt: int =
     (and under each of ``perturb``: ``"perturbed": {name: per-joint figures}``, over ``draws``
     random draws of the perturbation per sample: an occluder's place moves the error by more than
     the targets' margins, so one draw a sample is a noisy estimate)."""
-    if draws < 1:
-        raise ValueError(f"draws {draws}: read each perturbed sample at least once")
+    check_draws(draws, perturb)
     train_idx = list(range(start, origin))
     stop = min(len(ds), origin + horizon)
     adapt_idx = list(range(origin, origin + adapt))
@@ -145,12 +155,14 @@ def backtest(ds, recipe: Recipe, origins: Sequence[int] = (500, 600, 700), horiz
     ``"mean_perturbed": {name: {joint: {key: mean}}}``, each perturbed sample read ``draws`` times).
     ``on_origin(result)`` is called after each."""
     origins = check_origins(origins, len(ds), horizon, adapt)
+    draws = check_draws(draws, perturb)
     per = []
     for o in origins:
         per.append(run_origin(ds, recipe, o, horizon, adapt, start, perturb, draws))
         if on_origin is not None:
             on_origin(per[-1])
-    return _with_means({"recipe": recipe.name, "adapt": adapt, "horizon": horizon, "origins": per})
+    out = {"recipe": recipe.name, "adapt": adapt, "horizon": horizon, "origins": per}
+    return _with_means(out | ({"draws": draws} if perturb else {}))
 
 
 def _with_means(out: dict) -> dict:
@@ -177,9 +189,9 @@ def over_seeds(results: Sequence[dict], seeds: Sequence[int]) -> dict:
     the next block ±0.05–0.15 rad differently from seed to seed: one seed cannot choose a recipe)."""
     if len(results) != len(seeds) or not results:
         raise ValueError(f"{len(results)} results for seeds {list(seeds)}: give one result per seed")
-    tests = {tuple(tuple(p["test"]) for p in r["origins"]) for r in results}
+    tests = {(tuple(tuple(p["test"]) for p in r["origins"]), r.get("draws")) for r in results}
     if len(tests) != 1:
-        raise ValueError("the seeds' results were run on different protocols (origins, horizon or adapt)")
+        raise ValueError("the seeds' results were run on different protocols (origins, horizon, adapt or draws)")
     per = []
     for ps in zip(*(r["origins"] for r in results)):
         o = {k: ps[0][k] for k in ("origin", "train", "adapt", "test")}
@@ -190,8 +202,9 @@ def over_seeds(results: Sequence[dict], seeds: Sequence[int]) -> dict:
         if "perturbed" in ps[0]:
             o["perturbed"] = {c: _mean_figures([p["perturbed"][c] for p in ps]) for c in ps[0]["perturbed"]}
         per.append(o)
-    return _with_means({"recipe": results[0]["recipe"], "adapt": results[0]["adapt"],
-                        "horizon": results[0]["horizon"], "seeds": [int(s) for s in seeds], "origins": per})
+    draws = {"draws": results[0]["draws"]} if "draws" in results[0] else {}
+    return _with_means({"recipe": results[0]["recipe"], "adapt": results[0]["adapt"], "horizon": results[0]["horizon"],
+                        "seeds": [int(s) for s in seeds], "origins": per} | draws)
 
 
 def ratios(result: dict, baseline: dict, joint: str = "b") -> list[float]:

@@ -61,6 +61,8 @@ def summary(res: dict, base: dict, joints: Sequence[str]) -> dict:
            "origins": [p["origin"] for p in res["origins"]], "joints": {}}
     if "seeds" in res:
         out["seeds"] = list(res["seeds"])
+    if "draws" in res:
+        out["draws"] = int(res["draws"])  # each perturbed test sample read this many times, pooled
     for j in joints:
         rows = _origin_rows(res, base, j)
         out["joints"][j] = {"per_origin": rows,
