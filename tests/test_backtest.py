@@ -314,18 +314,15 @@ def test_draws_pool_each_draw_of_a_perturbation_and_draw_0_is_the_single_draw():
 
 def test_a_perturbation_without_randomness_is_read_once_whatever_the_draws():
     ds = CachedImages(SynthDataset(160, seed=7))
-    calls = []
+    from types import SimpleNamespace
 
-    class Counting:
-        def __init__(self, inner):
-            self.inner = inner
+    calls, recipe = [], knn_recipe()
 
-        def predict(self, images):
-            calls.append(len(images))
-            return self.inner.predict(images)
+    def counting(d, idx):  # the kNN reader, each predict call counted
+        reader = recipe.fit(d, idx)
+        return SimpleNamespace(predict=lambda images: (calls.append(len(images)), reader.predict(images))[1])
 
-    recipe = knn_recipe()
-    counted = Recipe("counted", lambda d, idx: Counting(recipe.fit(d, idx)))
+    counted = Recipe("counted", counting)
     one = backtest(ds, counted, origins=(120,), horizon=40, perturb=("gamma_0.2",))
     calls.clear()
     four = backtest(ds, counted, origins=(120,), horizon=40, perturb=("gamma_0.2",), draws=4)
