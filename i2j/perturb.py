@@ -139,9 +139,6 @@ def _occlusion(img: np.ndarray, rng: np.random.Generator, side_at_1080x720: floa
     return out
 
 
-#: the perturbations that draw from their generator (a gamma change is one lookup table: the same every time)
-RANDOM = frozenset({"gaussian", "speckle", "impulse", "occlusion"})
-
 _FUNCS: dict[str, Callable[..., np.ndarray]] = {
     "gaussian": _gaussian,
     "speckle": _speckle,
@@ -150,6 +147,9 @@ _FUNCS: dict[str, Callable[..., np.ndarray]] = {
     "gamma_2": _gamma,
     "occlusion": _occlusion,
 }
+
+#: the perturbations that draw from their generator (a gamma change is one lookup table: the same every time)
+RANDOM = frozenset(name for name, f in _FUNCS.items() if f is not _gamma)
 
 
 def parse_names(spec: str | list[str] | tuple[str, ...] | None) -> list[str]:
