@@ -52,6 +52,50 @@ def test_the_window_trains_on_the_newest_and_sigma_is_scaled_on_forward_errors(s
     np.testing.assert_array_equal(moved[:60], ds.labels()[:60])
 
 
+def test_pretrain_trains_on_every_sample_given_then_the_window_from_it(sim_data, tmp_path, monkeypatch):
+    import torch
+
+    import i2j.learn.recipe as recipe
+    from i2j.learn.recipe import WindowFit, train_preset
+    from i2j.learn.train import TrainConfig
+    from i2j.sensor.checkpoint import read_checkpoint
+    from rig.dataset import Dataset
+
+    torch.set_num_threads(1)
+    ds = Dataset(sim_data)
+    cfg = TrainConfig.from_preset("ccr-robust", joints=list(ds.joints), epochs=1, exposure=0.0, input={
+        "width": 32, "height": 32, "interpolation": "area", "crop": None, "color": "bgr", "mean": None, "std": None})
+    seen, real = [], recipe.pretrain
+
+    def spy(ds_, idx, config, how, out, cache=None):
+        seen.append((idx[0], idx[-1] + 1, how.pretrain))
+        return real(ds_, idx, config, how, out, cache)
+
+    monkeypatch.setattr(recipe, "pretrain", spy)
+    how = WindowFit(window=30, dedrift=5, sigma_calib=15, sigma_history=2, pretrain=2)
+    res = train_preset(ds, list(range(10, 100)), None, cfg, how, tmp_path / "m.pt", progress=False)
+    # pre-trained on every sample given, and at each of σ's pseudo-origins only on the samples before it
+    assert seen == [(10, 100, 2), (10, 85, 2), (10, 70, 2)]
+    d = read_checkpoint(tmp_path / "m.pt")
+    assert d["provenance"]["train_range"] == "70:100" and d["provenance"]["recipe"]["pretrain"] == 2
+    assert d["provenance"]["init"]["train_range"] == "10:100" and "pre-trained by the recipe" in d["provenance"]["init"]["checkpoint"]
+    assert d["config"]["init"] is None  # the pre-training's file was temporary: no path is kept
+    assert d["config"]["transfer_fraction"] == 0.0  # the window's epochs all at the fine-tuning rate
+    plain = train_preset(ds, list(range(10, 100)), None, cfg, WindowFit(window=30, dedrift=5), tmp_path / "p.pt",
+                         progress=False)
+    p = read_checkpoint(tmp_path / "p.pt")["state_dict"]
+    assert any(not torch.equal(v, p[k]) for k, v in d["state_dict"].items() if v.is_floating_point())
+    assert np.isfinite(res.sensor.predict([ds.image(0)])[0]).all()
+    # the older samples with a joint held outside the window's range (another set-up) are left out
+    from i2j.learn.recipe import Relabelled, pretrain_samples
+
+    y = ds.labels()
+    other = Relabelled(ds, range(10, 40), np.c_[np.full(30, y[:, 0].max() + 1.0), y[10:40, 1]])
+    lo, hi = y[70:100].min(0) - 1e-6, y[70:100].max(0) + 1e-6  # the window's range, each joint
+    inside = [i for i in range(40, 100) if ((y[i] >= lo) & (y[i] <= hi)).all()]
+    assert pretrain_samples(other, list(range(10, 100)), how) == inside and len(inside) >= 30
+
+
 def test_a_plain_preset_is_a_plain_training(sim_data, tmp_path):
     from i2j.learn.recipe import WindowFit, train_preset
     from i2j.learn.train import TrainConfig
@@ -193,3 +237,22 @@ def test_backtest_draws_is_refused_without_perturb_and_reads_each_draw(sim_data,
     assert out["draws"] == 3 and "occlusion" in out["joints"]["b"]["perturbed"]
     assert main(args + ["--perturb", "occlusion", "--draws", "2"]) == 0
     assert "--perturb occlusion --draws 2" in capsys.readouterr().out  # the report's command
+
+
+def test_backtest_start_and_pretrain_are_checked_and_reach_the_protocol(sim_data, capsys):
+    """`i2j backtest --start S` trains on samples from S on (its command says so); --start at or
+    after an origin, a negative --pretrain, and --pretrain on a nearest-neighbour reader are one line each."""
+    args = ["backtest", "--data", str(sim_data), "--origins", "80,100", "--horizon", "20", "--no-progress"]
+    for extra, msg in ((["--start", "80"], "--start 80"), (["--start", "-1"], "--start -1"),
+                       (["--preset", "ccr-real", "--pretrain", "-1"], "--pretrain -1"),
+                       (["--preset", "knn", "--pretrain", "5"], "no network to pre-train")):
+        assert main(args + extra) == 2
+        err = capsys.readouterr().err
+        assert msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert main(args + ["--start", "40"]) == 0
+    assert "--origins 80,100 --preset knn --start 40" in capsys.readouterr().out  # the report's command
+    from i2j.evaluate.backtest import backtest, baseline
+    from rig.dataset import Dataset
+
+    res = backtest(Dataset(sim_data), baseline(), (80, 100), horizon=20, start=40)
+    assert [p["train"] for p in res["origins"]] == [[40, 80], [40, 100]]

@@ -20,6 +20,11 @@ def register(sub) -> None:
                                                   "(e.g. pre-trained on the simulated rig; 'i2j train --init')")
     p.add_argument("--window", type=int, help="a network recipe trains on the newest N samples before each origin "
                                               "(0: all; default: the preset's)")
+    p.add_argument("--pretrain", type=int, metavar="EPOCHS", help="a network recipe first trains this many epochs on "
+                   "every sample before the origin in its window's label range, then its window from those weights "
+                   "(0: off; default: the preset's)")
+    p.add_argument("--start", type=int, default=0, help="train only on samples from this index on (e.g. the first "
+                                                        "photograph of the rig's current set-up; default 0)")
     p.add_argument("--adapt", type=int, default=0, help="adapt on the first N frames after each origin, score the rest")
     p.add_argument("--horizon", type=int, default=100, help="frames after each origin (default 100)")
     p.add_argument("--perturb", help="also read the test blocks under the paper's perturbations: 'all' or a comma list")
@@ -87,9 +92,16 @@ def _recipes(args, workdir, seeds, name: str):
     from i2j.errors import EvaluationError
     from i2j.evaluate.backtest import preset_recipe
 
-    data = {} if getattr(args, "window", None) is None else {"window": int(args.window)}
-    if data and data["window"] < 0:
+    data = {k: int(getattr(args, k)) for k in ("window", "pretrain") if getattr(args, k, None) is not None}
+    if data.get("window", 0) < 0:
         raise EvaluationError(f"--window {args.window}: give a count of samples ≥ 0 (0: all before the origin)")
+    if data.get("pretrain", 0) < 0:
+        raise EvaluationError(f"--pretrain {args.pretrain}: give a count of epochs ≥ 0 (0: no pre-training)")
+    from i2j.learn.presets import PRESETS
+
+    if data.get("pretrain") and PRESETS[args.preset].get("arch") == "knn":
+        raise EvaluationError(f"--pretrain: preset {args.preset!r} is a nearest-neighbour reader, with no network to "
+                              "pre-train; give --pretrain to a network preset")
     members = _members(args)
     out = []
     for seed in seeds or [None]:
@@ -118,12 +130,13 @@ def _run(args, ds, origins, perturb, workdir):
         bar.update(1)
 
     try:
-        base = run(ds, baseline(), origins, args.horizon, args.adapt, on_origin=tick)
+        start = getattr(args, "start", 0)
+        base = run(ds, baseline(), origins, args.horizon, args.adapt, start, on_origin=tick)
         if args.preset == "baseline" and not perturb:
             bar.update(len(origins))
             return base, base
         draws = getattr(args, "draws", 1)
-        res = [run(ds, r, origins, args.horizon, args.adapt, perturb=perturb, on_origin=tick, draws=draws)
+        res = [run(ds, r, origins, args.horizon, args.adapt, start, perturb=perturb, on_origin=tick, draws=draws)
                for r in recipes]
     finally:
         bar.close()
@@ -150,6 +163,9 @@ def backtest(args: argparse.Namespace) -> dict:
         check_origins(origins, len(ds), args.horizon, args.adapt)
     except ValueError as e:
         raise EvaluationError(f"--origins: {e}") from None
+    if not 0 <= args.start < min(origins):
+        raise EvaluationError(f"--start {args.start}: give a sample index ≥ 0 before every origin (the first is "
+                              f"{min(origins)})")
     perturb = parse_names(args.perturb) if args.perturb else []
     from i2j.evaluate.backtest import check_draws
 
@@ -167,6 +183,8 @@ def backtest(args: argparse.Namespace) -> dict:
     command = ("i2j backtest --data DATA --origins " + ",".join(map(str, origins)) + f" --preset {args.preset}"
                + (f" --init {args.init}" if getattr(args, "init", None) else "")
                + (f" --window {args.window}" if getattr(args, "window", None) is not None else "")
+               + (f" --pretrain {args.pretrain}" if getattr(args, "pretrain", None) is not None else "")
+               + (f" --start {args.start}" if getattr(args, "start", 0) else "")
                + (f" --members {args.members}" if getattr(args, "members", None) is not None else "")
                + (f" --adapt {args.adapt}" if args.adapt else "") + (f" --perturb {args.perturb}" if perturb else "")
                + (f" --draws {draws}" if draws > 1 else "")

@@ -90,8 +90,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 #: ``window`` (the newest N before the end; 0: all), ``dedrift`` (labels de-drifted over N a side;
 #: 0: off), ``sigma_calib`` and ``sigma_history`` (σ scaled on the forward errors of the same recipe
 #: at ``sigma_history`` pseudo-origins ``sigma_calib`` samples apart, 2σ holding ``sigma_cover`` of
-#: them, default 0.95; 0: off)
-DATA_KEYS = ("window", "dedrift", "sigma_calib", "sigma_history", "sigma_cover")
+#: them, default 0.95; 0: off), ``pretrain`` (epochs of a pre-training on every sample given whose labels
+#: lie in the window's range, labels de-drifted, that the window's training then starts from at
+#: the fine-tuning rate; 0: off)
+DATA_KEYS = ("window", "dedrift", "sigma_calib", "sigma_history", "sigma_cover", "pretrain")
 #: keys of a preset that are not TrainConfig fields but resolved into them (or, DATA_KEYS, read by
 #: the recipe around the training)
 RECIPE_KEYS = ("input_size", "crop", "equalize") + DATA_KEYS

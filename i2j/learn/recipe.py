@@ -6,7 +6,8 @@ on the newest N samples given), ``dedrift`` (their labels moved to the rig's sta
 ``sigma_history`` (σ's scale fitted so that 2σ holds ``sigma_cover``, default 95 %, of the errors the same recipe makes on
 the next ``sigma_calib`` samples after each of ``sigma_history`` pseudo-origins inside the data —
 what the next block will suffer, drift included; the model's own validation or training
-residuals ignore the drift). The research behind it: docs/journal/backtest.md. Arch ``knn``
+residuals ignore the drift), and ``pretrain`` (first train on every sample given in the window's
+label range, the older ones too, then train the window from those weights). The research behind it: docs/journal/backtest.md. Arch ``knn``
 presets are fitted by :func:`i2j.learn.knn_fit.train_knn`; :func:`train_preset` dispatches.
 """
 
@@ -14,7 +15,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -59,6 +60,7 @@ class WindowFit:
     sigma_calib: int = 0
     sigma_history: int = 0
     sigma_cover: float = SIGMA_COVER
+    pretrain: int = 0
 
     def samples(self, train_idx: Sequence[int]) -> list[int]:
         return list(train_idx[-self.window:]) if self.window else list(train_idx)
@@ -79,10 +81,39 @@ def dedrifted(ds, idx: Sequence[int], m: int, cache: dict | None = None):
 def fit_window(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit, out, progress: bool = False,
                cache: dict | None = None) -> TrainResult:
     """One training of ``config`` on ``how``'s window of ``train_idx`` (labels de-drifted), σ
-    as :func:`i2j.learn.train.train` fits it (training residuals: no validation set)."""
+    as :func:`i2j.learn.train.train` fits it (training residuals: no validation set). With
+    ``how.pretrain``: first :func:`pretrain` on the samples of ``train_idx`` in the window's label
+    range (:func:`pretrain_samples`); the window's
+    training starts from those weights, all its epochs at ``config.lr_finetune``."""
     idx = how.samples(train_idx)
+    if not how.pretrain:
+        data = dedrifted(ds, idx, how.dedrift, cache) if how.dedrift else ds
+        return train(data, idx, None, config, out=out, progress=progress)
+    with tempfile.TemporaryDirectory() as tmp:
+        pre = pretrain(ds, train_idx, config, how, Path(tmp) / "pretrained.pt", cache)
+        warm = replace(config, init=str(pre), transfer_fraction=0.0)
+        return fit_window(ds, train_idx, warm, replace(how, pretrain=0), out, progress, cache)
+
+
+def pretrain_samples(ds, train_idx: Sequence[int], how: WindowFit) -> list[int]:
+    """The samples of ``train_idx`` a pre-training uses: those whose every label lies within the
+    range of the window's labels (the rig's operating range now; an older set-up with a joint held
+    elsewhere, e.g. the real photographs 1–399 with joint a at 9.5–10.7 rad, is left out)."""
+    y = np.asarray(ds.labels(), np.float64)
+    win = y[how.samples(train_idx)]
+    lo, hi = win.min(0) - 1e-6, win.max(0) + 1e-6
+    return [i for i in train_idx if ((y[i] >= lo) & (y[i] <= hi)).all()]
+
+
+def pretrain(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit, out: Path,
+             cache: dict | None = None) -> Path:
+    """``config`` trained for ``how.pretrain`` epochs on :func:`pretrain_samples` of ``train_idx``
+    (the older ones teach the look of the arm; labels de-drifted over ``how.dedrift`` a side, so
+    each is moved to the rig's state at the newest) → the checkpoint ``out``."""
+    idx = pretrain_samples(ds, train_idx, how)
     data = dedrifted(ds, idx, how.dedrift, cache) if how.dedrift else ds
-    return train(data, idx, None, config, out=out, progress=progress)
+    train(data, idx, None, replace(config, epochs=int(how.pretrain)), out=out, progress=False)
+    return out
 
 
 #: Shares at which the forward errors' |error| / σ is recorded in the calibration (``forward_z``).
@@ -128,7 +159,7 @@ def _refuse_unused(config: TrainConfig, how: WindowFit, val_idx: Sequence[int] |
     validation set) and resume nothing."""
     if config.arch == KNN_ARCH:
         what, fits = "the nearest-neighbour reader (arch knn)", "is fitted in one step, with no training to resume"
-    elif how.window or how.dedrift or how.sigma_history:
+    elif how.window or how.dedrift or how.sigma_history or how.pretrain:
         what, fits = f"preset {config.preset!r}", "runs its trainings afresh (its window's, and one per pseudo-origin of σ)"
     else:
         return
@@ -157,7 +188,7 @@ def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, co
         d, _ = train_knn(ds, train_idx, config.model_options, out, progress)
         return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), [], d["calibration"],
                            time.time() - t0)
-    if not (how.window or how.dedrift or how.sigma_history):
+    if not (how.window or how.dedrift or how.sigma_history or how.pretrain):
         return train(ds, train_idx, val_idx, config, out=out, progress=progress, resume=resume)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(out) if out else Path(tmp) / "model.pt"
@@ -178,7 +209,12 @@ def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, co
                          on=f"forward errors at {how.sigma_history} pseudo-origins {how.sigma_calib} apart ({n} errors, "
                             f"2σ holding {100 * how.sigma_cover:.0f} %)")
         d["provenance"]["recipe"] = {"window": how.window, "dedrift": how.dedrift, "sigma_calib": how.sigma_calib,
-                                     "sigma_history": how.sigma_history, "sigma_cover": how.sigma_cover}
+                                     "sigma_history": how.sigma_history, "sigma_cover": how.sigma_cover,
+                                     "pretrain": how.pretrain}
+        if how.pretrain:  # the pre-training's file was temporary: say what it was, not where
+            d["config"]["init"] = config.init
+            d["provenance"]["init"] = d["provenance"].get("init", {}) | {"checkpoint": f"pre-trained by the recipe "
+                                                                         f"({how.pretrain} epochs on the samples in the window's label range)"}
         if out:
             save_checkpoint(path, d)
         return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), res.history,
