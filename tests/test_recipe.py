@@ -55,7 +55,10 @@ def test_the_window_trains_on_the_newest_and_sigma_is_scaled_on_forward_errors(s
 def test_pretrain_trains_on_every_sample_given_then_the_window_from_it(sim_data, tmp_path, monkeypatch):
     import torch
 
+    from dataclasses import replace
+
     import i2j.learn.recipe as recipe
+    from i2j.errors import TrainError
     from i2j.learn.recipe import WindowFit, train_preset
     from i2j.learn.train import TrainConfig
     from i2j.sensor.checkpoint import read_checkpoint
@@ -65,35 +68,50 @@ def test_pretrain_trains_on_every_sample_given_then_the_window_from_it(sim_data,
     ds = Dataset(sim_data)
     cfg = TrainConfig.from_preset("ccr-robust", joints=list(ds.joints), epochs=1, exposure=0.0, input={
         "width": 32, "height": 32, "interpolation": "area", "crop": None, "color": "bgr", "mean": None, "std": None})
-    seen, real = [], recipe.pretrain
+    seen, real = [], recipe.train
 
-    def spy(ds_, idx, config, how, out, cache=None):
-        seen.append((idx[0], idx[-1] + 1, how.pretrain))
-        return real(ds_, idx, config, how, out, cache)
+    def spy(data, idx, val, config, **kw):  # every training the recipe runs: its samples, epochs, start
+        seen.append((list(idx), config.epochs, config.init is not None, config.transfer_fraction))
+        return real(data, idx, val, config, **kw)
 
-    monkeypatch.setattr(recipe, "pretrain", spy)
+    monkeypatch.setattr(recipe, "train", spy)
     how = WindowFit(window=30, dedrift=5, sigma_calib=15, sigma_history=2, pretrain=2)
     res = train_preset(ds, list(range(10, 100)), None, cfg, how, tmp_path / "m.pt", progress=False)
-    # pre-trained on every sample given, and at each of σ's pseudo-origins only on the samples before it
-    assert seen == [(10, 100, 2), (10, 85, 2), (10, 70, 2)]
+    # the final fit, then σ's pseudo-origins at 85 and 70: each pre-trains (2 epochs) on samples
+    # before its own end only, then trains its window from those weights, all at the fine-tuning rate
+    assert len(seen) == 6
+    for (pre, win), end in zip(zip(seen[::2], seen[1::2]), (100, 85, 70)):
+        assert pre[1] == 2 and not pre[2] and max(pre[0]) == end - 1 and min(pre[0]) >= 10
+        assert win[0] == list(range(end - 30, end)) and win[1] == 1 and win[2] and win[3] == 0.0
     d = read_checkpoint(tmp_path / "m.pt")
     assert d["provenance"]["train_range"] == "70:100" and d["provenance"]["recipe"]["pretrain"] == 2
     assert d["provenance"]["init"]["train_range"] == "10:100" and "pre-trained by the recipe" in d["provenance"]["init"]["checkpoint"]
     assert d["config"]["init"] is None  # the pre-training's file was temporary: no path is kept
-    assert d["config"]["transfer_fraction"] == 0.0  # the window's epochs all at the fine-tuning rate
-    plain = train_preset(ds, list(range(10, 100)), None, cfg, WindowFit(window=30, dedrift=5), tmp_path / "p.pt",
-                         progress=False)
-    p = read_checkpoint(tmp_path / "p.pt")["state_dict"]
+    assert d["config"]["transfer_fraction"] == cfg.transfer_fraction  # the config given, as for any preset
+    # the same window from scratch at the same rates: other weights (the pre-training was loaded)
+    monkeypatch.setattr(recipe, "train", real)
+    plain = train_preset(ds, list(range(10, 100)), None, replace(cfg, transfer_fraction=0.0),
+                         WindowFit(window=30, dedrift=5), tmp_path / "p.pt", progress=False)
+    p = read_checkpoint(plain.checkpoint_path)["state_dict"]
     assert any(not torch.equal(v, p[k]) for k, v in d["state_dict"].items() if v.is_floating_point())
     assert np.isfinite(res.sensor.predict([ds.image(0)])[0]).all()
-    # the older samples with a joint held outside the window's range (another set-up) are left out
+    # the older samples with a joint outside the window's range are left out: another set-up of a
+    # (10–39), and one sample with b beyond the window's largest
     from i2j.learn.recipe import Relabelled, pretrain_samples
 
     y = ds.labels()
-    other = Relabelled(ds, range(10, 40), np.c_[np.full(30, y[:, 0].max() + 1.0), y[10:40, 1]])
-    lo, hi = y[70:100].min(0) - 1e-6, y[70:100].max(0) + 1e-6  # the window's range, each joint
-    inside = [i for i in range(40, 100) if ((y[i] >= lo) & (y[i] <= hi)).all()]
-    assert pretrain_samples(other, list(range(10, 100)), how) == inside and len(inside) >= 30
+    moved = np.c_[np.full(30, y[:, 0].max() + 1.0), y[10:40, 1]]
+    other = Relabelled(Relabelled(ds, range(10, 40), moved), [50], np.array([[y[70:100, 0].mean(), y[70:100, 1].max() + 0.5]]))
+    kept = pretrain_samples(other, list(range(10, 100)), how)
+    assert not set(kept) & set(range(10, 40)) and 50 not in kept and set(range(70, 100)) <= set(kept)
+    for bad, msg in ((WindowFit(pretrain=2), "needs a window"), (WindowFit(window=30, pretrain=-1), "≥ 0")):
+        with pytest.raises(TrainError, match=msg):
+            train_preset(ds, list(range(10, 100)), None, cfg, bad, None, progress=False)
+    with pytest.raises(TrainError, match="--forward-block"):
+        train_preset(ds, list(range(10, 100)), None, replace(cfg, forward_block=10), how, None, progress=False)
+    with pytest.raises(TrainError, match="no network to pre-train"):
+        train_preset(ds, list(range(10, 100)), None, TrainConfig.from_preset("knn", joints=list(ds.joints)), how, None,
+                     progress=False)
 
 
 def test_a_plain_preset_is_a_plain_training(sim_data, tmp_path):
@@ -239,7 +257,7 @@ def test_backtest_draws_is_refused_without_perturb_and_reads_each_draw(sim_data,
     assert "--perturb occlusion --draws 2" in capsys.readouterr().out  # the report's command
 
 
-def test_backtest_start_and_pretrain_are_checked_and_reach_the_protocol(sim_data, capsys):
+def test_backtest_start_and_pretrain_are_checked_and_reach_the_protocol(sim_data, capsys, monkeypatch):
     """`i2j backtest --start S` trains on samples from S on (its command says so); --start at or
     after an origin, a negative --pretrain, and --pretrain on a nearest-neighbour reader are one line each."""
     args = ["backtest", "--data", str(sim_data), "--origins", "80,100", "--horizon", "20", "--no-progress"]
@@ -249,10 +267,16 @@ def test_backtest_start_and_pretrain_are_checked_and_reach_the_protocol(sim_data
         assert main(args + extra) == 2
         err = capsys.readouterr().err
         assert msg in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    import i2j.evaluate.backtest as bt
+
+    starts, real = [], bt.backtest
+
+    def spy(ds, recipe, origins, horizon=100, adapt=0, start=0, **kw):
+        res = real(ds, recipe, origins, horizon, adapt, start, **kw)
+        starts.append([p["train"] for p in res["origins"]])
+        return res
+
+    monkeypatch.setattr(bt, "backtest", spy)
     assert main(args + ["--start", "40"]) == 0
     assert "--origins 80,100 --preset knn --start 40" in capsys.readouterr().out  # the report's command
-    from i2j.evaluate.backtest import backtest, baseline
-    from rig.dataset import Dataset
-
-    res = backtest(Dataset(sim_data), baseline(), (80, 100), horizon=20, start=40)
-    assert [p["train"] for p in res["origins"]] == [[40, 80], [40, 100]]
+    assert starts == [[[40, 80], [40, 100]]] * 2  # the baseline and the recipe trained from 40 on

@@ -120,7 +120,8 @@ def _run(args, ds, origins, perturb, workdir):
     from i2j.evaluate.backtest import backtest as run, baseline, over_seeds, recipe_label
 
     seeds = _seeds(args)
-    name = recipe_label(args.preset, getattr(args, "init", None), getattr(args, "members", None))
+    name = recipe_label(args.preset, getattr(args, "init", None), getattr(args, "members", None),
+                        getattr(args, "pretrain", None))
     recipes = _recipes(args, workdir, seeds, name)
     bar = tqdm(total=(1 + len(recipes)) * len(origins), desc="backtest", unit="origin", file=sys.stderr,
                disable=args.no_progress)
@@ -163,7 +164,7 @@ def backtest(args: argparse.Namespace) -> dict:
         check_origins(origins, len(ds), args.horizon, args.adapt)
     except ValueError as e:
         raise EvaluationError(f"--origins: {e}") from None
-    if not 0 <= args.start < min(origins):
+    if not 0 <= getattr(args, "start", 0) < min(origins):
         raise EvaluationError(f"--start {args.start}: give a sample index ≥ 0 before every origin (the first is "
                               f"{min(origins)})")
     perturb = parse_names(args.perturb) if args.perturb else []

@@ -323,12 +323,13 @@ def knn_preset_recipe(options: dict, name: str) -> Recipe:
                       shift=o["adapt"] == "shift", name=name, trim=o["trim"])
 
 
-def recipe_label(name: str, init: str | None = None, members: int | None = None) -> str:
-    """A network preset's recipe name: the preset's, its ensemble's ``members`` where they are not
-    the preset's, and where it starts from ``init``, that file's."""
+def recipe_label(name: str, init: str | None = None, members: int | None = None, pretrain: int | None = None) -> str:
+    """A network preset's recipe name: the preset's, its ensemble's ``members`` and its ``pretrain``
+    epochs where they are not the preset's, and where it starts from ``init``, that file's."""
     from pathlib import Path
 
-    return name + (f" x{members}" if members is not None else "") + (f" from {Path(str(init)).name}" if init else "")
+    return (name + (f" x{members}" if members is not None else "")
+            + (f" pre-trained {pretrain}" if pretrain is not None else "") + (f" from {Path(str(init)).name}" if init else ""))
 
 
 def preset_recipe(name: str, workdir=None, init: str | None = None, data: dict | None = None,

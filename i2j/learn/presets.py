@@ -10,7 +10,7 @@ settings) and ``slack`` (``"sim"``: the simulated arm's slack zones,
 The samples a recipe trains on and σ's forward fit are spelt two ways, one per kind of reader:
 
 - a network preset: top-level :data:`DATA_KEYS` — ``window``, ``dedrift``, ``sigma_calib``,
-  ``sigma_history``, ``sigma_cover`` — read around the training by :mod:`i2j.learn.recipe`;
+  ``sigma_history``, ``sigma_cover``, ``pretrain`` — read around the training by :mod:`i2j.learn.recipe`;
 - a nearest-neighbour preset (``arch = "knn"``): inside ``model_options`` — ``window`` (the
   bank: the newest N), ``dedrift``, ``calib`` and ``history`` (σ's pseudo-origins, as
   ``sigma_calib`` and ``sigma_history``; 2σ holds 95 %, not settable), beside ``k``, ``adapt``,

@@ -90,7 +90,7 @@ def fit_window(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit
         data = dedrifted(ds, idx, how.dedrift, cache) if how.dedrift else ds
         return train(data, idx, None, config, out=out, progress=progress)
     with tempfile.TemporaryDirectory() as tmp:
-        pre = pretrain(ds, train_idx, config, how, Path(tmp) / "pretrained.pt", cache)
+        pre = pretrain(ds, train_idx, config, how, Path(tmp) / "pretrained.pt", cache, progress)
         warm = replace(config, init=str(pre), transfer_fraction=0.0)
         return fit_window(ds, train_idx, warm, replace(how, pretrain=0), out, progress, cache)
 
@@ -106,13 +106,13 @@ def pretrain_samples(ds, train_idx: Sequence[int], how: WindowFit) -> list[int]:
 
 
 def pretrain(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit, out: Path,
-             cache: dict | None = None) -> Path:
+             cache: dict | None = None, progress: bool = False) -> Path:
     """``config`` trained for ``how.pretrain`` epochs on :func:`pretrain_samples` of ``train_idx``
     (the older ones teach the look of the arm; labels de-drifted over ``how.dedrift`` a side, so
     each is moved to the rig's state at the newest) → the checkpoint ``out``."""
     idx = pretrain_samples(ds, train_idx, how)
     data = dedrifted(ds, idx, how.dedrift, cache) if how.dedrift else ds
-    train(data, idx, None, replace(config, epochs=int(how.pretrain)), out=out, progress=False)
+    train(data, idx, None, replace(config, epochs=int(how.pretrain)), out=out, progress=progress)
     return out
 
 
@@ -160,7 +160,7 @@ def _refuse_unused(config: TrainConfig, how: WindowFit, val_idx: Sequence[int] |
     if config.arch == KNN_ARCH:
         what, fits = "the nearest-neighbour reader (arch knn)", "is fitted in one step, with no training to resume"
     elif how.window or how.dedrift or how.sigma_history or how.pretrain:
-        what, fits = f"preset {config.preset!r}", "runs its trainings afresh (its window's, and one per pseudo-origin of σ)"
+        what, fits = f"preset {config.preset!r}", "runs its trainings afresh (its window's, one per pseudo-origin of σ, and their pre-trainings)"
     else:
         return
     if val_idx:
@@ -168,6 +168,25 @@ def _refuse_unused(config: TrainConfig, how: WindowFit, val_idx: Sequence[int] |
                          "--val-range out (and give those samples to --train-range if it should use them)")
     if resume:
         raise TrainError(f"--resume: {what} {fits}: leave --resume out")
+
+
+def _refuse_pretrain(config: TrainConfig, how: WindowFit) -> None:
+    """A :class:`TrainError` where ``pretrain`` cannot be honoured: a nearest-neighbour reader (no
+    network), no window of at least 2 to take the label range from (the pre-training would be the
+    window's own training twice), or ``--forward-block`` (its extra trainings start from no
+    pre-training)."""
+    if not how.pretrain:
+        return
+    if how.pretrain < 0:
+        raise TrainError(f"pretrain {how.pretrain}: give a count of epochs ≥ 0 (0: no pre-training)")
+    if config.arch == KNN_ARCH:
+        raise TrainError("pretrain: the nearest-neighbour reader (arch knn) has no network to pre-train")
+    if how.window < 2:
+        raise TrainError(f"pretrain needs a window of the newest N ≥ 2 samples to take its label range from "
+                         f"(window {how.window}): give the preset a window")
+    if config.forward_block:
+        raise TrainError(f"--forward-block {config.forward_block} with pretrain: the drift extrapolation's "
+                         "trainings would not start from the pre-training; leave --forward-block out")
 
 
 def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, config: TrainConfig, how: WindowFit,
@@ -184,6 +203,7 @@ def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, co
     if config.arch == KNN_ARCH and config.init:
         raise TrainError(f"--init {config.init}: the nearest-neighbour reader (arch knn) has no network weights to start from")
     _refuse_unused(config, how, val_idx, resume)
+    _refuse_pretrain(config, how)
     if config.arch == KNN_ARCH:
         d, _ = train_knn(ds, train_idx, config.model_options, out, progress)
         return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), [], d["calibration"],
@@ -212,9 +232,11 @@ def train_preset(ds, train_idx: Sequence[int], val_idx: Sequence[int] | None, co
                                      "sigma_history": how.sigma_history, "sigma_cover": how.sigma_cover,
                                      "pretrain": how.pretrain}
         if how.pretrain:  # the pre-training's file was temporary: say what it was, not where
-            d["config"]["init"] = config.init
-            d["provenance"]["init"] = d["provenance"].get("init", {}) | {"checkpoint": f"pre-trained by the recipe "
-                                                                         f"({how.pretrain} epochs on the samples in the window's label range)"}
+            d["config"].update(init=config.init, transfer_fraction=config.transfer_fraction)
+            d["provenance"]["init"] = d["provenance"].get("init", {}) | {
+                "checkpoint": f"pre-trained by the recipe ({how.pretrain} epochs on the samples in the window's "
+                              "label range; the window's epochs then all at lr_finetune)",
+                "from": Path(config.init).name if config.init else None}
         if out:
             save_checkpoint(path, d)
         return TrainResult(Path(out) if out else None, JointSensor.from_checkpoint(d), res.history,
