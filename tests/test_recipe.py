@@ -109,6 +109,12 @@ def test_pretrain_trains_on_every_sample_given_then_the_window_from_it(sim_data,
             train_preset(ds, list(range(10, 100)), None, cfg, bad, None, progress=False)
     with pytest.raises(TrainError, match="--forward-block"):
         train_preset(ds, list(range(10, 100)), None, replace(cfg, forward_block=10), how, None, progress=False)
+    from i2j.cli import main as cli
+
+    for preset, n, msg in (("default", "2", "needs a window"), ("ccr-real", "-1", "≥ 0")):  # i2j train --pretrain
+        assert cli(["train", "--data", str(sim_data), "--out", str(tmp_path / "t.pt"), "--preset", preset,
+                    "--pretrain", n, "--no-progress"]) == 2
+        assert not (tmp_path / "t.pt").exists()
     with pytest.raises(TrainError, match="no network to pre-train"):
         train_preset(ds, list(range(10, 100)), None, TrainConfig.from_preset("knn", joints=list(ds.joints)), how, None,
                      progress=False)

@@ -28,6 +28,9 @@ def register(sub) -> None:
     p.add_argument("--train-range", help="samples to train on, as START:STOP (0-based, STOP exclusive)")
     p.add_argument("--val-range", help="samples to validate on, as START:STOP")
     p.add_argument("--resume", action="store_true", help="resume from the checkpoint's training state")
+    p.add_argument("--pretrain", type=int, metavar="EPOCHS", help="with a windowed preset (e.g. ccr-real): first train "
+                   "this many epochs on every --train-range sample whose labels lie in the window's range, then the "
+                   "window from those weights (0: off; default: the preset's)")
     p.add_argument("--init", metavar="CKPT", help="start from this checkpoint's network weights (pre-training, e.g. "
                                                   "on the simulated rig): the same architecture, joints and input size")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: the preset's)")
@@ -204,7 +207,8 @@ def train(args: argparse.Namespace) -> dict:
         held = set(va or [])
         tr = [i for i in range(n) if i not in held]
     cfg = train_config(args, list(ds.joints))
-    res = train_preset(ds, tr, va, cfg, WindowFit(**data_options(cfg.preset)), args.out,
+    how = data_options(cfg.preset) | ({} if getattr(args, "pretrain", None) is None else {"pretrain": int(args.pretrain)})
+    res = train_preset(ds, tr, va, cfg, WindowFit(**how), args.out,
                        progress=not getattr(args, "no_progress", False), resume=args.resume)
     return {"checkpoint": str(res.checkpoint_path), "arch": cfg.arch, "preset": cfg.preset, "epochs": len(res.history),
             "train_range": index_ranges(tr), "val_range": index_ranges(va or []), "seconds": round(res.seconds, 1),
