@@ -27,10 +27,12 @@ The presets:
 - ``default``: ours — the ``fast`` model, AdamW + cosine, recent samples weighted, photometric jitter.
 - ``ccr-real``: the shipped ``ccr-real`` model (docs/sensor.md), chosen on the rolling-origin
   backtest with five training seeds (docs/journal/backtest.md) — ``ccr-robust``'s recipe with
-  five ``fast`` members averaged (``fast_ensemble``, σ from their spread and their own σ). Five
+  five ``fast`` members averaged (``fast_ensemble``, σ from their spread and their own σ),
+  pre-trained for 20 epochs on every photograph given of the rig's current set-up (``pretrain``)
+  before the newest 100 train them, σ scaled so that 2σ holds 98 % of the forward errors. Five
   networks read the next block better than one on the seeds' mean and are steadier under
-  occlusion (weights reproducible bit for bit).
-- ``ccr-robust``: one such network — ``ccr-plain`` with each channel of the input raised to the
+  occlusion; the pre-training makes them steadier still (weights reproducible bit for bit).
+- ``ccr-robust``: one such network, without the pre-training and with σ at 97 % — ``ccr-plain`` with each channel of the input raised to the
   power that puts its median at 0.5 (``equalize = "gamma"``: a gamma change leaves it nearly
   unchanged), half the training samples occluded by the paper's square, and half the training
   steps' samples swapped for a copy under an exposure change of the whole frame (``exposure``
@@ -74,7 +76,8 @@ PRESETS: dict[str, dict[str, Any]] = {
                   weight_decay=0.0, optimizer="adam", augment=[], jitter=0.0, recency_halflife=None,
                   cosine=False),
     "default": dict(_DEFAULT),
-    "ccr-real": dict(_ROBUST, arch="fast_ensemble", model_options={"members": 5, "sigma": "both"}),
+    "ccr-real": dict(_ROBUST, arch="fast_ensemble", model_options={"members": 5, "sigma": "both"}, pretrain=20,
+                     sigma_cover=0.98),
     "ccr-robust": dict(_ROBUST),
     "ccr-plain": dict(_CCR),
     "knn": dict(arch="knn", model_options=dict(window=100, k=3, dedrift=5, calib=50, history=4, adapt="shift")),
