@@ -97,11 +97,6 @@ def _recipes(args, workdir, seeds, name: str):
         raise EvaluationError(f"--window {args.window}: give a count of samples ≥ 0 (0: all before the origin)")
     if data.get("pretrain", 0) < 0:
         raise EvaluationError(f"--pretrain {args.pretrain}: give a count of epochs ≥ 0 (0: no pre-training)")
-    from i2j.learn.presets import PRESETS
-
-    if data.get("pretrain") and PRESETS[args.preset].get("arch") == "knn":
-        raise EvaluationError(f"--pretrain: preset {args.preset!r} is a nearest-neighbour reader, with no network to "
-                              "pre-train; give --pretrain to a network preset")
     members = _members(args)
     out = []
     for seed in seeds or [None]:

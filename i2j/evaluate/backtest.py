@@ -353,6 +353,9 @@ def preset_recipe(name: str, workdir=None, init: str | None = None, data: dict |
     if PRESETS[name].get("arch") == "knn":
         if init:
             raise ValueError(f"preset {name!r} is a nearest-neighbour reader: it has no network weights to --init")
+        if (data or {}).get("pretrain"):
+            raise ValueError(f"preset {name!r} is a nearest-neighbour reader, with no network to pre-train; "
+                             "give pretrain to a network preset")
         return knn_preset_recipe(PRESETS[name].get("model_options"), name)
     if workdir is None:
         raise ValueError(f"preset {name!r} trains a network: give the backtest a workdir for its checkpoints")

@@ -101,8 +101,9 @@ def pretrain_samples(ds, train_idx: Sequence[int], how: WindowFit) -> list[int]:
     elsewhere, e.g. the real photographs 1–399 with joint a at 9.5–10.7 rad, is left out)."""
     y = np.asarray(ds.labels(), np.float64)
     win = y[how.samples(train_idx)]
-    lo, hi = win.min(0) - 1e-6, win.max(0) + 1e-6
-    return [i for i in train_idx if ((y[i] >= lo) & (y[i] <= hi)).all()]
+    idx = np.asarray(train_idx, int)
+    inside = ((y[idx] >= win.min(0) - 1e-6) & (y[idx] <= win.max(0) + 1e-6)).all(1)
+    return [int(i) for i in idx[inside]]
 
 
 def pretrain(ds, train_idx: Sequence[int], config: TrainConfig, how: WindowFit, out: Path,
